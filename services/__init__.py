@@ -1,0 +1,1 @@
+"""acch-servo services."""

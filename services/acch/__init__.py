@@ -1,0 +1,18 @@
+"""ACCH appearance library: colour normalisation, palette, histogram, distances.
+
+    from services.acch import Palette, acch
+    palette = Palette.fit([rgb_image], n_colors=20)
+    state = acch(palette.labels(rgb_image))       # float32, 2100 bins
+"""
+
+from .colors import normalize_colors
+from .distance import METRICS, chi2, distance, intersection, l1, nearest, pairwise
+from .histogram import (DEFAULT_N_ANGLE_BINS, DEFAULT_N_COLORS, DEFAULT_RADIUS, acch,
+                        acch_length, acch_reference, pair_colors, pair_index)
+from .palette import Palette, PaletteError
+
+__all__ = [
+    "DEFAULT_N_ANGLE_BINS", "DEFAULT_N_COLORS", "DEFAULT_RADIUS", "METRICS", "Palette",
+    "PaletteError", "acch", "acch_length", "acch_reference", "chi2", "distance",
+    "intersection", "l1", "nearest", "normalize_colors", "pair_colors", "pair_index", "pairwise",
+]

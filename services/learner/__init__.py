@@ -1,0 +1,1 @@
+"""Learner: the shared Q-table and its updates."""

@@ -1,0 +1,1 @@
+"""Simulation actor: MuJoCo scene, kinematics and the AcchServo-v0 environment."""
