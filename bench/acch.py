@@ -29,12 +29,19 @@ from services.acch.histogram import half_offsets  # noqa: E402
 
 
 def scene_labels() -> tuple[str, np.ndarray]:
+    """A camera image of the simulated scene (elevation 45, gripper roll 20, object roll 30),
+    labelled with the scene palette; a synthetic picture where MuJoCo cannot render."""
     try:
-        from services.sim_actor.scene_labels import bench_label_image
-    except ImportError:
-        bench_label_image = None
-    if bench_label_image is not None:
-        return "render", bench_label_image()
+        from services.sim_actor.env import AcchServoEnv
+
+        env = AcchServoEnv()
+        env.physics.set_object_roll(30.0)
+        env.physics.set_joints(env.physics.inverse_kinematics(45.0, 20.0))
+        labels = env.palette.labels(env.physics.render())
+        env.close()
+        return "render", labels
+    except Exception as exc:  # noqa: BLE001 - report and fall back
+        print(f"(no render: {exc}; using a synthetic picture)", file=sys.stderr)
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     from test_acch import synthetic_rgb
 

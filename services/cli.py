@@ -11,6 +11,7 @@ from services.errors import UsageError
 # subcommand -> (module with add_arguments/run, one-line help)
 SUBCOMMANDS = {
     "acch": ("services.acch.__main__", "print the ACCH summary of an image"),
+    "render": ("services.sim_actor.render_cli", "render the gripper camera's view of a pose to a PNG"),
 }
 
 
@@ -24,7 +25,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    try:
+        parser = build_parser()
+    except UsageError as exc:  # e.g. a bad MUJOCO_GL, seen when the modules load
+        print(f"acch-servo: error: {exc}", file=sys.stderr)
+        return 2
     args = parser.parse_args(argv)
     module = importlib.import_module(SUBCOMMANDS[args.command][0])
     try:

@@ -8,11 +8,13 @@
 from .colors import normalize_colors
 from .distance import METRICS, chi2, distance, intersection, l1, nearest, pairwise
 from .histogram import (DEFAULT_N_ANGLE_BINS, DEFAULT_N_COLORS, DEFAULT_RADIUS, acch,
-                        acch_length, acch_reference, pair_colors, pair_index)
+                        acch_length, acch_reference, cross_color_part, disk_mask,
+                        pair_colors, pair_index)
 from .palette import Palette, PaletteError
 
 __all__ = [
     "DEFAULT_N_ANGLE_BINS", "DEFAULT_N_COLORS", "DEFAULT_RADIUS", "METRICS", "Palette",
-    "PaletteError", "acch", "acch_length", "acch_reference", "chi2", "distance",
+    "PaletteError", "acch", "acch_length", "acch_reference", "chi2", "cross_color_part",
+    "disk_mask", "distance",
     "intersection", "l1", "nearest", "normalize_colors", "pair_colors", "pair_index", "pairwise",
 ]

@@ -248,3 +248,35 @@ def acch_reference(labels: np.ndarray, n_colors: int = DEFAULT_N_COLORS,
     if total > 0:
         hist /= total
     return hist.astype(np.float32)
+
+
+def cross_color_part(hist: np.ndarray, n_colors: int = DEFAULT_N_COLORS,
+                     n_angle_bins: int = DEFAULT_N_ANGLE_BINS) -> np.ndarray:
+    """The bins of pairs of *different* colours, renormalised to sum 1 (zeros if none).
+
+    Same-colour pairs mostly measure areas, which change with scale and framing but hardly
+    with rotation; pairs across colour edges carry the orientation. Comparing these parts
+    makes a distance that follows rotation and ignores small changes of scale.
+    """
+    hist = np.asarray(hist)
+    if hist.shape[-1] != acch_length(n_colors, n_angle_bins):
+        raise ValueError(f"expected ACCHs of {acch_length(n_colors, n_angle_bins)} bins, got {hist.shape[-1]}")
+    diagonal = np.array([pair_index(i, i, n_colors) for i in range(n_colors)])
+    keep = np.ones(n_pairs(n_colors), dtype=bool)
+    keep[diagonal] = False
+    part = hist.reshape(hist.shape[:-1] + (-1, n_angle_bins))[..., keep, :]
+    part = part.reshape(hist.shape[:-1] + (-1,)).astype(np.float32)
+    total = part.sum(axis=-1, keepdims=True)
+    return np.divide(part, total, out=np.zeros_like(part), where=total > 0)
+
+
+def disk_mask(size: int) -> np.ndarray:
+    """The largest disk centred in a size x size image: the camera's circular field of view.
+
+    Masking the ACCH to it makes an in-plane rotation of the view a rotation of the
+    histogram's content only (square frame corners would bring other content in), and it
+    maps onto itself under a half turn, so the half-turn symmetry stays exact.
+    """
+    centre = (size - 1) / 2.0
+    yy, xx = np.mgrid[:size, :size]
+    return (yy - centre) ** 2 + (xx - centre) ** 2 <= (size / 2.0) ** 2

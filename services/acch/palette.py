@@ -44,6 +44,31 @@ def _nearest_centre(features, centres):  # pragma: no cover - jitted
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _lookup(rgb_flat, table):  # pragma: no cover - jitted
+    n = rgb_flat.shape[0]
+    out = np.empty(n, dtype=np.uint8)
+    for i in range(n):
+        out[i] = table[(np.uint32(rgb_flat[i, 0]) << 16) | (np.uint32(rgb_flat[i, 1]) << 8)
+                       | np.uint32(rgb_flat[i, 2])]
+    return out
+
+
+def _build_label_table(centres: np.ndarray) -> np.ndarray:
+    """Nearest centre of every 24-bit colour, from ``normalize_colors`` itself (so the table
+    and the definition can never disagree). About a second; cached by ``palette_cache``."""
+    table = np.empty(1 << 24, dtype=np.uint8)
+    levels = np.arange(256, dtype=np.uint8)
+    gb = np.stack(np.meshgrid(levels, levels, indexing="ij"), axis=-1).reshape(1, -1, 2)
+    for r in range(0, 256, 16):  # 16 red levels = 1M colours a chunk
+        chunk = np.empty((16, 65536, 3), dtype=np.uint8)
+        chunk[..., 0] = np.arange(r, r + 16, dtype=np.uint8)[:, None]
+        chunk[..., 1:] = gb
+        features = normalize_colors(chunk).reshape(-1, 3)
+        table[r << 16:(r + 16) << 16] = _nearest_centre(features, centres)
+    return table
+
+
 class PaletteError(ValueError):
     """A palette file that cannot be used (missing, damaged or of another format)."""
 
@@ -63,6 +88,7 @@ class Palette:
             raise PaletteError("palette centres contain NaN or infinite values")
         self.centres = centres
         self.rgb_means = rgb_means
+        self._label_table: np.ndarray | None = None
 
     @property
     def n_colors(self) -> int:
@@ -104,10 +130,24 @@ class Palette:
         return cls(centres[order], rgb_means[order])
 
     def labels(self, rgb: np.ndarray) -> np.ndarray:
-        """(H, W, 3) uint8 RGB -> (H, W) uint8 index of the nearest centre."""
-        features = normalize_colors(rgb)
-        flat = _nearest_centre(features.reshape(-1, 3), self.centres)
+        """(H, W, 3) uint8 RGB -> (H, W) uint8 index of the nearest centre (in the
+        ``normalize_colors`` space), looked up in a table of all 2^24 colours."""
+        if not isinstance(rgb, np.ndarray) or rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[-1] != 3:
+            normalize_colors(rgb)  # raises the one clear error for bad images
+        flat = _lookup(np.ascontiguousarray(rgb).reshape(-1, 3), self.label_table())
         return flat.reshape(rgb.shape[:2])
+
+    def label_table(self) -> np.ndarray:
+        """The (2^24,) uint8 nearest-centre table, built on first use."""
+        if self._label_table is None:
+            self._label_table = _build_label_table(self.centres)
+        return self._label_table
+
+    def install_label_table(self, table: np.ndarray) -> None:
+        """Use a table built earlier for these centres (e.g. read from a cache)."""
+        if table.shape != (1 << 24,) or table.dtype != np.uint8 or int(table.max()) >= self.n_colors:
+            raise PaletteError("label table does not fit this palette")
+        self._label_table = table
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the palette as .npz (atomically: a temporary file, then a rename)."""

@@ -1,1 +1,14 @@
-"""Simulation actor: MuJoCo scene, kinematics and the AcchServo-v0 environment."""
+"""Simulation actor: MuJoCo scene and kinematics (physics.py), the AcchServo-v0 environment
+(env.py) and the Zenoh actor loop around it.
+
+    import gymnasium as gym
+    import services.sim_actor  # registers AcchServo-v0
+    env = gym.make("AcchServo-v0")
+"""
+
+import gymnasium as gym
+
+ENV_ID = "AcchServo-v0"
+
+if ENV_ID not in gym.registry:
+    gym.register(id=ENV_ID, entry_point="services.sim_actor.env:AcchServoEnv")

@@ -1,0 +1,196 @@
+"""The simulated world and the AcchServo-v0 environment (real MuJoCo rendering, EGL)."""
+
+import math
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import services.sim_actor  # noqa: F401  (registers AcchServo-v0)
+from services.acch import distance
+from services.sim_actor.env import ACTIONS_DEG, AcchServoEnv, roll_error_deg
+from services.sim_actor.physics import KatanaPhysics
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = AcchServoEnv(joint_noise_deg=0.0)
+    yield e
+    e.close()
+
+
+@pytest.fixture(scope="module")
+def noisy_env():
+    e = AcchServoEnv()
+    yield e
+    e.close()
+
+
+def oracle_action(commanded_roll_deg, object_roll_deg):
+    """Turn in place (the short way, modulo 180) toward the object roll, then rise."""
+    target = 5 * round(object_roll_deg / 5)
+    d = (target - commanded_roll_deg) % 180
+    if d == 0:
+        return 2
+    return 0 if d < 90 else 1
+
+
+def run_episode(env, object_roll, policy, seed=0):
+    obs, info = env.reset(seed=seed, options={"object_roll_deg": object_roll})
+    for _ in range(env.max_steps):
+        obs, reward, terminated, truncated, info = env.step(policy(info))
+        if terminated or truncated:
+            return reward, info
+    raise AssertionError("episode did not end")
+
+
+def test_gymnasium_check_env():
+    e = gym.make("AcchServo-v0")
+    check_env(e.unwrapped, skip_render_check=True)
+    e.close()
+
+
+def test_noise_free_ik_reaches_every_grid_pose():
+    physics = KatanaPhysics()
+    worst_angle, worst_pos = 0.0, 0.0
+    for elevation in range(0, 91, 5):
+        for roll in range(0, 360, 5):
+            physics.set_joints(physics.inverse_kinematics(elevation, roll))
+            pose = physics.achieved_pose()
+            worst_angle = max(worst_angle, abs(pose.gripper_elevation_deg - elevation),
+                              roll_error_deg(pose.gripper_roll_deg, roll, 360.0))
+            e = math.radians(elevation)
+            want = physics.pack_centre + physics.camera_distance_m * np.array(
+                [-math.cos(e), 0.0, math.sin(e)])
+            got = physics.data.cam_xpos[physics._cam_id]
+            worst_pos = max(worst_pos, float(np.linalg.norm(got - want)), pose.off_axis_m)
+    assert worst_angle <= 0.01, f"worst angle error {worst_angle} deg"
+    assert worst_pos <= 1e-3, f"worst position error {worst_pos} m"
+
+
+@pytest.mark.parametrize("object_roll", [0, 45, 135, 270, 355])
+def test_oracle_reaches_goal(env, object_roll):
+    reward, info = run_episode(env, object_roll,
+                               lambda i: oracle_action(i["commanded_roll_deg"], object_roll))
+    assert info["outcome"] == "goal" and reward == 1.0
+    assert info["roll_error_deg"] < 2.5
+
+
+def test_rising_straight_at_roll_90_crashes(env):
+    reward, info = run_episode(env, 90.0, lambda i: 2)
+    assert info["outcome"] == "crash" and reward == -1.0
+    assert info["roll_error_deg"] == pytest.approx(90.0, abs=0.01)
+    assert info["roll_error_360_deg"] == pytest.approx(90.0, abs=0.01)
+
+
+def test_rising_straight_at_roll_180_is_a_goal_by_symmetry(env):
+    reward, info = run_episode(env, 180.0, lambda i: 2)
+    assert info["outcome"] == "goal" and reward == 1.0
+    assert info["roll_error_deg"] == pytest.approx(0.0, abs=0.01)
+    assert info["roll_error_360_deg"] == pytest.approx(180.0, abs=0.01)
+
+
+def test_oracle_with_joint_noise_mostly_reaches_goal(noisy_env):
+    rolls = [12, 58, 101, 166, 203, 247, 290, 338]
+    outcomes = [run_episode(noisy_env, r, lambda i, r=r: oracle_action(i["commanded_roll_deg"], r),
+                            seed=k)[1] for k, r in enumerate(rolls)]
+    goals = sum(o["outcome"] == "goal" for o in outcomes)
+    assert goals >= 6, [(o["object_roll_deg"], o["roll_error_deg"], o["goal_distance"]) for o in outcomes]
+    assert all(o["roll_error_deg"] < 5 for o in outcomes)
+
+
+def test_half_turn_views_have_equal_acch(env):
+    physics = env.physics
+    physics.set_object_roll(30.0)
+    states = []
+    for roll in (40.0, 220.0):
+        physics.set_joints(physics.inverse_kinematics(90.0, roll))
+        states.append(env.observe(physics.render()))
+    assert distance(states[0], states[1], "l1") < 1e-3
+
+
+def test_same_seed_same_episode(noisy_env):
+    def episode(seed):
+        obs, _ = noisy_env.reset(seed=seed, options={"object_roll_deg": 77.0})
+        trace = [obs]
+        for a in [0, 0, 3, 2, 4, 2, 2, 1]:
+            trace.append(noisy_env.step(a)[0])
+        return np.stack(trace)
+    a, b, c = episode(5), episode(5), episode(6)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+def test_random_roll_when_not_given_and_info_fields(noisy_env):
+    obs, info = noisy_env.reset(seed=3)
+    assert obs.shape == (2100,) and obs.dtype == np.float32 and noisy_env.observation_space.contains(obs)
+    assert 0 <= info["object_roll_deg"] < 360
+    for key in ("gripper_elevation_deg", "gripper_roll_deg", "object_roll_deg", "roll_error_deg",
+                "roll_error_360_deg", "outcome"):
+        assert key in info
+    assert 0 <= info["roll_error_deg"] <= 90 and 0 <= info["roll_error_360_deg"] <= 180
+
+
+def test_actions_match_the_paper():
+    assert ACTIONS_DEG == ((0, 5), (0, -5), (5, 0), (5, 5), (5, -5))
+
+
+def test_truncation_after_max_steps():
+    e = AcchServoEnv(max_steps=3)
+    e.reset(seed=0, options={"object_roll_deg": 10})
+    results = [e.step(0) for _ in range(3)]
+    assert [r[3] for r in results] == [False, False, True]
+    assert results[-1][4]["outcome"] == "timeout" and not results[-1][2]
+    e.close()
+
+
+def test_render_mode_rgb_array():
+    e = AcchServoEnv(render_mode="rgb_array")
+    e.reset(seed=0)
+    frame = e.render()
+    assert frame.shape == (200, 200, 3) and frame.dtype == np.uint8 and frame.std() > 10
+    e.close()
+
+
+@pytest.mark.parametrize("action", [5, -1, 2.5, "a", None])
+def test_bad_action_is_one_clear_sentence(noisy_env, action):
+    noisy_env.reset(seed=0)
+    with pytest.raises(ValueError, match="action must be an integer in 0..4"):
+        noisy_env.step(action)
+
+
+@pytest.mark.parametrize("roll", [float("nan"), float("inf"), "north"])
+def test_bad_object_roll_is_refused(noisy_env, roll):
+    with pytest.raises(ValueError, match="object_roll_deg must be"):
+        noisy_env.reset(options={"object_roll_deg": roll})
+
+
+def test_unknown_reset_option_is_refused(noisy_env):
+    with pytest.raises(ValueError, match="unknown reset option"):
+        noisy_env.reset(options={"object_rol_deg": 3})
+
+
+def test_scene_palette_is_cached_on_disk(env):
+    # every process loads the same palette file, keyed by the scene's content
+    again = AcchServoEnv()
+    assert again.palette_path == env.palette_path and again.palette.digest == env.palette.digest
+    assert env.palette_path.is_file() and env.palette.n_colors == 20
+    again.close()
+
+
+def test_bad_gl_backend_is_one_sentence(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "render", "--out", str(tmp_path / "v.png")],
+                          capture_output=True, text=True, env={"MUJOCO_GL": "bogus", "PATH": "/usr/bin:/bin"})
+    assert proc.returncode == 2
+    assert "MUJOCO_GL='bogus'" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_render_command_writes_png(tmp_path):
+    out = tmp_path / "view.png"
+    subprocess.run([sys.executable, "-m", "services.cli", "render", "--object-roll", "30",
+                    "--elevation", "45", "--out", str(out)], check=True, capture_output=True)
+    import cv2
+    assert cv2.imread(str(out)).shape == (200, 200, 3)
