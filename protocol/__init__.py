@@ -1,1 +1,10 @@
-"""Key expressions and message schemas shared by every service (filled in by the actor-learner work)."""
+"""Key expressions (``keys``) and message schemas (``messages``) shared by every service."""
+
+from . import keys
+from .messages import (SCHEMA_VERSION, CodebookUpdate, EpisodeSummary, LearnerStatus, Message,
+                       MonitorStatus, ProtocolError, QTableSnapshot, TransitionBatch, decode,
+                       decode_array, encode, encode_array)
+
+__all__ = ["SCHEMA_VERSION", "CodebookUpdate", "EpisodeSummary", "LearnerStatus", "Message",
+           "MonitorStatus", "ProtocolError", "QTableSnapshot", "TransitionBatch", "decode",
+           "decode_array", "encode", "encode_array", "keys"]

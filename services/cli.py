@@ -12,6 +12,11 @@ from services.errors import UsageError
 SUBCOMMANDS = {
     "acch": ("services.acch.__main__", "print the ACCH summary of an image"),
     "render": ("services.sim_actor.render_cli", "render the gripper camera's view of a pose to a PNG"),
+    "router": ("services.router", "run a zenoh router (tcp/127.0.0.1:7447 unless -l)"),
+    "learner": ("services.learner.service", "run the learner service"),
+    "actor": ("services.sim_actor.actor", "run one simulation actor"),
+    "monitor": ("services.monitor.service", "run the convergence monitor"),
+    "train": ("services.train", "train: router, learner, N actors and the monitor on this machine"),
 }
 
 

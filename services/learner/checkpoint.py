@@ -1,0 +1,61 @@
+"""Learner checkpoints: one file, written atomically (temporary file, fsync, rename), with a
+SHA-256 of its body so a cut or damaged file is refused rather than half-read.
+
+File: msgpack map ``{"format": 1, "sha256": hex, "body": bytes}``; the body is a msgpack map
+with the codebook, Q-table and visit counts (arrays as in protocol/messages.py) and the
+version, counters, palette reference and settings.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+import msgpack
+import numpy as np
+
+from protocol.messages import decode_array, encode_array
+
+CHECKPOINT_FORMAT = 1
+CHECKPOINT_NAME = "checkpoint.msgpack"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be resumed from."""
+
+
+def save(path: Path, arrays: dict[str, np.ndarray], meta: dict) -> Path:
+    body = msgpack.packb({"meta": meta, "arrays": {k: encode_array(v) for k, v in arrays.items()}},
+                         use_bin_type=True)
+    blob = msgpack.packb({"format": CHECKPOINT_FORMAT, "sha256": hashlib.sha256(body).hexdigest(),
+                          "body": body}, use_bin_type=True)
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as handle:
+        handle.write(blob)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def load(path: Path) -> tuple[dict[str, np.ndarray], dict]:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        outer = msgpack.unpackb(path.read_bytes(), raw=False)
+        body = outer["body"]
+        if outer.get("format") != CHECKPOINT_FORMAT:
+            raise CheckpointError(f"checkpoint {path} has format {outer.get('format')!r}, "
+                                  f"this version reads {CHECKPOINT_FORMAT}")
+        if hashlib.sha256(body).hexdigest() != outer["sha256"]:
+            raise CheckpointError(f"checkpoint {path} is damaged (checksum mismatch)")
+        inner = msgpack.unpackb(body, raw=False)
+        arrays = {k: np.array(decode_array(v)) for k, v in inner["arrays"].items()}
+        return arrays, inner["meta"]
+    except CheckpointError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - a cut file fails in many ways
+        raise CheckpointError(f"checkpoint {path} is cut short or not a checkpoint ({type(exc).__name__})") from None

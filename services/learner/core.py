@@ -1,0 +1,161 @@
+"""Tabular Q-learning and Monte-Carlo control over the codebook's states (paper section 5).
+
+No networking here: the service (``service.py``) feeds ``apply`` with decoded batches, and tests
+feed it directly. The two update rules, beside the paper's equations:
+
+Q-learning (5.2.2):  Q(s,a) <- Q(s,a) + alpha * [r + gamma * max_a' Q(s',a') - Q(s,a)]
+    no bootstrap when the episode terminated (goal or crash), bootstrap when it was truncated.
+
+Monte Carlo (5.2.1), every visit, from complete episodes:
+    G_t = r_t + gamma * G_{t+1};  N(s,a) += 1;  Q(s,a) <- Q(s,a) + (G_t - Q(s,a)) / N(s,a)
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from protocol.messages import N_ACTIONS, ProtocolError, TransitionBatch
+
+from .codebook import DEFAULT_STATE_METRIC, DEFAULT_STATE_THRESHOLD, Codebook
+
+
+class LearnerSettings(BaseModel):
+    """The learning rule's settings (written into every checkpoint)."""
+    model_config = ConfigDict(extra="forbid")
+    algo: Literal["q", "mc"] = "q"
+    alpha: float = Field(0.2, gt=0, le=1, description="Q-learning step size")
+    gamma: float = Field(0.95, gt=0, le=1, description="discount")
+    q_init_scale: float = Field(0.01, ge=0, description="Q starts uniform in [-scale, scale]")
+    seed: int = 0
+    state_metric: Literal["l1", "intersection", "chi2"] = DEFAULT_STATE_METRIC
+    state_threshold: float = Field(DEFAULT_STATE_THRESHOLD, gt=0)
+    max_states: int = Field(100_000, ge=1)
+    n_bins: int = Field(2100, ge=1)
+
+
+class TabularLearner:
+    def __init__(self, settings: LearnerSettings):
+        self.settings = settings
+        self.codebook = Codebook(settings.n_bins, settings.state_metric, settings.state_threshold)
+        self.q = np.zeros((0, N_ACTIONS), dtype=np.float64)
+        self.visits = np.zeros((0, N_ACTIONS), dtype=np.int64)
+        self.rng = np.random.default_rng(settings.seed)
+        self.transitions_applied = 0
+        self.applied_per_actor: dict[str, int] = defaultdict(int)
+        self.expected_seq: dict[str, tuple[str, int]] = {}  # actor -> (incarnation, next seq)
+        self.gaps = 0
+        self.duplicates = 0
+        self.episodes_dropped = 0
+        self._episodes: dict[str, tuple[int, list]] = {}     # MC: actor -> (episode id, rows)
+        self.changed = False
+        self.started = time.time()
+
+    # -- states ---------------------------------------------------------------------------
+    @property
+    def n_states(self) -> int:
+        return self.codebook.size
+
+    def _add_state(self, acch: np.ndarray) -> int:
+        state, added = self.codebook.lookup_or_add(acch)
+        if added:
+            scale = self.settings.q_init_scale
+            self.q = np.vstack([self.q, self.rng.uniform(-scale, scale, (1, N_ACTIONS))])
+            self.visits = np.vstack([self.visits, np.zeros((1, N_ACTIONS), np.int64)])
+        return state
+
+    def _resolve(self, batch: TransitionBatch, refs: np.ndarray, new_ids: dict) -> np.ndarray:
+        out = np.empty(refs.shape[0], dtype=np.int64)
+        for i, ref in enumerate(refs.tolist()):
+            if ref >= 0:
+                if ref >= self.codebook.size:
+                    raise ProtocolError("state_out_of_range", f"state id {ref} >= {self.codebook.size} states")
+                out[i] = ref
+            else:
+                if ref not in new_ids:
+                    if self.codebook.size >= self.settings.max_states:
+                        raise ProtocolError("codebook_full", f"{self.settings.max_states} states")
+                    row = batch.new_acchs[-ref - 1]
+                    if row.shape[0] != self.codebook.n_bins:
+                        raise ProtocolError("bins", f"ACCH of {row.shape[0]} bins, expected {self.codebook.n_bins}")
+                    new_ids[ref] = self._add_state(row)
+                out[i] = new_ids[ref]
+        return out
+
+    # -- batches --------------------------------------------------------------------------
+    def apply(self, batch: TransitionBatch) -> int:
+        """Apply one actor's batch in sequence order; returns how many rows were applied.
+
+        Raises ProtocolError (nothing applied) for a batch that refers to unknown states.
+        """
+        actor, incarnation = batch.actor_id, batch.incarnation
+        n = len(batch)
+        known = self.expected_seq.get(actor)
+        expected = known[1] if known is not None and known[0] == incarnation else 0
+        skip = 0
+        if batch.first_seq > expected:
+            self.gaps += batch.first_seq - expected
+        elif batch.first_seq < expected:
+            skip = min(n, expected - batch.first_seq)
+            self.duplicates += skip
+            if skip == n:
+                return 0
+        new_ids: dict[int, int] = {}
+        states = self._resolve(batch, batch.state[skip:], new_ids)
+        next_states = self._resolve(batch, batch.next_state[skip:], new_ids)
+        rows = slice(skip, n)
+        actions = batch.action[rows].astype(np.int64)
+        rewards = batch.reward[rows].astype(np.float64)
+        terminated = batch.terminated[rows].astype(bool)
+        truncated = batch.truncated[rows].astype(bool)
+        episode_ids = batch.episode_id[rows]
+        if self.settings.algo == "q":
+            self._q_learning(states, actions, rewards, next_states, terminated)
+        else:
+            self._monte_carlo(actor, episode_ids, states, actions, rewards, terminated | truncated)
+        applied = n - skip
+        self.expected_seq[actor] = (incarnation, batch.first_seq + n)
+        self.transitions_applied += applied
+        self.applied_per_actor[actor] += applied
+        self.changed = True
+        return applied
+
+    def _q_learning(self, states, actions, rewards, next_states, terminated) -> None:
+        q, alpha, gamma = self.q, self.settings.alpha, self.settings.gamma
+        for s, a, r, s2, done in zip(states, actions, rewards, next_states, terminated):
+            target = r if done else r + gamma * q[s2].max()   # no bootstrap on termination
+            q[s, a] += alpha * (target - q[s, a])
+            self.visits[s, a] += 1
+
+    def _monte_carlo(self, actor, episode_ids, states, actions, rewards, ended) -> None:
+        for e, s, a, r, end in zip(episode_ids.tolist(), states, actions, rewards, ended):
+            current = self._episodes.get(actor)
+            if current is None or current[0] != e:
+                if current is not None and current[1]:
+                    self.episodes_dropped += 1   # the actor moved on without ending it
+                current = (e, [])
+                self._episodes[actor] = current
+            current[1].append((s, a, r))
+            if end:
+                self._mc_update(current[1])
+                del self._episodes[actor]
+
+    def _mc_update(self, episode: list) -> None:
+        g, gamma = 0.0, self.settings.gamma
+        for s, a, r in reversed(episode):          # every visit
+            g = r + gamma * g
+            self.visits[s, a] += 1
+            self.q[s, a] += (g - self.q[s, a]) / self.visits[s, a]
+
+    def drop_actor_episode(self, actor: str) -> None:
+        """An actor left: its unfinished Monte-Carlo episode can never end."""
+        current = self._episodes.pop(actor, None)
+        if current is not None and current[1]:
+            self.episodes_dropped += 1
+
+    def greedy(self, state: int) -> int:
+        return int(np.argmax(self.q[state]))

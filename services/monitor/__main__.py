@@ -1,0 +1,5 @@
+import sys
+
+from services.monitor.service import main
+
+sys.exit(main())

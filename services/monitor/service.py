@@ -1,0 +1,214 @@
+"""``acch-servo monitor``: is training converging?
+
+Subscribes to episode summaries, Q-table broadcasts, learner counters and liveliness, and
+publishes a ``MonitorStatus`` on ``acchservo/<run>/monitor/status`` twice a second; with
+``--out DIR`` it appends every status to ``DIR/status.jsonl`` and every episode summary to
+``DIR/episodes.jsonl``.
+
+Windows: success rate and mean final roll error over the last ``--window`` episodes (all
+actors). Policy lag: learner version minus the version an episode's last action used, over the
+same window (min / mean / max). Max |dQ|: the largest change of any Q value between two
+consecutive broadcasts (states present in both).
+
+Convergence rule: after at least ``--min-episodes`` episodes, converged when the max |dQ| of
+every broadcast in the last 5 s is below ``--dq-bound`` and the success rate of each of the
+last 3 disjoint windows differs from their mean by at most 0.05.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+from collections import defaultdict, deque
+from pathlib import Path
+
+import numpy as np
+
+from protocol import keys
+from protocol.messages import (EpisodeSummary, LearnerStatus, MonitorStatus, ProtocolError,
+                               QTableSnapshot, decode, encode)
+from services.errors import UsageError
+from services.session import Inbox, add_session_arguments, open_session
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, default=None, help="append status.jsonl and episodes.jsonl here")
+    parser.add_argument("--window", type=int, default=50, help="episodes per rolling window (default 50)")
+    parser.add_argument("--min-episodes", type=int, default=300, help="no convergence before this many episodes")
+    parser.add_argument("--dq-bound", type=float, default=0.01, help="max |dQ| bound of the convergence rule")
+    add_session_arguments(parser)
+
+
+class Monitor:
+    def __init__(self, run_id: str, window: int = 50, min_episodes: int = 300, dq_bound: float = 0.01):
+        if window < 1 or min_episodes < 0 or not dq_bound > 0:
+            raise UsageError("--window must be >= 1, --min-episodes >= 0 and --dq-bound > 0")
+        self.run_id, self.window, self.min_episodes, self.dq_bound = run_id, window, min_episodes, dq_bound
+        self.episodes: list[EpisodeSummary] = []
+        self.alive: set[str] = set()
+        self.learner: LearnerStatus | None = None
+        self.q: np.ndarray | None = None
+        self.q_version = 0
+        self.dq_history: deque = deque()   # (time, max |dQ|)
+        self.per_actor_steps: dict[str, deque] = defaultdict(lambda: deque(maxlen=200))
+        self.rejected = 0
+        self.started = time.time()
+
+    def on_episode(self, payload: bytes) -> EpisodeSummary | None:
+        try:
+            summary = decode(payload, EpisodeSummary, run_id=self.run_id)
+        except ProtocolError:
+            self.rejected += 1
+            return None
+        self.episodes.append(summary)
+        self.per_actor_steps[summary.actor_id].append((time.time(), summary.steps))
+        return summary
+
+    def on_qtable(self, payload: bytes) -> None:
+        try:
+            snapshot = decode(payload, QTableSnapshot, run_id=self.run_id)
+        except ProtocolError:
+            self.rejected += 1
+            return
+        if snapshot.version <= self.q_version:
+            return
+        if self.q is not None and len(self.q):
+            n = min(len(self.q), len(snapshot.q))
+            dq = float(np.abs(snapshot.q[:n] - self.q[:n]).max()) if n else 0.0
+            self.dq_history.append((time.time(), dq))
+        self.q, self.q_version = np.array(snapshot.q), snapshot.version
+
+    def on_learner(self, payload: bytes) -> None:
+        try:
+            self.learner = decode(payload, LearnerStatus, run_id=self.run_id)
+        except ProtocolError:
+            self.rejected += 1
+
+    def on_alive(self, key: str, kind) -> None:
+        parsed = keys.parse_alive(key)
+        if parsed is None:
+            return
+        name = f"{parsed[0]}/{parsed[1]}"
+        if str(kind).endswith("PUT"):
+            self.alive.add(name)
+        else:
+            self.alive.discard(name)
+
+    def converged(self) -> bool:
+        w = self.window
+        if len(self.episodes) < max(self.min_episodes, 3 * w):
+            return False
+        now = time.time()
+        recent = [dq for t, dq in self.dq_history if now - t <= 5.0]
+        if not recent or max(recent) >= self.dq_bound:
+            return False
+        rates = [np.mean([e.outcome == "goal" for e in self.episodes[len(self.episodes) - (k + 1) * w:
+                                                                      len(self.episodes) - k * w]])
+                 for k in range(3)]
+        return max(abs(r - np.mean(rates)) for r in rates) <= 0.05
+
+    def status(self) -> MonitorStatus:
+        now = time.time()
+        while self.dq_history and now - self.dq_history[0][0] > 60:
+            self.dq_history.popleft()
+        recent = self.episodes[-self.window:]
+        learner_version = self.learner.version if self.learner else self.q_version
+        lags = [max(0, learner_version - e.policy_version) for e in recent]
+        per_actor = {}
+        total_steps_per_s = 0.0
+        for actor, hist in self.per_actor_steps.items():
+            span = [(t, s) for t, s in hist if now - t <= 30.0]
+            steps_per_s = eps_per_s = 0.0
+            if len(span) >= 2 and span[-1][0] > span[0][0]:
+                dt = span[-1][0] - span[0][0]
+                steps_per_s = sum(s for _, s in span[1:]) / dt
+                eps_per_s = (len(span) - 1) / dt
+            per_actor[actor] = {"env_steps_per_s": steps_per_s, "episodes_per_s": eps_per_s,
+                                "episodes": float(sum(1 for e in self.episodes if e.actor_id == actor))}
+            total_steps_per_s += steps_per_s
+        return MonitorStatus(
+            run_id=self.run_id, episodes=len(self.episodes),
+            success_rate=float(np.mean([e.outcome == "goal" for e in recent])) if recent else None,
+            mean_roll_error_deg=float(np.mean([e.roll_error_deg for e in recent])) if recent else None,
+            window=self.window, n_states=self.learner.n_states if self.learner else 0,
+            q_version=learner_version,
+            max_abs_dq=self.dq_history[-1][1] if self.dq_history else None,
+            env_steps_per_s=total_steps_per_s,
+            episodes_per_s=sum(a["episodes_per_s"] for a in per_actor.values()),
+            actors_alive=sorted(n.split("/", 1)[1] for n in self.alive if n.startswith("actor/")),
+            per_actor=per_actor,
+            policy_lag={"min": float(min(lags)), "mean": float(np.mean(lags)), "max": float(max(lags))}
+            if lags else {},
+            converged=self.converged(),
+            transitions_applied=self.learner.transitions_applied if self.learner else 0,
+            wall_time=now)
+
+
+def run(args: argparse.Namespace) -> int:
+    import zenoh
+
+    monitor = Monitor(args.run_id, args.window, args.min_episodes, args.dq_bound)
+    stop = {"now": False}
+    signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
+    signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
+    status_file = episodes_file = None
+    if args.out is not None:
+        try:
+            args.out.mkdir(parents=True, exist_ok=True)
+            status_file = open(args.out / "status.jsonl", "a", buffering=1)
+            episodes_file = open(args.out / "episodes.jsonl", "a", buffering=1)
+        except OSError as exc:
+            raise UsageError(f"--out {args.out} cannot be written: {exc.strerror}") from None
+    run_id = args.run_id
+    inbox = Inbox()
+    with open_session(args, "monitor") as session:
+        entities = [
+            session.declare_subscriber(keys.all_episodes(run_id), inbox.callback("episode")),
+            session.declare_subscriber(keys.qtable(run_id), inbox.callback("qtable")),
+            session.declare_subscriber(keys.learner_status(run_id), inbox.callback("learner")),
+            session.liveliness().declare_subscriber(keys.all_alive(run_id), inbox.callback("alive"),
+                                                    history=True),
+            session.liveliness().declare_token(keys.alive(run_id, "monitor", "0")),
+        ]
+        publisher = session.declare_publisher(keys.monitor_status(run_id))
+        print(f"monitor: run {run_id}, publishing {keys.monitor_status(run_id)}", flush=True)
+        last = 0.0
+        try:
+            while not stop["now"]:
+                item = inbox.get(0.05)
+                while item is not None:
+                    tag, payload, key, kind = item
+                    if tag == "episode":
+                        summary = monitor.on_episode(payload)
+                        if summary is not None and episodes_file:
+                            episodes_file.write(summary.model_dump_json(by_alias=True) + "\n")
+                    elif tag == "qtable":
+                        monitor.on_qtable(payload)
+                    elif tag == "learner":
+                        monitor.on_learner(payload)
+                    elif tag == "alive":
+                        monitor.on_alive(key, kind)
+                    item = inbox.get(0)
+                if time.time() - last >= 0.5:
+                    status = monitor.status()
+                    publisher.put(encode(status))
+                    if status_file:
+                        status_file.write(status.model_dump_json(by_alias=True) + "\n")
+                    last = time.time()
+        finally:
+            inbox.close()
+            for entity in entities:
+                entity.undeclare()
+            for handle in (status_file, episodes_file):
+                if handle:
+                    handle.close()
+    print(f"monitor: stopped after {len(monitor.episodes)} episodes", flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from services.cli import main as cli_main
+    return cli_main(["monitor", *(argv if argv is not None else sys.argv[1:])])

@@ -1,0 +1,36 @@
+"""``acch-servo router``: zenoh's own router, run from Python (no zenohd needed).
+
+Listens on ``tcp/127.0.0.1:7447`` unless ``-l`` says otherwise; runs until SIGTERM/SIGINT.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+from services.session import add_session_arguments, open_session
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_session_arguments(parser, default_mode="router")
+
+
+def run(args: argparse.Namespace) -> int:
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    args.mode = args.mode or "router"
+    with open_session(args, "router") as session:
+        endpoints = ", ".join(args.listen or ["tcp/127.0.0.1:7447"])
+        print(f"router: listening on {endpoints} (zenoh id {session.zid()})", flush=True)
+        while not stop.wait(0.5):
+            pass
+    print("router: stopped", flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from services.cli import main as cli_main
+    return cli_main(["router", *(argv if argv is not None else sys.argv[1:])])

@@ -1,0 +1,272 @@
+"""``acch-servo train``: the whole system on this machine, each service its own process.
+
+Starts a zenoh router (``acch-servo router``, on ``tcp/127.0.0.1:7447`` unless ``-l``), the
+learner, N actors and the monitor; shows progress; stops at the episode or time budget, or when
+the monitor declares convergence; makes the learner checkpoint; exits cleanly on Ctrl-C
+(checkpoint first). Logs of every service go to ``DIR/logs/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from protocol import keys
+from protocol.messages import EpisodeSummary, LearnerStatus, MonitorStatus, ProtocolError, decode
+from services.errors import UsageError
+from services.session import DEFAULT_ROUTER, Inbox, check_endpoint, open_session
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--actors", type=int, default=2, help="simulation actor processes (default 2)")
+    parser.add_argument("--algo", choices=["q", "mc"], default="q")
+    budget = parser.add_mutually_exclusive_group()
+    budget.add_argument("--episodes", type=int, default=None, help="total episodes over all actors")
+    budget.add_argument("--minutes", type=float, default=None, help="wall-clock budget")
+    parser.add_argument("--out", type=Path, default=None, help="run folder (default runs/<run-id>)")
+    parser.add_argument("--run-id", default=None, help="default: train-<date>-<time>")
+    parser.add_argument("-l", "--listen", metavar="ENDPOINT", default=DEFAULT_ROUTER,
+                        help=f"the router's endpoint (default {DEFAULT_ROUTER})")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-stop-on-convergence", action="store_true",
+                        help="run the whole budget even after the monitor declares convergence")
+    parser.add_argument("--learner-arg", action="append", default=[], metavar="ARG",
+                        help="extra argument for the learner (repeatable), e.g. --learner-arg=--alpha=0.3")
+    parser.add_argument("--actor-arg", action="append", default=[], metavar="ARG",
+                        help="extra argument for every actor (repeatable)")
+
+
+def _port_free(endpoint: str) -> bool:
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        return sock.connect_ex((host.strip("[]"), int(port))) != 0
+
+
+def _wait_listening(endpoint: str, process: subprocess.Popen, timeout: float = 15.0) -> None:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if process.poll() is not None:
+            raise UsageError(f"the router exited at start-up (code {process.returncode}); see its log")
+        if not _port_free(endpoint):
+            return
+        time.sleep(0.05)
+    raise UsageError(f"the router did not listen on {endpoint} within {timeout:g} s")
+
+
+class Services:
+    """The child processes, started and stopped in order."""
+
+    def __init__(self, out: Path):
+        self.logs = out / "logs"
+        self.logs.mkdir(parents=True, exist_ok=True)
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._files = []
+
+    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
+        log = open(self.logs / f"{name}.log", "w")
+        self._files.append(log)
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen([sys.executable, "-m", "services.cli", *argv], stdout=log,
+                                stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        self.procs[name] = proc
+        return proc
+
+    def stop(self, names: list[str], timeout: float = 30.0) -> None:
+        for name in names:
+            proc = self.procs.get(name)
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        deadline = time.time() + timeout
+        for name in names:
+            proc = self.procs.get(name)
+            if proc is None:
+                continue
+            try:
+                proc.wait(max(0.1, deadline - time.time()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+    def close(self) -> None:
+        self.stop(list(self.procs), timeout=10.0)
+        for handle in self._files:
+            handle.close()
+
+
+def _split(total: int, parts: int) -> list[int]:
+    return [total // parts + (1 if k < total % parts else 0) for k in range(parts)]
+
+
+class Progress:
+    def __init__(self, total_episodes: int | None, minutes: float | None):
+        self.total, self.minutes = total_episodes, minutes
+        self.tty = sys.stdout.isatty()
+        self.last = 0.0
+        self.started = time.time()
+
+    def show(self, status: MonitorStatus | None, final: bool = False) -> None:
+        now = time.time()
+        if not final and now - self.last < (1.0 if self.tty else 10.0):
+            return
+        self.last = now
+        if status is None:
+            line = f"[{now - self.started:6.0f}s] starting..."
+        else:
+            budget = f"/{self.total}" if self.total else ""
+            rate = "-" if status.success_rate is None else f"{status.success_rate:4.0%}"
+            err = "-" if status.mean_roll_error_deg is None else f"{status.mean_roll_error_deg:5.1f} deg"
+            line = (f"[{now - self.started:6.0f}s] episodes {status.episodes}{budget} | success {rate} | "
+                    f"roll error {err} | states {status.n_states} | Q v{status.q_version} | "
+                    f"{status.env_steps_per_s:5.0f} steps/s | actors {len(status.actors_alive)}")
+        print(("\r" + line.ljust(110)) if self.tty and not final else line, end="" if self.tty and not final else "\n",
+              flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.actors < 1:
+        raise UsageError(f"--actors must be >= 1, got {args.actors}")
+    if args.episodes is not None and args.episodes < 1:
+        raise UsageError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.minutes is not None and not args.minutes > 0:
+        raise UsageError(f"--minutes must be > 0, got {args.minutes}")
+    endpoint = check_endpoint(args.listen)
+    if not endpoint.startswith("tcp/"):
+        raise UsageError("train's router endpoint must be tcp/HOST:PORT")
+    if not _port_free(endpoint):
+        raise UsageError(f"{endpoint} is in use; stop what listens there or give another with -l")
+    run_id = args.run_id or time.strftime("train-%Y%m%d-%H%M%S")
+    try:
+        keys.check_chunk("run id", run_id)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    out = args.out or Path("runs") / run_id
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"--out {out} cannot be created: {exc.strerror}") from None
+    session_flags = ["-e", endpoint, "--run-id", run_id]
+    episodes = args.episodes if args.episodes is not None else (None if args.minutes else 2000)
+    shares = _split(episodes, args.actors) if episodes is not None else [None] * args.actors
+    if any(s == 0 for s in (shares if episodes is not None else [])):
+        raise UsageError(f"--episodes {episodes} gives some of the {args.actors} actors no episode")
+    (out / "train.json").write_text(json.dumps({
+        "run_id": run_id, "actors": args.actors, "algo": args.algo, "episodes": episodes,
+        "minutes": args.minutes, "seed": args.seed, "router": endpoint,
+        "learner_args": args.learner_arg, "actor_args": args.actor_arg, "started": time.time()}, indent=2))
+    print(f"train: run {run_id}, {args.actors} actors, algo {args.algo}, "
+          f"budget {f'{episodes} episodes' if episodes else f'{args.minutes:g} min'}, router {endpoint}, "
+          f"out {out}", flush=True)
+
+    services = Services(out)
+    progress = Progress(episodes, args.minutes)
+    interrupted = False
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        router = services.start("router", ["router", "-l", endpoint, "--run-id", run_id])
+        _wait_listening(endpoint, router)
+        services.start("learner", ["learner", "--out", str(out), "--algo", args.algo, "--seed",
+                                   str(args.seed), *session_flags, *args.learner_arg])
+        services.start("monitor", ["monitor", "--out", str(out), *session_flags])
+        actor_names = []
+        for k in range(args.actors):
+            argv = ["actor", "--actor-index", str(k), "--actors", str(args.actors),
+                    "--seed", str(args.seed), *session_flags, *args.actor_arg]
+            if shares[k] is not None:
+                argv += ["--episodes", str(shares[k])]
+            services.start(f"actor-{k}", argv)
+            actor_names.append(f"actor-{k}")
+        status = _supervise(args, endpoint, run_id, services, actor_names, progress)
+    except KeyboardInterrupt:
+        interrupted = True
+        print("\ntrain: interrupted; stopping the actors, then the learner checkpoints", flush=True)
+        status = None
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        services.stop([n for n in services.procs if n.startswith("actor-")])
+        services.stop(["learner"], timeout=60.0)
+        services.stop(["monitor"])
+        services.stop(["router"])
+        services.close()
+    checkpoint_file = out / "checkpoint.msgpack"
+    if status is not None:
+        progress.show(status, final=True)
+    print(f"train: {'interrupted' if interrupted else 'done'}; checkpoint {checkpoint_file}"
+          f"{'' if checkpoint_file.is_file() else ' (missing: see ' + str(out / 'logs') + ')'}", flush=True)
+    return 130 if interrupted else (0 if checkpoint_file.is_file() else 1)
+
+
+def _supervise(args, endpoint, run_id, services: Services, actor_names, progress: "Progress"):
+    """Show progress until the budget or convergence; then wait for the learner to catch up."""
+    from types import SimpleNamespace
+
+    session_args = SimpleNamespace(mode="client", connect=[endpoint], listen=None, config=None,
+                                   no_multicast_scouting=False, multicast_scouting=False,
+                                   run_id=run_id, default_mode="client")
+    inbox = Inbox()
+    status: MonitorStatus | None = None
+    learner: LearnerStatus | None = None
+    sent: dict[str, int] = {}
+    with open_session(session_args, "train") as session:
+        subs = [session.declare_subscriber(keys.monitor_status(run_id), inbox.callback("monitor")),
+                session.declare_subscriber(keys.learner_status(run_id), inbox.callback("learner")),
+                session.declare_subscriber(keys.all_episodes(run_id), inbox.callback("episode"))]
+        try:
+            deadline = time.time() + args.minutes * 60 if args.minutes else math.inf
+            reason = "budget"
+
+            def take(timeout):
+                nonlocal status, learner
+                item = inbox.get(timeout)
+                while item is not None:
+                    try:
+                        if item[0] == "monitor":
+                            status = decode(item[1], MonitorStatus, run_id=run_id)
+                        elif item[0] == "learner":
+                            learner = decode(item[1], LearnerStatus, run_id=run_id)
+                        else:
+                            summary = decode(item[1], EpisodeSummary, run_id=run_id)
+                            sent[summary.actor_id] = max(sent.get(summary.actor_id, 0), summary.transitions_sent)
+                    except ProtocolError:
+                        pass
+                    item = inbox.get(0)
+
+            while True:
+                take(0.2)
+                progress.show(status)
+                if services.procs["learner"].poll() is not None:
+                    raise UsageError(f"the learner exited (code {services.procs['learner'].returncode}); "
+                                     f"see {services.logs / 'learner.log'}")
+                if all(services.procs[n].poll() is not None for n in actor_names):
+                    break
+                if time.time() >= deadline:
+                    reason = "time budget"
+                    break
+                if status is not None and status.converged and not args.no_stop_on_convergence:
+                    reason = "convergence"
+                    break
+            if reason != "budget":
+                services.stop(actor_names)
+            failed = [n for n in actor_names if services.procs[n].returncode not in (0, -signal.SIGTERM)]
+            if failed:
+                print(f"\ntrain: {', '.join(failed)} failed; see {services.logs}", flush=True)
+            # every transition an actor reported sending must be applied before the checkpoint
+            wait_until = time.time() + 10.0
+            while time.time() < wait_until:
+                take(0.2)
+                applied = learner.applied_per_actor if learner else {}
+                if all(applied.get(a, 0) >= n for a, n in sent.items()):
+                    break
+            print(f"{chr(10) if progress.tty else ''}train: stopping ({reason})", flush=True)
+        finally:
+            inbox.close()
+            for sub in subs:
+                sub.undeclare()
+    return status

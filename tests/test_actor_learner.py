@@ -1,0 +1,195 @@
+"""Actor-learner over Zenoh: real router, learner, actor and monitor processes on loopback."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from conftest import ROOT, router, service, wait_for, zenoh_client
+from protocol import keys
+from protocol.messages import LearnerStatus, ProtocolError, TransitionBatch, decode, encode
+from services.learner import checkpoint
+from services.learner.core import LearnerSettings, TabularLearner
+
+
+def read_jsonl(path):
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def test_short_train_with_two_actors(tmp_path, endpoint):
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "train", "--actors", "2", "--episodes", "8",
+                           "--out", str(out), "-l", endpoint, "--run-id", "t-train"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "checkpoint" in proc.stdout
+    arrays, meta = checkpoint.load(out / "checkpoint.msgpack")
+    episodes = read_jsonl(out / "episodes.jsonl")
+    assert len(episodes) == 8
+    by_actor = {}
+    for e in episodes:
+        by_actor.setdefault(e["actor_id"], []).append(e)
+    assert set(by_actor) == {"0", "1"}
+    # the Q version grew, and both actors acted with versions >= 1
+    assert meta["version"] > 1
+    assert all(max(e["policy_version"] for e in eps) >= 1 for eps in by_actor.values())
+    # every transition an actor reports sending was applied
+    applied = meta["counters"]["applied_per_actor"]
+    for actor, eps in by_actor.items():
+        assert applied[actor] == max(e["transitions_sent"] for e in eps)
+    assert meta["counters"]["gaps"] == 0 and meta["counters"]["duplicates"] == 0
+    assert arrays["q"].shape == (arrays["codebook"].shape[0], 5) and arrays["codebook"].shape[1] == 2100
+    # actors cover different rolls: actor k takes roll mod 2 == k
+    for actor, eps in by_actor.items():
+        assert all(int(e["object_roll_deg"]) % 2 == int(actor) for e in eps)
+
+
+def recorded_stream(n_batches=12, seed=0):
+    """A transition stream as an actor would send it: new states by ACCH, then by id."""
+    rng = np.random.default_rng(seed)
+    protos = rng.random((20, 2100)).astype(np.float32)
+    protos /= protos.sum(1, keepdims=True)
+    batches, seq = [], 0
+    for b in range(n_batches):
+        n = 16
+        states = rng.integers(0, 20, n + 1)
+        # refer to every state by its ACCH (the learner matches or adds), deterministic order
+        ref_of, rows = {}, []
+        for s in states.tolist():
+            if s not in ref_of:
+                rows.append(protos[s])
+                ref_of[s] = -len(rows)
+        ids = np.array([ref_of[s] for s in states.tolist()], np.int32)
+        batches.append(TransitionBatch(
+            run_id="t-stream", actor_id="a", incarnation="x", first_seq=seq,
+            episode_id=np.full(n, b, np.int64), step=np.arange(n, dtype=np.int32), state=ids[:-1],
+            action=rng.integers(0, 5, n).astype(np.int8), reward=rng.normal(0, 1, n).astype(np.float32),
+            next_state=ids[1:], terminated=np.r_[np.zeros(n - 1, bool), [True]],
+            truncated=np.zeros(n, bool), policy_version=np.zeros(n, np.int64),
+            new_acchs=np.array(rows, np.float32)))
+        seq += n
+    return [encode(b) for b in batches]
+
+
+def test_same_stream_in_process_and_through_zenoh(tmp_path, endpoint):
+    stream = recorded_stream()
+    local = TabularLearner(LearnerSettings(seed=3))
+    for payload in stream:
+        local.apply(decode(payload))
+    out = tmp_path / "learner"
+    with router(endpoint, tmp_path):
+        with service("learner", "--out", out, "--seed", 3, "-e", endpoint, "--run-id", "t-stream",
+                     log_path=tmp_path / "learner.log") as learner:
+            session = zenoh_client(endpoint)
+            try:
+                import zenoh
+                statuses = []
+                sub = session.declare_subscriber(keys.learner_status("t-stream"),
+                                                 lambda s: statuses.append(s.payload.to_bytes()))
+                wait_for(lambda: statuses, 20, message="learner status")
+                pub = session.declare_publisher(keys.transitions("t-stream", "a"),
+                                                congestion_control=zenoh.CongestionControl.BLOCK)
+                for payload in stream:
+                    pub.put(payload)
+                total = sum(len(decode(p)) for p in stream)
+                wait_for(lambda: decode(statuses[-1], LearnerStatus).transitions_applied == total, 20,
+                         message="all transitions applied")
+                sub.undeclare()
+            finally:
+                session.close()
+            learner.send_signal(signal.SIGTERM)
+            learner.wait(30)
+    arrays, meta = checkpoint.load(out / "checkpoint.msgpack")
+    np.testing.assert_array_equal(arrays["q"], local.q.astype(np.float32))
+    np.testing.assert_array_equal(arrays["codebook"], local.codebook.acchs)
+
+
+def test_plain_zenoh_session_decodes_qtable_with_msgpack_alone(tmp_path, endpoint):
+    import zenoh
+    with router(endpoint, tmp_path):
+        with service("learner", "--out", tmp_path / "l", "-e", endpoint, "--run-id", "t-plain"):
+            session = zenoh_client(endpoint)
+            try:
+                # a late joiner asks the queryable; an empty table is a valid snapshot
+                replies = wait_for(lambda: [r for r in session.get("acchservo/t-plain/qtable", timeout=2.0)
+                                            if r.ok is not None], 20, message="snapshot reply")
+                msg = msgpack.unpackb(replies[0].ok.payload.to_bytes())
+                q = np.frombuffer(msg["q"]["data"], dtype=msg["q"]["dtype"]).reshape(msg["q"]["shape"])
+                assert msg["schema"] == 1 and msg["run_id"] == "t-plain" and q.shape == (msg["n_states"], 5)
+                # and the broadcast, once transitions arrive
+                received = []
+                sub = session.declare_subscriber("acchservo/t-plain/qtable",
+                                                 lambda s: received.append(s.payload.to_bytes()))
+                time.sleep(0.5)
+                pub = session.declare_publisher("acchservo/t-plain/transitions/a",
+                                                congestion_control=zenoh.CongestionControl.BLOCK)
+                stream = recorded_stream(2)
+                for payload in stream:
+                    raw = msgpack.unpackb(payload)
+                    raw["run_id"] = "t-plain"
+                    pub.put(msgpack.packb(raw, use_bin_type=True))
+                wait_for(lambda: received, 20, message="a Q broadcast")
+                msg = msgpack.unpackb(received[-1])
+                q = np.frombuffer(msg["q"]["data"], dtype=msg["q"]["dtype"]).reshape(msg["q"]["shape"])
+                assert msg["version"] >= 1 and q.shape[0] == msg["n_states"] > 0 and np.isfinite(q).all()
+                sub.undeclare()
+            finally:
+                session.close()
+
+
+def test_learner_counts_gaps_duplicates_and_bad_batches():
+    learner = TabularLearner(LearnerSettings())
+    stream = [decode(p) for p in recorded_stream(3)]
+    learner.apply(stream[0])
+    assert learner.apply(stream[0]) == 0 and learner.duplicates == len(stream[0])
+    learner.apply(stream[2])
+    assert learner.gaps == len(stream[1])
+    bad = stream[1].model_copy(update={"state": np.full(len(stream[1]), 999, np.int32),
+                                       "first_seq": 10_000})
+    with pytest.raises(ProtocolError) as info:
+        learner.apply(bad)
+    assert info.value.reason == "state_out_of_range"
+
+
+def test_q_learning_update_matches_the_paper():
+    learner = TabularLearner(LearnerSettings(alpha=0.5, gamma=0.9, q_init_scale=0.0))
+    a, b = np.zeros(2100, np.float32), np.zeros(2100, np.float32)
+    a[0], b[1] = 1, 1
+    def batch(seq, state, action, reward, nxt, terminated, truncated, rows):
+        return TransitionBatch(run_id="r", actor_id="x", first_seq=seq, episode_id=np.zeros(1, np.int64),
+                               step=np.zeros(1, np.int32), state=np.array([state], np.int32),
+                               action=np.array([action], np.int8), reward=np.array([reward], np.float32),
+                               next_state=np.array([nxt], np.int32), terminated=np.array([terminated]),
+                               truncated=np.array([truncated]), policy_version=np.zeros(1, np.int64),
+                               new_acchs=np.array(rows, np.float32).reshape(len(rows), 2100))
+    learner.apply(batch(0, -1, 2, 1.0, -2, True, False, [a, b]))      # terminal: no bootstrap
+    assert learner.q[0, 2] == pytest.approx(0.5)
+    learner.q[1] = [0, 0, 2.0, 0, 0]
+    learner.apply(batch(1, 0, 2, 0.0, 1, False, True, []))           # truncated: bootstrap
+    assert learner.q[0, 2] == pytest.approx(0.5 + 0.5 * (0.9 * 2.0 - 0.5))
+
+
+def test_monte_carlo_is_every_visit_from_complete_episodes():
+    learner = TabularLearner(LearnerSettings(algo="mc", gamma=0.5, q_init_scale=0.0))
+    s = np.zeros((1, 2100), np.float32)
+    s[0, 0] = 1
+    rows = dict(run_id="r", actor_id="x", incarnation="", episode_id=np.zeros(3, np.int64),
+                step=np.arange(3, dtype=np.int32), state=np.array([-1, 0, 0], np.int32),
+                action=np.array([1, 1, 1], np.int8), reward=np.array([0, 0, 1], np.float32),
+                next_state=np.array([0, 0, 0], np.int32), truncated=np.zeros(3, bool),
+                policy_version=np.zeros(3, np.int64), new_acchs=s)
+    learner.apply(TransitionBatch(first_seq=0, terminated=np.array([False, False, False]),
+                                  **{**rows, "reward": np.zeros(3, np.float32)}))
+    assert learner.q[0, 1] == 0.0          # the episode has not ended yet
+    learner.apply(TransitionBatch(first_seq=3, terminated=np.array([False, False, True]),
+                                  **{**rows, "state": np.array([0, 0, 0], np.int32),
+                                     "new_acchs": np.zeros((0, 2100), np.float32)}))
+    # six visits of (s, 1), one reward at the end: every visit's return, averaged
+    returns = [0.5 ** (5 - t) for t in range(6)]
+    assert learner.q[0, 1] == pytest.approx(np.mean(returns))
+    assert learner.visits[0, 1] == 6
