@@ -11,9 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -21,7 +19,9 @@ from pathlib import Path
 
 from protocol import keys
 from protocol.messages import EpisodeSummary, LearnerStatus, MonitorStatus, ProtocolError, decode
+from services import processes
 from services.errors import UsageError
+from services.processes import port_open
 from services.session import DEFAULT_ROUTER, Inbox, check_endpoint, open_session
 
 
@@ -44,21 +44,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="extra argument for every actor (repeatable)")
 
 
-def _port_free(endpoint: str) -> bool:
-    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        return sock.connect_ex((host.strip("[]"), int(port))) != 0
-
-
 def _wait_listening(endpoint: str, process: subprocess.Popen, timeout: float = 15.0) -> None:
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        if process.poll() is not None:
-            raise UsageError(f"the router exited at start-up (code {process.returncode}); see its log")
-        if not _port_free(endpoint):
-            return
-        time.sleep(0.05)
-    raise UsageError(f"the router did not listen on {endpoint} within {timeout:g} s")
+    try:
+        processes.wait_for(lambda: port_open(endpoint) or process.poll() is not None, timeout,
+                           message=f"the router on {endpoint}")
+    except TimeoutError:
+        raise UsageError(f"the router did not listen on {endpoint} within {timeout:g} s") from None
+    if process.poll() is not None:
+        raise UsageError(f"the router exited at start-up (code {process.returncode}); see its log")
 
 
 class Services:
@@ -68,14 +61,9 @@ class Services:
         self.logs = out / "logs"
         self.logs.mkdir(parents=True, exist_ok=True)
         self.procs: dict[str, subprocess.Popen] = {}
-        self._files = []
 
     def start(self, name: str, argv: list[str]) -> subprocess.Popen:
-        log = open(self.logs / f"{name}.log", "w")
-        self._files.append(log)
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        proc = subprocess.Popen([sys.executable, "-m", "services.cli", *argv], stdout=log,
-                                stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        proc = processes.start(argv, self.logs / f"{name}.log")
         self.procs[name] = proc
         return proc
 
@@ -97,8 +85,6 @@ class Services:
 
     def close(self) -> None:
         self.stop(list(self.procs), timeout=10.0)
-        for handle in self._files:
-            handle.close()
 
 
 def _split(total: int, parts: int) -> list[int]:
@@ -140,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
     endpoint = check_endpoint(args.listen)
     if not endpoint.startswith("tcp/"):
         raise UsageError("train's router endpoint must be tcp/HOST:PORT")
-    if not _port_free(endpoint):
+    if port_open(endpoint):
         raise UsageError(f"{endpoint} is in use; stop what listens there or give another with -l")
     run_id = args.run_id or time.strftime("train-%Y%m%d-%H%M%S")
     try:

@@ -159,7 +159,7 @@ def test_learner_counts_gaps_duplicates_and_bad_batches():
 def test_q_learning_update_matches_the_paper():
     learner = TabularLearner(LearnerSettings(alpha=0.5, gamma=0.9, q_init_scale=0.0))
     a, b = np.zeros(2100, np.float32), np.zeros(2100, np.float32)
-    a[0], b[1] = 1, 1
+    a[10], b[20] = 1, 1   # two different colour pairs (cross-colour bins)
     def batch(seq, state, action, reward, nxt, terminated, truncated, rows):
         return TransitionBatch(run_id="r", actor_id="x", first_seq=seq, episode_id=np.zeros(1, np.int64),
                                step=np.zeros(1, np.int32), state=np.array([state], np.int32),
@@ -177,7 +177,7 @@ def test_q_learning_update_matches_the_paper():
 def test_monte_carlo_is_every_visit_from_complete_episodes():
     learner = TabularLearner(LearnerSettings(algo="mc", gamma=0.5, q_init_scale=0.0))
     s = np.zeros((1, 2100), np.float32)
-    s[0, 0] = 1
+    s[0, 10] = 1
     rows = dict(run_id="r", actor_id="x", incarnation="", episode_id=np.zeros(3, np.int64),
                 step=np.arange(3, dtype=np.int32), state=np.array([-1, 0, 0], np.int32),
                 action=np.array([1, 1, 1], np.int8), reward=np.array([0, 0, 1], np.float32),

@@ -32,7 +32,7 @@ class LearnerSettings(BaseModel):
     gamma: float = Field(0.95, gt=0, le=1, description="discount")
     q_init_scale: float = Field(0.01, ge=0, description="Q starts uniform in [-scale, scale]")
     seed: int = 0
-    state_metric: Literal["l1", "intersection", "chi2"] = DEFAULT_STATE_METRIC
+    state_metric: Literal["cross_l1"] = DEFAULT_STATE_METRIC
     state_threshold: float = Field(DEFAULT_STATE_THRESHOLD, gt=0)
     max_states: int = Field(100_000, ge=1)
     n_bins: int = Field(2100, ge=1)

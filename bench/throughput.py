@@ -1,0 +1,158 @@
+"""Throughput of the actor-learner system on this machine (real processes, loopback).
+
+    python bench/throughput.py [--seconds 20]
+
+Prints one line: env steps/s of the in-process loop (the actor's own code with the learner
+called directly, one process) and of 1 and 2 actor processes through a router and a learner;
+the learner's ingest capacity (transitions/s from a synthetic publisher of pre-encoded
+batches); Q broadcast latency p50/p99 (creation stamp to arrival at a subscriber); policy lag
+p50 (learner version when an episode summary arrives minus the version it acted with).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from protocol import keys  # noqa: E402
+from protocol.messages import (EpisodeSummary, LearnerStatus, QTableSnapshot, TransitionBatch,  # noqa: E402
+                               decode, encode)
+from services import processes  # noqa: E402
+
+RANDOM = ["--epsilon-start", "1", "--epsilon-end", "1"]
+
+
+def in_process_steps_per_s(seconds: float) -> float:
+    """The actor's episode loop with the learner in the same process (no zenoh)."""
+    from services.learner.core import LearnerSettings, TabularLearner
+    from services.sim_actor.actor import Actor, ActorConfig
+
+    learner = TabularLearner(LearnerSettings())
+    actor = Actor(ActorConfig(epsilon_start=1.0, epsilon_end=1.0), "bench")
+    actor.publish = lambda payload: learner.apply(decode(payload))
+    steps, t0, episode = 0, time.perf_counter(), 0
+    actor.episode(0, 0.0, lambda: None)   # warm-up
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        episode += 1
+        steps += actor.episode(episode, float(episode % 360), lambda: None).steps
+    return steps / (time.perf_counter() - t0)
+
+
+def zenoh_steps_per_s(n_actors: int, seconds: float, tmp: Path, lags: list) -> float:
+    endpoint = f"tcp/127.0.0.1:{processes.free_port()}"
+    run = f"bench-{n_actors}"
+    flags = ["-e", endpoint, "--run-id", run]
+    with processes.router(endpoint), \
+            processes.running(["learner", "--out", tmp / run, *flags], tmp / f"{run}-learner.log"):
+        session = processes.zenoh_client(endpoint)
+        summaries, version = [], [0]
+
+        def on_q(sample):
+            version[0] = max(version[0], decode(sample.payload.to_bytes(), QTableSnapshot).version)
+
+        def on_episode(sample):
+            summary = decode(sample.payload.to_bytes(), EpisodeSummary)
+            summaries.append((time.time(), summary))
+            lags.append(version[0] - summary.policy_version)
+        subs = [session.declare_subscriber(keys.qtable(run), on_q),
+                session.declare_subscriber(keys.all_episodes(run), on_episode)]
+        actors = [processes.start(["actor", "--actor-index", k, "--actors", n_actors, *RANDOM, *flags],
+                                  tmp / f"{run}-actor{k}.log") for k in range(n_actors)]
+        try:
+            processes.wait_for(lambda: len({s.actor_id for _, s in summaries}) == n_actors, 60,
+                               message="every actor's first episode")
+            start = time.time()
+            time.sleep(seconds)
+            window = [s for t, s in summaries if start <= t <= start + seconds]
+        finally:
+            for proc in actors:
+                processes.stop(proc)
+            for sub in subs:
+                sub.undeclare()
+            session.close()
+    return sum(s.steps for s in window) / seconds
+
+
+def learner_ingest(tmp: Path, n_batches: int = 1500, batch: int = 64):
+    """Transitions/s the learner applies from pre-encoded batches, and Q broadcast latency."""
+    import zenoh
+
+    rng = np.random.default_rng(0)
+    n_states = 200
+    protos = rng.random((n_states, 2100)).astype(np.float32) * (rng.random((n_states, 2100)) < 0.2)
+    protos /= protos.sum(1, keepdims=True)
+    endpoint = f"tcp/127.0.0.1:{processes.free_port()}"
+    run = "bench-ingest"
+
+    def make(seq, first):
+        states = rng.integers(0, n_states, batch + 1)
+        if first:   # the first batch brings every state as a new ACCH
+            ids = -(states + 1)
+            new = protos
+        else:
+            ids, new = states, np.zeros((0, 2100), np.float32)
+        return encode(TransitionBatch(
+            run_id=run, actor_id="synthetic", first_seq=seq, episode_id=np.zeros(batch, np.int64),
+            step=np.arange(batch, dtype=np.int32), state=ids[:-1].astype(np.int32),
+            action=rng.integers(0, 5, batch).astype(np.int8), reward=np.zeros(batch, np.float32),
+            next_state=ids[1:].astype(np.int32), terminated=np.zeros(batch, bool),
+            truncated=np.zeros(batch, bool), policy_version=np.zeros(batch, np.int64), new_acchs=new))
+    payloads = [make(k * batch, k == 0) for k in range(n_batches)]
+    total = n_batches * batch
+    latencies, status = [], [None]
+    with processes.router(endpoint), \
+            processes.running(["learner", "--out", tmp / run, "-e", endpoint, "--run-id", run],
+                              tmp / "ingest-learner.log"):
+        session = processes.zenoh_client(endpoint)
+        subs = [session.declare_subscriber(keys.learner_status(run),
+                                           lambda s: status.__setitem__(0, decode(s.payload.to_bytes(), LearnerStatus))),
+                session.declare_subscriber(keys.qtable(run), lambda s: latencies.append(
+                    time.time() - decode(s.payload.to_bytes(), QTableSnapshot).wall_time))]
+        processes.wait_for(lambda: status[0] is not None, 30, message="learner status")
+        pub = session.declare_publisher(keys.transitions(run, "synthetic"),
+                                        congestion_control=zenoh.CongestionControl.BLOCK)
+        pub.put(payloads[0])
+        processes.wait_for(lambda: status[0].transitions_applied >= batch, 30, message="first batch")
+        t0 = time.perf_counter()
+        for payload in payloads[1:]:
+            pub.put(payload)
+        processes.wait_for(lambda: status[0].transitions_applied >= total, 120, interval=0.01,
+                           message="all transitions applied")
+        elapsed = time.perf_counter() - t0
+        for sub in subs:
+            sub.undeclare()
+        session.close()
+    # the status is published twice a second: subtract its mean delay from the elapsed time
+    rate = (total - batch) / max(elapsed - 0.25, 1e-3)
+    return rate, latencies
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=20.0, help="measuring window per actor count")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        local = in_process_steps_per_s(args.seconds)
+        lags: list[int] = []
+        one = zenoh_steps_per_s(1, args.seconds, tmp, [])
+        two = zenoh_steps_per_s(2, args.seconds, tmp, lags)
+        ingest, latencies = learner_ingest(tmp)
+    lat = np.array(latencies) * 1e3
+    print(f"throughput: in-process {local:.0f} steps/s; zenoh 1 actor {one:.0f} steps/s "
+          f"({one / local:.0%} of in-process), 2 actors {two:.0f} steps/s ({two / one:.2f}x one); "
+          f"learner ingest {ingest:,.0f} transitions/s; Q broadcast latency p50 {np.percentile(lat, 50):.2f} ms "
+          f"p99 {np.percentile(lat, 99):.2f} ms; policy lag p50 {statistics.median(lags) if lags else float('nan'):.0f} versions")
+
+
+if __name__ == "__main__":
+    main()
