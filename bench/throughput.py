@@ -5,7 +5,8 @@
 Prints one line: env steps/s of the in-process loop (the actor's own code with the learner
 called directly, one process) and of 1 and 2 actor processes through a router and a learner;
 the learner's ingest capacity (transitions/s from a synthetic publisher of pre-encoded
-batches); Q broadcast latency p50/p99 (creation stamp to arrival at a subscriber); policy lag
+batches); Q broadcast latency p50/p99 (creation stamp to arrival at a subscriber, during the
+1-actor run); policy lag
 p50 (learner version when an episode summary arrives minus the version it acted with).
 """
 
@@ -31,14 +32,21 @@ RANDOM = ["--epsilon-start", "1", "--epsilon-end", "1"]
 
 
 def in_process_steps_per_s(seconds: float) -> float:
-    """The actor's episode loop with the learner in the same process (no zenoh)."""
+    """The whole system in one process, no zenoh: the actor's episode loop, the learner
+    applying each batch as it is flushed, and the actor's replica refreshed from it."""
     from services.learner.core import LearnerSettings, TabularLearner
     from services.sim_actor.actor import Actor, ActorConfig
 
     learner = TabularLearner(LearnerSettings())
     actor = Actor(ActorConfig(epsilon_start=1.0, epsilon_end=1.0), "bench")
-    actor.publish = lambda payload: learner.apply(decode(payload))
-    steps, t0, episode = 0, time.perf_counter(), 0
+    replica = actor.replica
+
+    def publish(payload: bytes) -> None:
+        learner.apply(decode(payload))
+        replica.codebook.extend(replica.codebook.size, learner.codebook.acchs[replica.codebook.size:])
+        replica.q, replica.version = learner.q.astype(np.float32), replica.version + 1
+    actor.publish = publish
+    steps, episode = 0, 0
     actor.episode(0, 0.0, lambda: None)   # warm-up
     t0 = time.perf_counter()
     while time.perf_counter() - t0 < seconds:
@@ -47,7 +55,7 @@ def in_process_steps_per_s(seconds: float) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def zenoh_steps_per_s(n_actors: int, seconds: float, tmp: Path, lags: list) -> float:
+def zenoh_steps_per_s(n_actors: int, seconds: float, tmp: Path, lags: list, latencies: list) -> float:
     endpoint = f"tcp/127.0.0.1:{processes.free_port()}"
     run = f"bench-{n_actors}"
     flags = ["-e", endpoint, "--run-id", run]
@@ -57,7 +65,9 @@ def zenoh_steps_per_s(n_actors: int, seconds: float, tmp: Path, lags: list) -> f
         summaries, version = [], [0]
 
         def on_q(sample):
-            version[0] = max(version[0], decode(sample.payload.to_bytes(), QTableSnapshot).version)
+            snapshot = decode(sample.payload.to_bytes(), QTableSnapshot)
+            latencies.append(time.time() - snapshot.wall_time)
+            version[0] = max(version[0], snapshot.version)
 
         def on_episode(sample):
             summary = decode(sample.payload.to_bytes(), EpisodeSummary)
@@ -82,8 +92,8 @@ def zenoh_steps_per_s(n_actors: int, seconds: float, tmp: Path, lags: list) -> f
     return sum(s.steps for s in window) / seconds
 
 
-def learner_ingest(tmp: Path, n_batches: int = 1500, batch: int = 64):
-    """Transitions/s the learner applies from pre-encoded batches, and Q broadcast latency."""
+def learner_ingest(tmp: Path, n_batches: int = 1500, batch: int = 64) -> float:
+    """Transitions/s the learner applies from pre-encoded batches."""
     import zenoh
 
     rng = np.random.default_rng(0)
@@ -94,34 +104,33 @@ def learner_ingest(tmp: Path, n_batches: int = 1500, batch: int = 64):
     run = "bench-ingest"
 
     def make(seq, first):
-        states = rng.integers(0, n_states, batch + 1)
-        if first:   # the first batch brings every state as a new ACCH
-            ids = -(states + 1)
+        if first:   # the first batch brings every state, in order, as a new ACCH
+            n = n_states
+            ids = -(np.arange(n + 1) % n_states + 1)
             new = protos
         else:
-            ids, new = states, np.zeros((0, 2100), np.float32)
+            n = batch
+            ids, new = rng.integers(0, n_states, n + 1), np.zeros((0, 2100), np.float32)
         return encode(TransitionBatch(
-            run_id=run, actor_id="synthetic", first_seq=seq, episode_id=np.zeros(batch, np.int64),
-            step=np.arange(batch, dtype=np.int32), state=ids[:-1].astype(np.int32),
-            action=rng.integers(0, 5, batch).astype(np.int8), reward=np.zeros(batch, np.float32),
-            next_state=ids[1:].astype(np.int32), terminated=np.zeros(batch, bool),
-            truncated=np.zeros(batch, bool), policy_version=np.zeros(batch, np.int64), new_acchs=new))
-    payloads = [make(k * batch, k == 0) for k in range(n_batches)]
-    total = n_batches * batch
-    latencies, status = [], [None]
+            run_id=run, actor_id="synthetic", first_seq=seq, episode_id=np.zeros(n, np.int64),
+            step=np.arange(n, dtype=np.int32), state=ids[:-1].astype(np.int32),
+            action=rng.integers(0, 5, n).astype(np.int8), reward=np.zeros(n, np.float32),
+            next_state=ids[1:].astype(np.int32), terminated=np.zeros(n, bool),
+            truncated=np.zeros(n, bool), policy_version=np.zeros(n, np.int64), new_acchs=new))
+    payloads = [make(0, True)] + [make(n_states + k * batch, False) for k in range(n_batches)]
+    total = n_states + n_batches * batch
+    status = [None]
     with processes.router(endpoint), \
             processes.running(["learner", "--out", tmp / run, "-e", endpoint, "--run-id", run],
                               tmp / "ingest-learner.log"):
         session = processes.zenoh_client(endpoint)
-        subs = [session.declare_subscriber(keys.learner_status(run),
-                                           lambda s: status.__setitem__(0, decode(s.payload.to_bytes(), LearnerStatus))),
-                session.declare_subscriber(keys.qtable(run), lambda s: latencies.append(
-                    time.time() - decode(s.payload.to_bytes(), QTableSnapshot).wall_time))]
+        subs = [session.declare_subscriber(keys.learner_status(run), lambda s: status.__setitem__(
+            0, decode(s.payload.to_bytes(), LearnerStatus)))]
         processes.wait_for(lambda: status[0] is not None, 30, message="learner status")
         pub = session.declare_publisher(keys.transitions(run, "synthetic"),
                                         congestion_control=zenoh.CongestionControl.BLOCK)
         pub.put(payloads[0])
-        processes.wait_for(lambda: status[0].transitions_applied >= batch, 30, message="first batch")
+        processes.wait_for(lambda: status[0].transitions_applied >= n_states, 30, message="first batch")
         t0 = time.perf_counter()
         for payload in payloads[1:]:
             pub.put(payload)
@@ -132,8 +141,7 @@ def learner_ingest(tmp: Path, n_batches: int = 1500, batch: int = 64):
             sub.undeclare()
         session.close()
     # the status is published twice a second: subtract its mean delay from the elapsed time
-    rate = (total - batch) / max(elapsed - 0.25, 1e-3)
-    return rate, latencies
+    return (total - n_states) / max(elapsed - 0.25, 1e-3)
 
 
 def main() -> None:
@@ -144,9 +152,10 @@ def main() -> None:
         tmp = Path(tmp_name)
         local = in_process_steps_per_s(args.seconds)
         lags: list[int] = []
-        one = zenoh_steps_per_s(1, args.seconds, tmp, [])
-        two = zenoh_steps_per_s(2, args.seconds, tmp, lags)
-        ingest, latencies = learner_ingest(tmp)
+        latencies: list[float] = []
+        one = zenoh_steps_per_s(1, args.seconds, tmp, [], latencies)
+        two = zenoh_steps_per_s(2, args.seconds, tmp, lags, [])
+        ingest = learner_ingest(tmp)
     lat = np.array(latencies) * 1e3
     print(f"throughput: in-process {local:.0f} steps/s; zenoh 1 actor {one:.0f} steps/s "
           f"({one / local:.0%} of in-process), 2 actors {two:.0f} steps/s ({two / one:.2f}x one); "

@@ -261,13 +261,17 @@ def cross_color_part(hist: np.ndarray, n_colors: int = DEFAULT_N_COLORS,
     hist = np.asarray(hist)
     if hist.shape[-1] != acch_length(n_colors, n_angle_bins):
         raise ValueError(f"expected ACCHs of {acch_length(n_colors, n_angle_bins)} bins, got {hist.shape[-1]}")
-    diagonal = np.array([pair_index(i, i, n_colors) for i in range(n_colors)])
-    keep = np.ones(n_pairs(n_colors), dtype=bool)
-    keep[diagonal] = False
-    part = hist.reshape(hist.shape[:-1] + (-1, n_angle_bins))[..., keep, :]
-    part = part.reshape(hist.shape[:-1] + (-1,)).astype(np.float32)
+    part = hist[..., _cross_bins(n_colors, n_angle_bins)].astype(np.float32)
     total = part.sum(axis=-1, keepdims=True)
     return np.divide(part, total, out=np.zeros_like(part), where=total > 0)
+
+
+@functools.lru_cache(maxsize=16)
+def _cross_bins(n_colors: int, n_angle_bins: int) -> np.ndarray:
+    """Indices of the ACCH bins whose colour pair has two different colours."""
+    same = {pair_index(i, i, n_colors) for i in range(n_colors)}
+    return np.array([p * n_angle_bins + b for p in range(n_pairs(n_colors)) if p not in same
+                     for b in range(n_angle_bins)], dtype=np.int64)
 
 
 def disk_mask(size: int) -> np.ndarray:
