@@ -17,6 +17,8 @@ SUBCOMMANDS = {
     "actor": ("services.sim_actor.actor", "run one simulation actor"),
     "monitor": ("services.monitor.service", "run the convergence monitor"),
     "train": ("services.train", "train: router, learner, N actors and the monitor on this machine"),
+    "eval": ("services.evaluation.run_eval", "evaluate a checkpoint's greedy controller over object rolls"),
+    "watch": ("services.monitor.watch", "show the live status of a running system"),
 }
 
 

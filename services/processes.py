@@ -43,7 +43,7 @@ def start(argv: list[str], log_path: Path | None = None) -> subprocess.Popen:
     parent only, which stops the children in order)."""
     log = open(log_path, "w") if log_path else subprocess.DEVNULL
     try:
-        return subprocess.Popen([sys.executable, "-m", "services.cli", *map(str, argv)], cwd=ROOT,
+        return subprocess.Popen([sys.executable, "-m", "services.cli", *map(str, argv)],
                                 stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
                                 env=dict(os.environ, PYTHONUNBUFFERED="1"))
     finally:

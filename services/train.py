@@ -133,7 +133,7 @@ def run(args: argparse.Namespace) -> int:
         keys.check_chunk("run id", run_id)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    out = args.out or Path("runs") / run_id
+    out = (args.out or Path("runs") / run_id).resolve()
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

@@ -21,13 +21,21 @@ def read_jsonl(path):
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def test_short_train_with_two_actors(tmp_path, endpoint):
-    out = tmp_path / "run"
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    """One short real training run (2 actors, 8 episodes), shared by the tests that read it."""
+    from services.processes import free_port
+    out = tmp_path_factory.mktemp("train") / "run"
     proc = subprocess.run([sys.executable, "-m", "services.cli", "train", "--actors", "2", "--episodes", "8",
-                           "--out", str(out), "-l", endpoint, "--run-id", "t-train"],
+                           "--out", str(out), "-l", f"tcp/127.0.0.1:{free_port()}", "--run-id", "t-train"],
                           cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "checkpoint" in proc.stdout
+    return out
+
+
+def test_short_train_with_two_actors(short_run):
+    out = short_run
     arrays, meta = checkpoint.load(out / "checkpoint.msgpack")
     episodes = read_jsonl(out / "episodes.jsonl")
     assert len(episodes) == 8
@@ -193,3 +201,69 @@ def test_monte_carlo_is_every_visit_from_complete_episodes():
     returns = [0.5 ** (5 - t) for t in range(6)]
     assert learner.q[0, 1] == pytest.approx(np.mean(returns))
     assert learner.visits[0, 1] == 6
+
+
+def test_eval_writes_report_and_figures(short_run, tmp_path):
+    import cv2
+    out = tmp_path / "eval"
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "eval", "--checkpoint",
+                           str(short_run / "checkpoint.msgpack"), "--out", str(out), "--rolls", "0:360:45",
+                           "--workers", "2"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    report = json.loads((out / "eval.json").read_text())
+    for field in ("mean_error_deg", "median_error_deg", "p95_error_deg", "max_error_deg", "mean_error_360_deg",
+                  "success_rate", "reached_top_rate", "mean_steps", "config", "checkpoint", "per_roll"):
+        assert field in report
+    assert [r["object_roll_deg"] for r in report["per_roll"]] == [0, 45, 90, 135, 180, 225, 270, 315]
+    for r in report["per_roll"]:
+        assert set(r) == {"object_roll_deg", "final_roll_deg", "error_deg", "error_360_deg", "outcome", "steps"}
+        assert 0 <= r["error_deg"] <= 90 and 0 <= r["error_360_deg"] <= 180
+        assert r["outcome"] in ("goal", "crash", "timeout") and r["steps"] >= 1
+    assert report["mean_error_deg"] == pytest.approx(np.mean([r["error_deg"] for r in report["per_roll"]]))
+    assert cv2.imread(str(out / "roll_errors.png")).shape == (360, 800, 3)
+    assert cv2.imread(str(out / "q_values_action3.png")).shape == (460, 560, 3)
+    assert cv2.imread(str(short_run / "learning_curve.png")).shape == (550, 800, 3)
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--rolls", "10:5:1"], "STOP > START"),
+    (["--rolls", "a:b"], "START:STOP:STEP"),
+    (["--workers", "0"], "--workers"),
+])
+def test_eval_bad_flags_are_one_sentence(tmp_path, argv, message):
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "eval", "--checkpoint", str(tmp_path / "none"),
+                           "--out", str(tmp_path / "o"), *argv], cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_eval_missing_checkpoint_is_one_sentence(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "eval", "--checkpoint", str(tmp_path / "none"),
+                           "--out", str(tmp_path / "o")], cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 2 and "does not exist" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_monitor_tracks_actors_leaving_and_joining(tmp_path, endpoint):
+    from protocol.messages import MonitorStatus
+    run = "t-alive"
+    flags = ["-e", endpoint, "--run-id", run]
+    with router(endpoint, tmp_path), service("learner", "--out", tmp_path / "l", *flags), \
+            service("monitor", "--out", tmp_path / "m", *flags, log_path=tmp_path / "monitor.log"):
+        session = zenoh_client(endpoint)
+        statuses = []
+        sub = session.declare_subscriber(keys.monitor_status(run), lambda s: statuses.append(
+            decode(s.payload.to_bytes(), MonitorStatus)))
+        try:
+            alive = lambda: statuses[-1].actors_alive if statuses else None  # noqa: E731
+            with service("actor", "--actor-id", "a", *flags) as actor:
+                wait_for(lambda: alive() == ["a"], 60, message="actor a alive")
+                actor.send_signal(signal.SIGTERM)
+                actor.wait(30)
+            wait_for(lambda: alive() == [], 10, message="actor a gone")
+            with service("actor", "--actor-id", "b", *flags):
+                wait_for(lambda: alive() == ["b"], 60, message="actor b alive")
+                watch = subprocess.run([sys.executable, "-m", "services.cli", "watch", "--once", *flags],
+                                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+                assert watch.returncode == 0 and f"run {run}" in watch.stdout and "actors alive: b" in watch.stdout
+        finally:
+            sub.undeclare()
+            session.close()

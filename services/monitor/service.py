@@ -205,6 +205,11 @@ def run(args: argparse.Namespace) -> int:
             for handle in (status_file, episodes_file):
                 if handle:
                     handle.close()
+    if args.out is not None:
+        from services.evaluation.plots import learning_curve
+        figure = learning_curve(args.out, args.window)
+        if figure is not None:
+            print(f"monitor: wrote {figure}", flush=True)
     print(f"monitor: stopped after {len(monitor.episodes)} episodes", flush=True)
     return 0
 

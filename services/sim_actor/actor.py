@@ -252,6 +252,8 @@ class Actor:
                 session.declare_subscriber(keys.qtable(run), inbox.callback("qtable"))]
         token = session.liveliness().declare_token(keys.alive(run, "actor", cfg.actor_id))
         self.publish = pub_transitions.put
+        if not self._wait_for_learner(session):
+            return
         self._fetch_snapshots(session)
 
         def poll() -> None:
@@ -283,6 +285,19 @@ class Actor:
             inbox.close()
             for entity in (*subs, token):
                 entity.undeclare()
+
+    def _wait_for_learner(self, session) -> bool:
+        """Publish nothing until a learner is there to apply it (its liveliness token)."""
+        selector = keys.alive(self.run_id, "learner", "0").rsplit("/", 1)[0] + "/*"
+        waited = time.time()
+        while not self.stop_requested:
+            if any(r.ok is not None for r in session.liveliness().get(selector, timeout=1.0)):
+                return True
+            if time.time() - waited > 5.0:
+                print(f"actor {self.config.actor_id}: waiting for a learner on run {self.run_id}", flush=True)
+                waited = time.time()
+            time.sleep(0.1)
+        return False
 
     def _fetch_snapshots(self, session) -> None:
         """Late joiner: ask the learner's queryables for the full codebook and Q-table."""

@@ -1,0 +1,152 @@
+"""``acch-servo eval``: the greedy controller over object rolls, in parallel workers.
+
+For each object roll, the arm starts at elevation 0 and roll 0 and follows the greedy policy
+until the episode terminates or is truncated; the achieved final roll and its errors are
+recorded. Writes ``DIR/eval.json``, ``DIR/roll_errors.png`` (paper Figs. 4 and 6) and
+``DIR/q_values_action3.png`` (paper Figs. 5 and 7).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from services.errors import UsageError
+
+_worker = {}
+
+
+def parse_rolls(spec: str) -> list[float]:
+    """START:STOP:STEP (degrees, STOP excluded; fractions allowed), e.g. 0:360:1 or 0.5:360:1."""
+    parts = spec.split(":")
+    try:
+        if len(parts) != 3:
+            raise ValueError
+        start, stop, step = (float(p) for p in parts)
+    except ValueError:
+        raise UsageError(f"--rolls {spec!r} must be START:STOP:STEP in degrees, e.g. 0:360:1") from None
+    if not all(math.isfinite(v) for v in (start, stop, step)) or step <= 0 or stop <= start:
+        raise UsageError(f"--rolls {spec!r} needs STEP > 0 and STOP > START")
+    rolls = np.arange(start, stop - 1e-9, step)
+    if len(rolls) > 100_000:
+        raise UsageError(f"--rolls {spec!r} asks for {len(rolls)} episodes; at most 100000")
+    return [round(float(r), 6) for r in rolls]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", type=Path, required=True, help="a learner checkpoint (checkpoint.msgpack)")
+    parser.add_argument("--out", type=Path, required=True, help="folder for eval.json and the figures")
+    parser.add_argument("--rolls", default="0:360:1", help="object rolls START:STOP:STEP in deg (default 0:360:1)")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    parser.add_argument("--noise-deg", type=float, default=0.5, help="joint noise sigma (default 0.5)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-figures", action="store_true", help="write eval.json only")
+
+
+def _init(checkpoint_path: str, noise_deg: float) -> None:
+    from services.sim_actor.env import AcchServoEnv
+
+    from .policy import GreedyPolicy
+
+    _worker["policy"] = GreedyPolicy(Path(checkpoint_path))
+    _worker["env"] = AcchServoEnv(joint_noise_deg=noise_deg)
+
+
+def _episode(job: tuple[int, float, int]) -> dict:
+    index, roll, seed = job
+    env, policy = _worker["env"], _worker["policy"]
+    obs, info = env.reset(seed=seed, options={"object_roll_deg": roll})
+    steps = 0
+    while True:
+        obs, _, terminated, truncated, info = env.step(policy.action(obs))
+        steps += 1
+        if terminated or truncated:
+            break
+    return {"index": index, "object_roll_deg": roll, "final_roll_deg": info["gripper_roll_deg"],
+            "final_elevation_deg": info["gripper_elevation_deg"], "error_deg": info["roll_error_deg"],
+            "error_360_deg": info["roll_error_360_deg"], "outcome": info["outcome"], "steps": steps}
+
+
+def evaluate(checkpoint_path: Path, rolls: list[float], workers: int, noise_deg: float, seed: int,
+             progress=None) -> list[dict]:
+    jobs = [(i, r, int(np.random.SeedSequence([seed, i]).generate_state(1)[0])) for i, r in enumerate(rolls)]
+    results = []
+    ctx = mp.get_context("spawn")   # GL contexts do not survive fork
+    with ctx.Pool(workers, initializer=_init, initargs=(str(checkpoint_path), noise_deg)) as pool:
+        for result in pool.imap_unordered(_episode, jobs, chunksize=4):
+            results.append(result)
+            if progress:
+                progress(len(results), len(jobs))
+    return sorted(results, key=lambda r: r["index"])
+
+
+def summarise(results: list[dict]) -> dict:
+    errors = np.array([r["error_deg"] for r in results])
+    return {
+        "mean_error_deg": float(errors.mean()), "median_error_deg": float(np.median(errors)),
+        "p95_error_deg": float(np.percentile(errors, 95)), "max_error_deg": float(errors.max()),
+        "mean_error_360_deg": float(np.mean([r["error_360_deg"] for r in results])),
+        "success_rate": float(np.mean([r["outcome"] == "goal" for r in results])),
+        "reached_top_rate": float(np.mean([r["outcome"] in ("goal", "crash") for r in results])),
+        "mean_steps": float(np.mean([r["steps"] for r in results])),
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    from services.learner.checkpoint import CheckpointError
+
+    from .policy import GreedyPolicy
+
+    rolls = parse_rolls(args.rolls)
+    if args.workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    if not (math.isfinite(args.noise_deg) and args.noise_deg >= 0):
+        raise UsageError(f"--noise-deg must be a number >= 0, got {args.noise_deg}")
+    try:
+        policy = GreedyPolicy(args.checkpoint)   # fail here, not in every worker
+    except CheckpointError as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"--out {args.out} cannot be created: {exc.strerror}") from None
+    tty = sys.stderr.isatty()
+    started = time.time()
+
+    def progress(done: int, total: int) -> None:
+        if tty or done == total or done % max(1, total // 10) == 0:
+            width = 30
+            bar = "#" * (width * done // total)
+            rate = done / max(time.time() - started, 1e-9)
+            print(f"\reval [{bar:<{width}}] {done}/{total} rolls, {rate:.1f}/s", end="" if tty else "\n",
+                  file=sys.stderr, flush=True)
+    results = evaluate(args.checkpoint, rolls, args.workers, args.noise_deg, args.seed, progress)
+    if tty:
+        print(file=sys.stderr)
+    report = {**summarise(results),
+              "config": {"rolls": args.rolls, "workers": args.workers, "noise_deg": args.noise_deg,
+                         "seed": args.seed, "max_steps": 100},
+              "checkpoint": {"path": str(args.checkpoint), "version": policy.meta.get("version"),
+                             "n_states": int(len(policy.q)), "settings": policy.meta.get("settings"),
+                             "counters": policy.meta.get("counters")},
+              "wall_time_s": time.time() - started,
+              "per_roll": [{k: r[k] for k in ("object_roll_deg", "final_roll_deg", "error_deg",
+                                              "error_360_deg", "outcome", "steps")} for r in results]}
+    (args.out / "eval.json").write_text(json.dumps(report, indent=1))
+    if not args.no_figures:
+        from . import plots
+        plots.roll_errors(results, report["mean_error_deg"], args.out / "roll_errors.png")
+        plots.q_values_action3(policy, args.out / "q_values_action3.png")
+    print(f"eval: {len(results)} rolls, mean grasp error {report['mean_error_deg']:.2f} deg "
+          f"(median {report['median_error_deg']:.2f}, p95 {report['p95_error_deg']:.2f}, "
+          f"max {report['max_error_deg']:.2f}), mean error mod 360 {report['mean_error_360_deg']:.2f} deg, "
+          f"success {report['success_rate']:.0%}, reached the top {report['reached_top_rate']:.0%}, "
+          f"mean steps {report['mean_steps']:.1f}; wrote {args.out / 'eval.json'}")
+    return 0
