@@ -9,7 +9,6 @@ atomically every ``--checkpoint-every`` seconds and on SIGTERM/SIGINT.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import time
 from collections import Counter
@@ -22,6 +21,7 @@ from protocol import keys
 from protocol.messages import (CodebookUpdate, LearnerStatus, ProtocolError, QTableSnapshot,
                                TransitionBatch, decode, encode)
 from services.errors import UsageError
+from services.lifecycle import stop_on_signals
 from services.session import Inbox, add_session_arguments, open_session
 
 from . import checkpoint
@@ -274,10 +274,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--out {config.out} cannot be created: {exc.strerror}") from None
     service = LearnerService(config, args.run_id)
 
-    def stop(signum, frame):  # noqa: ARG001
-        service.stop_requested = True
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
+    stop_on_signals(lambda: setattr(service, "stop_requested", True))
     with open_session(args, "learner") as session:
         where = f"resumed at version {service.version}" if service.resumed_from else "new"
         print(f"learner: run {args.run_id}, {config.learning.algo}, {where}; "

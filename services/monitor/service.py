@@ -10,16 +10,17 @@ actors). Policy lag: learner version minus the version an episode's last action 
 same window (min / mean / max). Max |dQ|: the largest change of any Q value between two
 consecutive broadcasts (states present in both).
 
-Convergence rule: after at least ``--min-episodes`` episodes, converged when the max |dQ| of
-every broadcast in the last 5 s is below ``--dq-bound`` and the success rate of each of the
-last 3 disjoint windows differs from their mean by at most 0.05.
+Convergence rule: after at least ``--min-episodes`` episodes (1000), converged when the max
+|dQ| of every broadcast in the last 30 s is below ``--dq-bound`` (0.01), and over the last 4
+disjoint windows of 100 episodes the success rate of each lies within 0.05 of their mean and
+the mean grasp error of each within 2 deg of theirs. (With a 5-s, 3 x 50-episode rule a Monte
+Carlo run stopped at 415 episodes and 18% success: its averaged updates are small early.)
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import time
 from collections import defaultdict, deque
@@ -31,19 +32,22 @@ from protocol import keys
 from protocol.messages import (EpisodeSummary, LearnerStatus, MonitorStatus, ProtocolError,
                                QTableSnapshot, decode, encode)
 from services.errors import UsageError
+from services.lifecycle import stop_on_signals
 from services.session import Inbox, add_session_arguments, open_session
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=None, help="append status.jsonl and episodes.jsonl here")
     parser.add_argument("--window", type=int, default=50, help="episodes per rolling window (default 50)")
-    parser.add_argument("--min-episodes", type=int, default=300, help="no convergence before this many episodes")
+    parser.add_argument("--min-episodes", type=int, default=1000, help="no convergence before this many episodes")
     parser.add_argument("--dq-bound", type=float, default=0.01, help="max |dQ| bound of the convergence rule")
     add_session_arguments(parser)
 
 
 class Monitor:
-    def __init__(self, run_id: str, window: int = 50, min_episodes: int = 300, dq_bound: float = 0.01):
+    CONVERGENCE_WINDOWS, CONVERGENCE_WINDOW, DQ_SECONDS = 4, 100, 30.0
+
+    def __init__(self, run_id: str, window: int = 50, min_episodes: int = 1000, dq_bound: float = 0.01):
         if window < 1 or min_episodes < 0 or not dq_bound > 0:
             raise UsageError("--window must be >= 1, --min-episodes >= 0 and --dq-bound > 0")
         self.run_id, self.window, self.min_episodes, self.dq_bound = run_id, window, min_episodes, dq_bound
@@ -98,21 +102,22 @@ class Monitor:
             self.alive.discard(name)
 
     def converged(self) -> bool:
-        w = self.window
-        if len(self.episodes) < max(self.min_episodes, 3 * w):
+        n, w, k = len(self.episodes), self.CONVERGENCE_WINDOW, self.CONVERGENCE_WINDOWS
+        if n < max(self.min_episodes, k * w):
             return False
         now = time.time()
-        recent = [dq for t, dq in self.dq_history if now - t <= 5.0]
+        recent = [dq for t, dq in self.dq_history if now - t <= self.DQ_SECONDS]
         if not recent or max(recent) >= self.dq_bound:
             return False
-        rates = [np.mean([e.outcome == "goal" for e in self.episodes[len(self.episodes) - (k + 1) * w:
-                                                                      len(self.episodes) - k * w]])
-                 for k in range(3)]
-        return max(abs(r - np.mean(rates)) for r in rates) <= 0.05
+        windows = [self.episodes[n - (i + 1) * w:n - i * w] for i in range(k)]
+        rates = [np.mean([e.outcome == "goal" for e in win]) for win in windows]
+        errors = [np.mean([e.roll_error_deg for e in win]) for win in windows]
+        return (max(abs(r - np.mean(rates)) for r in rates) <= 0.05
+                and max(abs(e - np.mean(errors)) for e in errors) <= 2.0)
 
     def status(self) -> MonitorStatus:
         now = time.time()
-        while self.dq_history and now - self.dq_history[0][0] > 60:
+        while self.dq_history and now - self.dq_history[0][0] > 2 * self.DQ_SECONDS:
             self.dq_history.popleft()
         recent = self.episodes[-self.window:]
         learner_version = self.learner.version if self.learner else self.q_version
@@ -152,8 +157,7 @@ def run(args: argparse.Namespace) -> int:
 
     monitor = Monitor(args.run_id, args.window, args.min_episodes, args.dq_bound)
     stop = {"now": False}
-    signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
-    signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
+    stop_on_signals(lambda: stop.update(now=True))
     status_file = episodes_file = None
     if args.out is not None:
         try:

@@ -6,10 +6,10 @@ Listens on ``tcp/127.0.0.1:7447`` unless ``-l`` says otherwise; runs until SIGTE
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
 
+from services.lifecycle import stop_on_signals
 from services.session import add_session_arguments, open_session
 
 
@@ -19,8 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop_on_signals(stop.set)
     args.mode = args.mode or "router"
     with open_session(args, "router") as session:
         endpoints = ", ".join(args.listen or ["tcp/127.0.0.1:7447"])

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import signal
 import sys
 import time
 import uuid
@@ -25,6 +24,7 @@ from protocol import keys
 from protocol.messages import (CodebookUpdate, EpisodeSummary, ProtocolError, QTableSnapshot,
                                TransitionBatch, decode, encode)
 from services.errors import UsageError
+from services.lifecycle import stop_on_signals
 from services.learner.codebook import DEFAULT_STATE_METRIC, DEFAULT_STATE_THRESHOLD, Codebook
 from services.session import Inbox, add_session_arguments, open_session
 
@@ -312,10 +312,7 @@ def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     actor = Actor(config, args.run_id)
 
-    def stop(signum, frame):  # noqa: ARG001
-        actor.stop_requested = True
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
+    stop_on_signals(lambda: setattr(actor, "stop_requested", True))
     with open_session(args, "actor") as session:
         rolls = config.object_rolls()
         print(f"actor {config.actor_id}: run {args.run_id}, {len(rolls)} object rolls "
