@@ -3,8 +3,8 @@
 from . import keys
 from .messages import (SCHEMA_VERSION, CodebookUpdate, EpisodeSummary, LearnerStatus, Message,
                        MonitorStatus, ProtocolError, QTableSnapshot, TransitionBatch, decode,
-                       decode_array, encode, encode_array)
+                       decode_array, decode_counted, encode, encode_array)
 
 __all__ = ["SCHEMA_VERSION", "CodebookUpdate", "EpisodeSummary", "LearnerStatus", "Message",
            "MonitorStatus", "ProtocolError", "QTableSnapshot", "TransitionBatch", "decode",
-           "decode_array", "encode", "encode_array", "keys"]
+           "decode_array", "decode_counted", "encode", "encode_array", "keys"]

@@ -222,6 +222,15 @@ KINDS = {cls.model_fields["kind"].default: cls for cls in
          (TransitionBatch, EpisodeSummary, QTableSnapshot, CodebookUpdate, LearnerStatus, MonitorStatus)}
 
 
+def decode_counted(payload: bytes, expected: type[Message], run_id: str, rejected) -> Message | None:
+    """``decode``, or None after counting the rejection by reason in ``rejected`` (a Counter)."""
+    try:
+        return decode(payload, expected, run_id=run_id)
+    except ProtocolError as exc:
+        rejected[exc.reason] += 1
+        return None
+
+
 def encode(message: Message) -> bytes:
     return msgpack.packb(message.model_dump(by_alias=True), use_bin_type=True)
 

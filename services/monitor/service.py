@@ -20,17 +20,16 @@ Carlo run stopped at 415 episodes and 18% success: its averaged updates are smal
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
-from collections import defaultdict, deque
+from collections import Counter, defaultdict, deque
 from pathlib import Path
 
 import numpy as np
 
 from protocol import keys
-from protocol.messages import (EpisodeSummary, LearnerStatus, MonitorStatus, ProtocolError,
-                               QTableSnapshot, decode, encode)
+from protocol.messages import (EpisodeSummary, LearnerStatus, MonitorStatus, QTableSnapshot,
+                               decode_counted, encode)
 from services.errors import UsageError
 from services.lifecycle import stop_on_signals
 from services.session import Inbox, add_session_arguments, open_session
@@ -58,26 +57,20 @@ class Monitor:
         self.q_version = 0
         self.dq_history: deque = deque()   # (time, max |dQ|)
         self.per_actor_steps: dict[str, deque] = defaultdict(lambda: deque(maxlen=200))
-        self.rejected = 0
+        self.rejected: Counter = Counter()
         self.started = time.time()
 
     def on_episode(self, payload: bytes) -> EpisodeSummary | None:
-        try:
-            summary = decode(payload, EpisodeSummary, run_id=self.run_id)
-        except ProtocolError:
-            self.rejected += 1
+        summary = decode_counted(payload, EpisodeSummary, self.run_id, self.rejected)
+        if summary is None:
             return None
         self.episodes.append(summary)
         self.per_actor_steps[summary.actor_id].append((time.time(), summary.steps))
         return summary
 
     def on_qtable(self, payload: bytes) -> None:
-        try:
-            snapshot = decode(payload, QTableSnapshot, run_id=self.run_id)
-        except ProtocolError:
-            self.rejected += 1
-            return
-        if snapshot.version <= self.q_version:
+        snapshot = decode_counted(payload, QTableSnapshot, self.run_id, self.rejected)
+        if snapshot is None or snapshot.version <= self.q_version:
             return
         if self.q is not None and len(self.q):
             n = min(len(self.q), len(snapshot.q))
@@ -86,10 +79,9 @@ class Monitor:
         self.q, self.q_version = np.array(snapshot.q), snapshot.version
 
     def on_learner(self, payload: bytes) -> None:
-        try:
-            self.learner = decode(payload, LearnerStatus, run_id=self.run_id)
-        except ProtocolError:
-            self.rejected += 1
+        status = decode_counted(payload, LearnerStatus, self.run_id, self.rejected)
+        if status is not None:
+            self.learner = status
 
     def on_alive(self, key: str, kind) -> None:
         parsed = keys.parse_alive(key)
@@ -153,8 +145,6 @@ class Monitor:
 
 
 def run(args: argparse.Namespace) -> int:
-    import zenoh
-
     monitor = Monitor(args.run_id, args.window, args.min_episodes, args.dq_bound)
     stop = {"now": False}
     stop_on_signals(lambda: stop.update(now=True))

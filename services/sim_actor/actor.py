@@ -12,17 +12,17 @@ Exploration: epsilon falls linearly from ``--epsilon-start`` to ``--epsilon-end`
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 import uuid
+from collections import Counter
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from protocol import keys
-from protocol.messages import (CodebookUpdate, EpisodeSummary, ProtocolError, QTableSnapshot,
-                               TransitionBatch, decode, encode)
+from protocol.messages import (CodebookUpdate, EpisodeSummary, QTableSnapshot, TransitionBatch,
+                               decode_counted, encode)
 from services.errors import UsageError
 from services.lifecycle import stop_on_signals
 from services.learner.codebook import DEFAULT_STATE_METRIC, DEFAULT_STATE_THRESHOLD, Codebook
@@ -97,27 +97,22 @@ class Replica:
         self.codebook = Codebook(n_bins, DEFAULT_STATE_METRIC, threshold)
         self.q = np.zeros((0, 5), dtype=np.float32)
         self.version = 0
-        self.rejected = 0
+        self.rejected: Counter = Counter()
         self.needs_codebook = False
 
     def on_codebook(self, payload: bytes) -> None:
-        try:
-            update = decode(payload, CodebookUpdate, run_id=self.run_id)
-            if update.acchs.shape[0] and update.acchs.shape[1] != self.codebook.n_bins:
-                raise ProtocolError("bins", "codebook rows of another size")
-        except ProtocolError:
-            self.rejected += 1
+        update = decode_counted(payload, CodebookUpdate, self.run_id, self.rejected)
+        if update is None:
+            return
+        if update.acchs.shape[0] and update.acchs.shape[1] != self.codebook.n_bins:
+            self.rejected["bins"] += 1
             return
         if not self.codebook.extend(update.first_id, update.acchs):
             self.needs_codebook = True   # missed a delta: ask for the full set
 
     def on_qtable(self, payload: bytes) -> None:
-        try:
-            snapshot = decode(payload, QTableSnapshot, run_id=self.run_id)
-        except ProtocolError:
-            self.rejected += 1
-            return
-        if snapshot.version > self.version:
+        snapshot = decode_counted(payload, QTableSnapshot, self.run_id, self.rejected)
+        if snapshot is not None and snapshot.version > self.version:
             self.q, self.version = snapshot.q, snapshot.version
 
     def state_id(self, acch: np.ndarray) -> int:
