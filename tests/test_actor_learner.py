@@ -267,3 +267,67 @@ def test_monitor_tracks_actors_leaving_and_joining(tmp_path, endpoint):
         finally:
             sub.undeclare()
             session.close()
+
+
+def test_learner_resume_continues_versions_and_counters(tmp_path, endpoint):
+    import zenoh
+    run, out = "t-resume", tmp_path / "learner"
+    stream = recorded_stream(6)
+    first, second = stream[:3], stream[3:]
+
+    def feed(payloads, expect_applied):
+        session = zenoh_client(endpoint)
+        try:
+            statuses = []
+            sub = session.declare_subscriber(keys.learner_status(run), lambda s: statuses.append(
+                decode(s.payload.to_bytes(), LearnerStatus)))
+            wait_for(lambda: statuses, 20, message="learner status")
+            pub = session.declare_publisher(keys.transitions(run, "a"), congestion_control=zenoh.CongestionControl.BLOCK)
+            for payload in payloads:
+                raw = msgpack.unpackb(payload)
+                raw["run_id"] = run
+                pub.put(msgpack.packb(raw, use_bin_type=True))
+            wait_for(lambda: statuses[-1].transitions_applied == expect_applied, 20, message="applied")
+            sub.undeclare()
+            return statuses[-1]
+        finally:
+            session.close()
+    n_first = sum(len(decode(p)) for p in first)
+    n_all = sum(len(decode(p)) for p in stream)
+    with router(endpoint, tmp_path):
+        with service("learner", "--out", out, "-e", endpoint, "--run-id", run) as learner:
+            before = feed(first, n_first)
+            learner.send_signal(signal.SIGTERM)
+            learner.wait(30)
+        _, meta = checkpoint.load(out / "checkpoint.msgpack")
+        assert meta["counters"]["transitions_applied"] == n_first
+        with service("learner", "--out", out, "--resume", "-e", endpoint, "--run-id", run):
+            after = feed(second, n_all)
+    assert after.version > before.version and after.version > meta["version"]
+    assert after.gaps == 0 and after.duplicates == 0
+
+
+def test_learner_resume_without_checkpoint_is_one_sentence(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "learner", "--out", str(tmp_path), "--resume"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "no checkpoint" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("module", ["services.router", "services.learner", "services.sim_actor", "services.monitor"])
+def test_each_service_runs_as_a_module(module):
+    proc = subprocess.run([sys.executable, "-m", module, "--help"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0 and "--run-id" in proc.stdout and "--connect" in proc.stdout
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["actor", "--actor-index", "3", "--actors", "2"], "below the actor count"),
+    (["actor", "-e", "tcp/127.0.0.1:99999"], "port in 0..65535"),
+    (["learner", "--out", "x", "--alpha", "2"], "alpha"),
+    (["train", "--episodes", "0"], "--episodes"),
+])
+def test_bad_flags_are_one_sentence(argv, message, tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "services.cli", *argv], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert message in proc.stderr and "Traceback" not in proc.stderr
