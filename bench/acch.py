@@ -13,10 +13,7 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import cv2
@@ -26,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.acch import DEFAULT_RADIUS, Palette, acch, acch_reference  # noqa: E402
 from services.acch.histogram import half_offsets  # noqa: E402
+from timing import median_ms, pin_one_core  # noqa: E402  (bench/timing.py)
 
 
 def scene_labels() -> tuple[str, np.ndarray]:
@@ -49,16 +47,6 @@ def scene_labels() -> tuple[str, np.ndarray]:
     return "synthetic", Palette.fit([rgb], n_colors=20, seed=0).labels(rgb)
 
 
-def median_ms(fn, reps: int) -> float:
-    fn()
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) * 1e3
-
-
 def graycomatrix_same_offsets(labels: np.ndarray, radius: float):
     from skimage.feature import graycomatrix
 
@@ -74,8 +62,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--reps", type=int, default=200)
     args = parser.parse_args()
-    if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    pin_one_core()
     cv2.setNumThreads(1)
     kind, labels = scene_labels()
     rand = np.random.default_rng(0).integers(0, 20, labels.shape).astype(np.uint8)

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import statistics
 import sys
 import time
@@ -23,23 +22,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.acch import acch  # noqa: E402
 from services.sim_actor.env import AcchServoEnv  # noqa: E402
-
-
-def timed(fn, reps):
-    out = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t0)
-    return statistics.median(out) * 1e3
+from timing import median_ms, pin_one_core  # noqa: E402  (bench/timing.py)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=400)
     args = parser.parse_args()
-    if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    pin_one_core()
     env = AcchServoEnv()
     rng = np.random.default_rng(0)
     env.reset(seed=0)
@@ -60,12 +50,12 @@ def main() -> None:
         q = physics.inverse_kinematics(45.0, 30.0) + rng.normal(0, math.radians(0.5), 5)
         physics.set_joints(q)
         physics.achieved_pose()
-    ik = timed(move, reps)
-    render = timed(physics.render, reps)
+    ik = median_ms(move, reps)
+    render = median_ms(physics.render, reps)
     rgb = physics.render()
-    labels = timed(lambda: env.palette.labels(rgb), reps)
+    labels = median_ms(lambda: env.palette.labels(rgb), reps)
     lab = env.palette.labels(rgb)
-    hist = timed(lambda: acch(lab, mask=env.mask), reps)
+    hist = median_ms(lambda: acch(lab, mask=env.mask), reps)
     print(f"env step (1 core, {args.steps} steps): median {statistics.median(step_times) * 1e3:.2f} ms; "
           f"parts: IK+noise+FK {ik:.3f} ms, render {render:.2f} ms, labels {labels:.3f} ms, "
           f"ACCH {hist:.2f} ms (goal check at episode end, included in the step median's tail)")
