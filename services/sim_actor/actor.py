@@ -205,16 +205,18 @@ class Actor:
         epsilon = self.config.epsilon(episode_id)
         obs, info = env.reset(seed=int(self.rng.integers(2**31)), options={"object_roll_deg": object_roll})
         state = replica.state_id(obs)
+        looked_up_at = replica.codebook.size   # the codebook size that lookup searched
         total, t0, steps = 0.0, time.perf_counter(), 0
         terminated = truncated = False
         while not (terminated or truncated) and not self.stop_requested:
             poll()
-            if state < 0:
-                state = replica.state_id(obs)    # the learner may have added it meanwhile
+            if state < 0 and replica.codebook.size > looked_up_at:
+                state = replica.state_id(obs)    # the learner added states meanwhile
             action = self.choose(state, epsilon)
             version = replica.version
             next_obs, reward, terminated, truncated, info = env.step(action)
             next_state = replica.state_id(next_obs)
+            looked_up_at = replica.codebook.size
             batches.add(episode_id, steps, batches.ref(state, obs), action, reward,
                         batches.ref(next_state, next_obs), terminated, truncated, version)
             obs, state = next_obs, next_state
