@@ -19,9 +19,10 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import services  # noqa: E402,F401  (first: one BLAS thread, as in every service process)
+import numpy as np  # noqa: E402
 
 from protocol import keys  # noqa: E402
 from protocol.messages import (EpisodeSummary, LearnerStatus, QTableSnapshot, TransitionBatch,  # noqa: E402
@@ -41,8 +42,13 @@ def in_process_steps_per_s(seconds: float) -> float:
     actor = Actor(ActorConfig(epsilon_start=1.0, epsilon_end=1.0), "bench")
     replica = actor.replica
 
+    book = learner.codebook
+    replica.codebook.set_rule(book.metric, book.threshold, book.budget)
+
     def publish(payload: bytes) -> None:
         learner.apply(decode(payload))
+        learner.plan()
+        learner.changed = False
         replica.codebook.extend(replica.codebook.size, learner.codebook.acchs[replica.codebook.size:])
         replica.q, replica.version = learner.q.astype(np.float32), replica.version + 1
     actor.publish = publish
