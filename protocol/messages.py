@@ -173,6 +173,9 @@ class CodebookUpdate(Message):
     first_id: int = Field(ge=0)
     acchs: Array
     total: int = Field(ge=0)   # the codebook's size after this update
+    metric: str = Field(min_length=1, max_length=40)   # the learner's codebook rule,
+    threshold: float = Field(gt=0)                     # which replicas follow
+    budget: int = Field(ge=1)
 
     @model_validator(mode="after")
     def _check(self) -> "CodebookUpdate":
@@ -181,6 +184,8 @@ class CodebookUpdate(Message):
         _finite("acchs", self.acchs)
         if self.first_id + self.acchs.shape[0] != self.total:
             raise ValueError("first_id + rows must equal total")
+        if self.total > self.budget:
+            raise ValueError("total must not exceed budget")
         return self
 
 

@@ -24,12 +24,15 @@ from services.errors import UsageError
 from services.processes import port_open
 from services.session import DEFAULT_ROUTER, Inbox, check_endpoint, open_session
 
+DEFAULT_EPISODES = 2500   # about 5 minutes with 2 actors on 2 cores (README, reproduction table)
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--actors", type=int, default=2, help="simulation actor processes (default 2)")
-    parser.add_argument("--algo", choices=["q", "mc"], default="q")
+    parser.add_argument("--algo", choices=["dyna", "q", "mc"], default="dyna",
+                        help="dyna (default): Q-learning plus planning on a learned model; q, mc: the paper's baselines")
     budget = parser.add_mutually_exclusive_group()
-    budget.add_argument("--episodes", type=int, default=None, help="total episodes over all actors")
+    budget.add_argument("--episodes", type=int, default=None, help=f"total episodes over all actors (default {DEFAULT_EPISODES})")
     budget.add_argument("--minutes", type=float, default=None, help="wall-clock budget")
     parser.add_argument("--out", type=Path, default=None, help="run folder (default runs/<run-id>)")
     parser.add_argument("--run-id", default=None, help="default: train-<date>-<time>")
@@ -139,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise UsageError(f"--out {out} cannot be created: {exc.strerror}") from None
     session_flags = ["-e", endpoint, "--run-id", run_id]
-    episodes = args.episodes if args.episodes is not None else (None if args.minutes else 2000)
+    episodes = args.episodes if args.episodes is not None else (None if args.minutes else DEFAULT_EPISODES)
     shares = _split(episodes, args.actors) if episodes is not None else [None] * args.actors
     if any(s == 0 for s in (shares if episodes is not None else [])):
         raise UsageError(f"--episodes {episodes} gives some of the {args.actors} actors no episode")

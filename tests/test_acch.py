@@ -9,7 +9,7 @@ import pytest
 
 from services.acch import (Palette, PaletteError, acch, acch_length, acch_reference, chi2,
                            intersection, l1, nearest, normalize_colors, pair_colors, pair_index,
-                           pairwise)
+                           pairwise, disk_mask)
 
 
 def synthetic_rgb(seed=0, size=200):
@@ -205,3 +205,25 @@ def test_cli_bad_image_is_one_sentence(tmp_path):
                           capture_output=True, text=True)
     assert proc.returncode == 2
     assert "does not exist" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("angle", [0.0, 1.0, 2.0, 4.0, 7.5, -3.0, 30.0])
+def test_rotation_is_read_from_the_harmonics(angle):
+    from services.acch import rotation_deg
+
+    rng = np.random.default_rng(4)
+    img = np.zeros((400, 400, 3), np.uint8)   # a large textured rectangle, cut to a disk later
+    for _ in range(40):
+        x, y = rng.integers(80, 320, 2)
+        cv2.rectangle(img, (int(x), int(y)), (int(x) + 30, int(y) + 18), tuple(int(c) for c in rng.integers(0, 255, 3)), -1)
+    turned = cv2.warpAffine(img, cv2.getRotationMatrix2D((199.5, 199.5), angle, 1.0), (400, 400),
+                            flags=cv2.INTER_NEAREST)
+    palette = Palette.fit([img], n_colors=8, seed=0)
+    mask = disk_mask(200)
+    crop = lambda im: palette.labels(np.ascontiguousarray(im[100:300, 100:300]))
+    a, b = (acch(crop(im), 8, 36, 12.0, mask) for im in (turned, img))
+    # cv2 turns counter-clockwise for positive angles; the sign follows the image convention.
+    # Precise near zero (what the goal check needs); content entering the disk biases large angles.
+    tolerance = 0.5 if abs(angle) <= 10 else 0.12 * abs(angle)
+    assert abs(abs(rotation_deg(a, b, 8, 36)) - abs(angle)) < tolerance
+    assert abs(rotation_deg(b, b, 8, 36)) < 1e-9

@@ -12,7 +12,7 @@ import pytest
 
 from conftest import ROOT, router, service, wait_for, zenoh_client
 from protocol import keys
-from protocol.messages import LearnerStatus, ProtocolError, TransitionBatch, decode, encode
+from protocol.messages import CodebookUpdate, LearnerStatus, ProtocolError, TransitionBatch, decode, encode
 from services.learner import checkpoint
 from services.learner.core import LearnerSettings, TabularLearner
 
@@ -86,12 +86,12 @@ def recorded_stream(n_batches=12, seed=0):
 
 def test_same_stream_in_process_and_through_zenoh(tmp_path, endpoint):
     stream = recorded_stream()
-    local = TabularLearner(LearnerSettings(seed=3))
+    local = TabularLearner(LearnerSettings(algo="q", seed=3))   # dyna plans on a clock: not replayable
     for payload in stream:
         local.apply(decode(payload))
     out = tmp_path / "learner"
     with router(endpoint, tmp_path):
-        with service("learner", "--out", out, "--seed", 3, "-e", endpoint, "--run-id", "t-stream",
+        with service("learner", "--out", out, "--algo", "q", "--seed", 3, "-e", endpoint, "--run-id", "t-stream",
                      log_path=tmp_path / "learner.log") as learner:
             session = zenoh_client(endpoint)
             try:
@@ -165,7 +165,7 @@ def test_learner_counts_gaps_duplicates_and_bad_batches():
 
 
 def test_q_learning_update_matches_the_paper():
-    learner = TabularLearner(LearnerSettings(alpha=0.5, gamma=0.9, q_init_scale=0.0))
+    learner = TabularLearner(LearnerSettings(algo="q", alpha=0.5, gamma=0.9, q_init_scale=0.0))
     a, b = np.zeros(2100, np.float32), np.zeros(2100, np.float32)
     a[10], b[20] = 1, 1   # two different colour pairs (cross-colour bins)
     def batch(seq, state, action, reward, nxt, terminated, truncated, rows):
@@ -201,6 +201,54 @@ def test_monte_carlo_is_every_visit_from_complete_episodes():
     returns = [0.5 ** (5 - t) for t in range(6)]
     assert learner.q[0, 1] == pytest.approx(np.mean(returns))
     assert learner.visits[0, 1] == 6
+
+
+def test_dyna_planning_solves_the_learned_model():
+    """Two states: from 0, action 2 reaches 1 (then 1's action 2 ends with +1), action 0 ends
+    with -1 half the time and stays otherwise. Planning must give the model's exact values."""
+    learner = TabularLearner(LearnerSettings(algo="dyna", gamma=0.9, step_cost=0.0, q_init_scale=0.0,
+                                             plan_sweeps=500, plan_tol=1e-12))
+    a, b = np.zeros(2100, np.float32), np.zeros(2100, np.float32)
+    a[10], b[20] = 1, 1
+    rows = [(0, 2, 0.0, 1, False), (1, 2, 1.0, 1, True), (0, 0, -1.0, 0, True), (0, 0, 0.0, 0, False)]
+    state, action, reward, nxt, term = (np.array(c) for c in zip(*rows))
+    n = len(rows)
+    learner.apply(TransitionBatch(
+        run_id="r", actor_id="x", first_seq=0, episode_id=np.zeros(n, np.int64), step=np.arange(n, dtype=np.int32),
+        state=np.where(state == 0, -1, -2).astype(np.int32), action=action.astype(np.int8),
+        reward=reward.astype(np.float32), next_state=np.where(nxt == 0, -1, -2).astype(np.int32),
+        terminated=term.astype(bool), truncated=np.zeros(n, bool), policy_version=np.zeros(n, np.int64),
+        new_acchs=np.array([a, b])))
+    assert learner.plan() > 1
+    q0_2 = 0.9 * 1.0
+    assert learner.q[1, 2] == pytest.approx(1.0)
+    assert learner.q[0, 2] == pytest.approx(q0_2)
+    assert learner.q[0, 0] == pytest.approx(0.5 * -1.0 + 0.5 * 0.9 * q0_2)   # expected backup
+    assert learner.q[0, 1] == 0.0                                          # never tried: untouched
+
+
+def test_step_cost_defaults_keep_the_papers_rewards_for_the_baselines():
+    assert LearnerSettings(algo="dyna").reward_offset == -0.03
+    assert LearnerSettings(algo="q").reward_offset == 0.0
+    assert LearnerSettings(algo="mc").reward_offset == 0.0
+    assert LearnerSettings(algo="q", step_cost=0.1).reward_offset == -0.1
+
+
+def test_codebook_budget_bounds_states_and_replicas_follow_it():
+    from services.learner.codebook import Codebook
+    from services.sim_actor.actor import Replica
+
+    rng = np.random.default_rng(0)
+    rows = rng.dirichlet(np.ones(2100) * 0.05, 12).astype(np.float32)
+    book = Codebook(2100, threshold=1e-6, budget=5)
+    ids = [book.lookup_or_add(r)[0] for r in rows]
+    assert len(book) == 5 and ids[:5] == [0, 1, 2, 3, 4]
+    assert all(0 <= i < 5 for i in ids[5:])            # full: the nearest state, however far
+    replica = Replica("r", 2100)
+    replica.on_codebook(encode(CodebookUpdate(run_id="r", first_id=0, acchs=book.acchs, total=5,
+                                              metric=book.metric, threshold=1e-6, budget=5)))
+    assert replica.codebook.budget == 5 and replica.codebook.threshold == 1e-6
+    assert [replica.state_id(r)[0] for r in rows] == [book.lookup(r) for r in rows]
 
 
 def test_eval_writes_report_and_figures(short_run, tmp_path):

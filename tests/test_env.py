@@ -93,12 +93,21 @@ def test_rising_straight_at_roll_180_is_a_goal_by_symmetry(env):
     assert info["roll_error_360_deg"] == pytest.approx(180.0, abs=0.01)
 
 
+@pytest.mark.parametrize("object_roll,outcome", [(1.0, "goal"), (2.0, "goal"), (3.0, "crash"), (4.0, "crash"),
+                                                  (181.0, "goal"), (356.0, "crash")])
+def test_goal_check_tells_the_nearest_roll_step(env, object_roll, outcome):
+    """Rising straight from roll 0 ends at grasp error 1, 2, 3, 4 deg: only up to 2.5 is a goal."""
+    reward, info = run_episode(env, object_roll, lambda i: 2)
+    assert info["outcome"] == outcome, info["goal_rotation_deg"]
+    assert abs(abs(info["goal_rotation_deg"]) - info["roll_error_deg"]) < 0.3
+
+
 def test_oracle_with_joint_noise_mostly_reaches_goal(noisy_env):
     rolls = [12, 58, 101, 166, 203, 247, 290, 338]
     outcomes = [run_episode(noisy_env, r, lambda i, r=r: oracle_action(i["commanded_roll_deg"], r),
                             seed=k)[1] for k, r in enumerate(rolls)]
     goals = sum(o["outcome"] == "goal" for o in outcomes)
-    assert goals >= 6, [(o["object_roll_deg"], o["roll_error_deg"], o["goal_distance"]) for o in outcomes]
+    assert goals >= 6, [(o["object_roll_deg"], o["roll_error_deg"], o["goal_rotation_deg"]) for o in outcomes]
     assert all(o["roll_error_deg"] < 5 for o in outcomes)
 
 
@@ -194,3 +203,18 @@ def test_render_command_writes_png(tmp_path):
                     "--elevation", "45", "--out", str(out)], check=True, capture_output=True)
     import cv2
     assert cv2.imread(str(out)).shape == (200, 200, 3)
+
+
+def test_greedy_controller_rules():
+    from services.sim_actor.actions import MAX_TURNS_IN_PLACE, greedy_action, must_rise, turns_after
+
+    q = [1.0, 0.9, 0.1, 0.0, 0.2]
+    assert greedy_action(q, None) == 0
+    assert greedy_action(q, 1) == 1                    # never straight back from turning -5
+    assert greedy_action(q, 0, MAX_TURNS_IN_PLACE) == 4  # enough turning in place: rise
+    assert greedy_action(q, None, 0, rise=True) == 4     # the steps left are needed for rising
+    assert must_rise(82, 100, 0.0) and not must_rise(81, 100, 0.0) and must_rise(99, 100, 85.0)
+    turns = 0
+    for action in (0, 0, 3, 1):
+        turns = turns_after(turns, action)
+    assert turns == 1

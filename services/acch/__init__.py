@@ -11,10 +11,12 @@ from .histogram import (DEFAULT_N_ANGLE_BINS, DEFAULT_N_COLORS, DEFAULT_RADIUS, 
                         acch_length, acch_reference, cross_color_part, disk_mask,
                         pair_colors, pair_index)
 from .palette import Palette, PaletteError
+from .rotation import harmonics, rotation_deg
 
 __all__ = [
     "DEFAULT_N_ANGLE_BINS", "DEFAULT_N_COLORS", "DEFAULT_RADIUS", "METRICS", "Palette",
     "PaletteError", "acch", "acch_length", "acch_reference", "chi2", "cross_color_part",
-    "disk_mask", "distance",
+    "disk_mask", "distance", "harmonics",
     "intersection", "l1", "nearest", "normalize_colors", "pair_colors", "pair_index", "pairwise",
+    "rotation_deg",
 ]

@@ -55,23 +55,15 @@ def _init(checkpoint_path: str, noise_deg: float) -> None:
 
     from .policy import GreedyPolicy
 
-    _worker["policy"] = GreedyPolicy(Path(checkpoint_path))
+    _worker["policy"] = GreedyPolicy.load(Path(checkpoint_path))
     _worker["env"] = AcchServoEnv(joint_noise_deg=noise_deg)
 
 
 def _episode(job: tuple[int, float, int]) -> dict:
+    from .policy import rollout
+
     index, roll, seed = job
-    env, policy = _worker["env"], _worker["policy"]
-    obs, info = env.reset(seed=seed, options={"object_roll_deg": roll})
-    steps = 0
-    while True:
-        obs, _, terminated, truncated, info = env.step(policy.action(obs))
-        steps += 1
-        if terminated or truncated:
-            break
-    return {"index": index, "object_roll_deg": roll, "final_roll_deg": info["gripper_roll_deg"],
-            "final_elevation_deg": info["gripper_elevation_deg"], "error_deg": info["roll_error_deg"],
-            "error_360_deg": info["roll_error_360_deg"], "outcome": info["outcome"], "steps": steps}
+    return {"index": index, **rollout(_worker["env"], _worker["policy"], roll, seed)}
 
 
 def evaluate(checkpoint_path: Path, rolls: list[float], workers: int, noise_deg: float, seed: int,
@@ -110,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.noise_deg) and args.noise_deg >= 0):
         raise UsageError(f"--noise-deg must be a number >= 0, got {args.noise_deg}")
     try:
-        policy = GreedyPolicy(args.checkpoint)   # fail here, not in every worker
+        policy = GreedyPolicy.load(args.checkpoint)   # fail here, not in every worker
     except CheckpointError as exc:
         raise UsageError(str(exc)) from None
     try:

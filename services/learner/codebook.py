@@ -2,18 +2,35 @@
 ACCH's"). The learner owns the codebook and grows it online; actors keep replicas from its
 broadcasts. Ids are append-only, so an id means the same state everywhere forever.
 
-Metric (``cross_l1``): the L1 distance between the ACCHs' cross-colour parts
+Metrics. ``cross_l1``: the L1 distance between the ACCHs' cross-colour parts
 (``services.acch.cross_color_part``: pairs of different colours, renormalised). Same-colour
 pairs mostly measure areas, which the joint noise changes through the camera's distance; the
-cross-colour pairs carry the orientation. Measured on this scene (median over noise draws,
-object roll 50): a change of gripper roll by 0 / 5 / 10 / 20 deg costs 0.073 / 0.12 / 0.17 /
-0.29 at elevation 0 and 0.038 / 0.068 / 0.10 / 0.18 at elevation 90, while the plain L1 of the
-whole ACCHs is flat (0.045 / 0.083 / 0.059 / 0.079 at elevation 0). Threshold: 0.12, about a
-5-10 deg change of roll; a new ACCH farther than that from every stored one becomes a state.
+cross-colour pairs carry the orientation. But not finely enough: over a grid of poses with
+joint noise, turning the gripper by 5 deg costs about as much L1 as the noise alone (0.11
+against 0.12 at elevation 85, 0.12 against 0.10 at elevation 0).
+
+``cross_l1_rot`` (default): that L1 plus 0.08 per degree of the rotation read between the two
+ACCHs (``services.acch.rotation``: the pooled phase of each pair's first angular harmonic).
+The rotation reads about 3.8 deg for 5 deg with the state's 10 bins, and its noise stays
+within 1.5 deg (p95), so it separates what the L1 cannot. Threshold 0.4: the joint noise
+alone scores about 0.12 + 0.08 x 0.5; 5 deg of roll about 0.11 + 0.08 x 3.8 = 0.41. On a
+random walk of 5,551 views (``bench``-style, all object rolls), the states hold views whose
+relative roll spreads by 1.5 deg (median; 1.2 deg for those near the top) with 1,306 states,
+against 2.2 deg (3.1 near the top) with 2,868 states for ``cross_l1`` at 0.12. Fewer states
+for the same coverage matter: the budget below fills later. A new ACCH farther than the
+threshold from every stored one becomes a state.
+
+Budget: the joint noise keeps producing ACCHs a little beyond the threshold from every stored
+one, so without a limit the codebook grows for ever (``cross_l1`` at 0.12: 16,627 states after
+2000 episodes, still about 8 more per episode; the default: about 4,700 after 2500 episodes,
+0.8 more per episode). Once it holds ``budget`` states it stops growing and every ACCH is
+matched to its nearest stored one, however far: the paper's rule for acting. The learner sends
+its threshold and budget with every codebook update, so replicas decide exactly as it does.
 
 Search: L1 of non-negative vectors is ``|a| + |b| - 2 sum min(a, b)``, and the sum needs only
 the query's non-zero bins, so the stored features are kept bin-major and the kernel walks the
-query's few hundred non-zeros across all states at once.
+query's few hundred non-zeros across all states at once. The rotation term is computed only
+for states whose L1 alone is below the best score found so far.
 """
 
 from __future__ import annotations
@@ -22,13 +39,17 @@ import numba
 import numpy as np
 
 from services.acch import cross_color_part
+from services.acch.rotation import _phasors
 
-DEFAULT_STATE_METRIC = "cross_l1"
-DEFAULT_STATE_THRESHOLD = 0.12
+METRICS = {"cross_l1": 0.0, "cross_l1_rot": 0.08}   # metric -> weight of the rotation (per deg)
+DEFAULT_STATE_METRIC = "cross_l1_rot"
+DEFAULT_STATE_THRESHOLD = 0.4
+DEFAULT_STATE_BUDGET = 8192
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
-def _nearest_l1(features_t, sums, size, idx, vals, q_sum):  # pragma: no cover - jitted
+def _nearest(features_t, sums, size, idx, vals, q_sum, h_re, h_im, q_re, q_im, weight):  # pragma: no cover
+    """Nearest stored state by L1 of the cross-colour parts plus ``weight`` x |rotation| (deg)."""
     overlap = np.zeros(size, dtype=np.float64)
     for j in range(idx.shape[0]):
         row = features_t[idx[j]]
@@ -36,12 +57,27 @@ def _nearest_l1(features_t, sums, size, idx, vals, q_sum):  # pragma: no cover -
         for k in range(size):
             p = row[k]
             overlap[k] += p if p < v else v
-    best, best_d = -1, np.inf
+    l1 = np.empty(size, dtype=np.float64)
+    first, first_d = -1, np.inf
     for k in range(size):
         d = q_sum + sums[k] - 2.0 * overlap[k]
+        l1[k] = d if d > 0.0 else 0.0
+        if d < first_d:
+            first_d, first = d, k
+    if weight == 0.0 or first < 0:
+        return first, max(first_d, 0.0)
+    best, best_d = -1, np.inf
+    for k in range(size):      # the rotation term only where the L1 alone is below the best score
+        if l1[k] >= best_d:
+            continue
+        re, im = 0.0, 0.0
+        for p in range(q_re.shape[0]):
+            re += h_re[k, p] * q_re[p] + h_im[k, p] * q_im[p]
+            im += h_re[k, p] * q_im[p] - h_im[k, p] * q_re[p]
+        d = l1[k] + weight * abs(np.degrees(np.arctan2(im, re)) / 2.0)
         if d < best_d:
             best_d, best = d, k
-    return best, max(best_d, 0.0)
+    return best, best_d
 
 
 class Codebook:
@@ -49,18 +85,25 @@ class Codebook:
 
     def __init__(self, n_bins: int, metric: str = DEFAULT_STATE_METRIC,
                  threshold: float = DEFAULT_STATE_THRESHOLD, acchs: np.ndarray | None = None,
-                 n_colors: int = 20, n_angle_bins: int = 10):
-        if metric != "cross_l1":
-            raise ValueError(f"codebook metric must be 'cross_l1', got {metric!r}")
+                 n_colors: int = 20, n_angle_bins: int = 10, budget: int = DEFAULT_STATE_BUDGET):
+        if metric not in METRICS:
+            raise ValueError(f"codebook metric must be one of {sorted(METRICS)}, got {metric!r}")
         self.n_bins = int(n_bins)
         self.metric = metric
         self.threshold = float(threshold)
+        if int(budget) < 1:
+            raise ValueError(f"codebook budget must be at least 1 state, got {budget!r}")
+        self.budget = int(budget)
         self.n_colors, self.n_angle_bins = n_colors, n_angle_bins
         n_features = cross_color_part(np.zeros(self.n_bins, np.float32), n_colors, n_angle_bins).shape[0]
         capacity = 64
         self._acchs = np.zeros((capacity, self.n_bins), dtype=np.float32)
         self._features_t = np.zeros((n_features, capacity), dtype=np.float32)
         self._sums = np.zeros(capacity, dtype=np.float64)
+        self.weight = METRICS[metric]
+        n_cross_pairs = n_features // n_angle_bins
+        self._h_re = np.zeros((capacity, n_cross_pairs), dtype=np.float64)
+        self._h_im = np.zeros((capacity, n_cross_pairs), dtype=np.float64)
         self.size = 0
         if acchs is not None and len(acchs):
             self.extend(0, acchs)
@@ -75,20 +118,41 @@ class Codebook:
     def features(self, acch: np.ndarray) -> np.ndarray:
         return cross_color_part(acch, self.n_colors, self.n_angle_bins)
 
+    def _harmonic(self, f: np.ndarray) -> np.ndarray:
+        return f.reshape(-1, self.n_angle_bins).astype(np.float64) @ _phasors(self.n_angle_bins, 1)
+
     def match(self, acch: np.ndarray) -> tuple[int, float]:
         """(id, distance) of the nearest stored ACCH; (-1, inf) when the codebook is empty."""
         if self.size == 0:
             return -1, float("inf")
         f = self.features(acch)
         idx = np.flatnonzero(f)
-        index, dist = _nearest_l1(self._features_t, self._sums, self.size, idx,
-                                  f[idx].astype(np.float32), float(f.sum(dtype=np.float64)))
+        h = self._harmonic(f) if self.weight else np.zeros(0, np.complex128)
+        index, dist = _nearest(self._features_t, self._sums, self.size, idx,
+                               f[idx].astype(np.float32), float(f.sum(dtype=np.float64)),
+                               self._h_re, self._h_im, h.real.copy(), h.imag.copy(), self.weight)
         return int(index), float(dist)
 
-    def lookup(self, acch: np.ndarray) -> int:
-        """The id of the stored ACCH within the threshold, or -1 for a new state."""
+    def set_rule(self, metric: str, threshold: float, budget: int) -> None:
+        """Adopt another codebook's matching rule (a replica follows its learner's)."""
+        if metric not in METRICS:
+            raise ValueError(f"codebook metric must be one of {sorted(METRICS)}, got {metric!r}")
+        self.metric, self.weight = metric, METRICS[metric]
+        self.threshold, self.budget = float(threshold), int(budget)
+
+    @property
+    def full(self) -> bool:
+        return self.size >= self.budget
+
+    def classify(self, acch: np.ndarray) -> tuple[int, int]:
+        """(state, nearest): state is the stored ACCH within the threshold (any distance once
+        full) or -1 for a new state; nearest is the closest stored one (-1 when empty)."""
         index, dist = self.match(acch)
-        return index if dist <= self.threshold else -1
+        return (index if dist <= self.threshold or self.full else -1), index
+
+    def lookup(self, acch: np.ndarray) -> int:
+        """The id of the stored ACCH within the threshold (any distance once full), or -1 for a new state."""
+        return self.classify(acch)[0]
 
     def add(self, acch: np.ndarray) -> int:
         if self.size == self._acchs.shape[0]:
@@ -98,23 +162,30 @@ class Codebook:
             grown[:, :self.size] = self._features_t[:, :self.size]
             self._features_t = grown
             self._sums = np.concatenate([self._sums, np.zeros(self.size)])
+            self._h_re = np.concatenate([self._h_re, np.zeros_like(self._h_re)])
+            self._h_im = np.concatenate([self._h_im, np.zeros_like(self._h_im)])
         f = self.features(acch)
         self._acchs[self.size] = acch
         self._features_t[:, self.size] = f
         self._sums[self.size] = float(f.sum(dtype=np.float64))
+        h = self._harmonic(f)
+        self._h_re[self.size], self._h_im[self.size] = h.real, h.imag
         self.size += 1
         return self.size - 1
 
-    def lookup_or_add(self, acch: np.ndarray) -> tuple[int, bool]:
-        """(id, added): the matching state, or a new one made from this ACCH."""
-        index = self.lookup(acch)
+    def lookup_or_add(self, acch: np.ndarray) -> tuple[int, int]:
+        """(id, nearest): the matching state and nearest = -1, or a new state made from this
+        ACCH and the id of the stored state nearest to it (-1 for the very first)."""
+        index, nearest = self.classify(acch)
         if index >= 0:
-            return index, False
-        return self.add(acch), True
+            return index, -1
+        return self.add(acch), nearest
 
     def extend(self, first_id: int, acchs: np.ndarray) -> bool:
         """Apply a broadcast delta (or full set). False when it does not follow on (a gap)."""
         acchs = np.asarray(acchs, dtype=np.float32)
+        if first_id + acchs.shape[0] > self.budget:
+            raise ValueError(f"codebook rows up to {first_id + acchs.shape[0]} exceed the budget of {self.budget} states")
         if acchs.ndim != 2 or acchs.shape[1] != self.n_bins:
             raise ValueError(f"codebook rows must have {self.n_bins} bins, got shape {acchs.shape}")
         if first_id > self.size:

@@ -25,7 +25,8 @@ from services.lifecycle import stop_on_signals
 from services.session import Inbox, add_session_arguments, open_session
 
 from . import checkpoint
-from .core import LearnerSettings, TabularLearner
+from .core import DYNA_STEP_COST, LearnerSettings, TabularLearner
+from .model import TransitionModel
 
 
 class LearnerConfig(BaseModel):
@@ -35,18 +36,25 @@ class LearnerConfig(BaseModel):
     broadcast_hz: float = Field(20.0, gt=0, le=1000)
     status_hz: float = Field(2.0, gt=0, le=100)
     checkpoint_every_s: float = Field(30.0, gt=0)
+    plan_hz: float = Field(5.0, gt=0, le=100, description="dyna: planning rounds per second at most")
     learning: LearnerSettings = LearnerSettings()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="folder for checkpoints")
     parser.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.msgpack")
-    parser.add_argument("--algo", choices=["q", "mc"], default="q", help="q: Q-learning, mc: Monte Carlo")
+    parser.add_argument("--algo", choices=["dyna", "q", "mc"], default="dyna",
+                        help="dyna: Q-learning plus planning on a learned model (default); "
+                             "q: Q-learning, mc: Monte Carlo (the paper's baselines)")
     parser.add_argument("--alpha", type=float, default=LearnerSettings().alpha)
     parser.add_argument("--gamma", type=float, default=LearnerSettings().gamma)
+    parser.add_argument("--step-cost", type=float, default=None,
+                        help=f"subtracted from every reward (default {DYNA_STEP_COST} for dyna, 0 for q and mc)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the Q initialisation")
     parser.add_argument("--state-threshold", type=float, default=LearnerSettings().state_threshold,
                         help="L1 distance beyond which an ACCH becomes a new state")
+    parser.add_argument("--state-budget", type=int, default=LearnerSettings().state_budget,
+                        help="most states; past it every ACCH is matched to its nearest state")
     parser.add_argument("--broadcast-hz", type=float, default=20.0, help="Q-table broadcasts per second")
     parser.add_argument("--checkpoint-every", type=float, default=30.0, metavar="S",
                         help="seconds between checkpoints (and one on SIGTERM/SIGINT)")
@@ -59,7 +67,9 @@ def config_from_args(args: argparse.Namespace) -> LearnerConfig:
             out=args.out, resume=args.resume, broadcast_hz=args.broadcast_hz,
             checkpoint_every_s=args.checkpoint_every,
             learning=LearnerSettings(algo=args.algo, alpha=args.alpha, gamma=args.gamma,
-                                     seed=args.seed, state_threshold=args.state_threshold))
+                                     step_cost=args.step_cost, seed=args.seed,
+                                     state_threshold=args.state_threshold,
+                                     state_budget=args.state_budget))
     except ValidationError as exc:
         first = exc.errors()[0]
         raise UsageError(f"{'.'.join(map(str, first['loc']))}: {first['msg']}") from None
@@ -98,9 +108,13 @@ class LearnerService:
         """Compile the JIT kernels before the first batch arrives, not while actors wait."""
         from .codebook import Codebook
 
-        probe = Codebook(self.learner.codebook.n_bins, self.config.learning.state_metric)
+        probe = Codebook(self.learner.codebook.n_bins, "cross_l1_rot")
         probe.add(np.zeros(probe.n_bins, np.float32))
         probe.match(np.zeros(probe.n_bins, np.float32))
+        model = TransitionModel()
+        model.add(np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1), np.zeros(1, np.int64),
+                  np.zeros(1, bool))
+        model.plan(np.zeros((1, 5)), np.zeros((1, 5), np.int64), 0.9, 1, 1.0)
 
     # -- checkpoints ----------------------------------------------------------------------
     def _resume(self) -> None:
@@ -112,9 +126,13 @@ class LearnerService:
             raise UsageError(f"cannot resume: checkpoint {self.path} was trained with --algo "
                              f"{meta.get('settings', {}).get('algo')}, not {self.config.learning.algo}")
         learner = self.learner
-        learner.codebook.extend(0, arrays["codebook"])
-        learner.q = arrays["q"].astype(np.float64)
-        learner.visits = arrays["visits"].astype(np.int64)
+        try:
+            learner.codebook.extend(0, arrays["codebook"])
+            learner.load_tables(arrays["q"].astype(np.float64), arrays["visits"].astype(np.int64))
+            if learner.model is not None:
+                learner.model.load(arrays)
+        except (KeyError, ValueError) as exc:
+            raise UsageError(f"cannot resume from {self.path}: it does not fit these settings ({exc})") from None
         learner.rng = np.random.default_rng([self.config.learning.seed, int(meta["version"])])
         counters = meta["counters"]
         learner.transitions_applied = counters["transitions_applied"]
@@ -139,9 +157,11 @@ class LearnerService:
             "palette": self.palette,
         }
         self.config.out.mkdir(parents=True, exist_ok=True)
-        return checkpoint.save(self.path, {"codebook": learner.codebook.acchs.copy(),
-                                           "q": learner.q.astype(np.float32),
-                                           "visits": learner.visits}, meta)
+        arrays = {"codebook": learner.codebook.acchs.copy(), "q": learner.q.astype(np.float32),
+                  "visits": learner.visits.copy()}
+        if learner.model is not None:
+            arrays.update(learner.model.arrays())
+        return checkpoint.save(self.path, arrays, meta)
 
     def counters(self) -> dict:
         learner = self.learner
@@ -169,8 +189,10 @@ class LearnerService:
 
     def codebook_message(self, first_id: int = 0) -> CodebookUpdate:
         acchs = self.learner.codebook.acchs
+        codebook = self.learner.codebook
         return CodebookUpdate(run_id=self.run_id, first_id=first_id, acchs=acchs[first_id:].copy(),
-                              total=len(acchs))
+                              total=len(acchs), metric=codebook.metric, threshold=codebook.threshold,
+                              budget=codebook.budget)
 
     def status_message(self) -> LearnerStatus:
         now = time.time()
@@ -201,12 +223,15 @@ class LearnerService:
         token = session.liveliness().declare_token(keys.alive(run, "learner", "0"))
         self.snapshot_bytes = encode(self.qtable_message())
         period = 1.0 / self.config.broadcast_hz
-        last_broadcast = last_status = time.time()
+        last_broadcast = last_status = last_plan = time.time()
         last_checkpoint = time.time()
         try:
             while not self.stop_requested:
                 self._drain(inbox, timeout=0.005)
                 now = time.time()
+                if self.learner.changed and now - last_plan >= 1.0 / self.config.plan_hz:
+                    self.learner.plan()
+                    last_plan = now
                 if self.learner.changed and now - last_broadcast >= period:
                     self._broadcast(pub_q, pub_codebook)
                     last_broadcast = now
@@ -222,6 +247,7 @@ class LearnerService:
                 if self._drain(inbox, timeout=0.05):
                     quiet_since = time.time()
             if self.learner.changed:
+                self.learner.plan()
                 self._broadcast(pub_q, pub_codebook)
             pub_status.put(encode(self.status_message()))
             self.save_checkpoint()

@@ -25,7 +25,8 @@ from protocol.messages import (CodebookUpdate, EpisodeSummary, QTableSnapshot, T
                                decode_counted, encode)
 from services.errors import UsageError
 from services.lifecycle import stop_on_signals
-from services.learner.codebook import DEFAULT_STATE_METRIC, DEFAULT_STATE_THRESHOLD, Codebook
+from services.learner.codebook import DEFAULT_STATE_METRIC, Codebook
+from services.sim_actor.actions import greedy_action, must_rise, turns_after
 from services.session import Inbox, add_session_arguments, open_session
 
 FLUSH_SECONDS = 0.05
@@ -43,7 +44,6 @@ class ActorConfig(BaseModel):
     epsilon_episodes: int = Field(200, ge=1)
     batch_size: int = Field(64, ge=1, le=4096)
     joint_noise_deg: float = Field(0.5, ge=0)
-    state_threshold: float = Field(DEFAULT_STATE_THRESHOLD, gt=0)
     snapshot_timeout_s: float = Field(5.0, gt=0)
 
     @model_validator(mode="after")
@@ -72,14 +72,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--epsilon-episodes", type=int, default=200)
     parser.add_argument("--batch-size", type=int, default=64, help="transitions per message (flushed within 50 ms anyway)")
     parser.add_argument("--noise-deg", type=float, default=0.5, dest="joint_noise_deg", help="joint noise sigma")
-    parser.add_argument("--state-threshold", type=float, default=DEFAULT_STATE_THRESHOLD)
     add_session_arguments(parser)
 
 
 def config_from_args(args: argparse.Namespace) -> ActorConfig:
     fields = {k: getattr(args, k) for k in ("actor_index", "n_actors", "episodes", "seed", "epsilon_start",
                                              "epsilon_end", "epsilon_episodes", "batch_size",
-                                             "joint_noise_deg", "state_threshold")}
+                                             "joint_noise_deg")}
     fields["actor_id"] = args.actor_id if args.actor_id is not None else str(args.actor_index)
     try:
         return ActorConfig(**fields)
@@ -90,11 +89,14 @@ def config_from_args(args: argparse.Namespace) -> ActorConfig:
 
 
 class Replica:
-    """The actor's copy of the codebook and Q-table, kept current from the broadcasts."""
+    """The actor's copy of the codebook and Q-table, kept current from the broadcasts.
 
-    def __init__(self, run_id: str, n_bins: int, threshold: float):
+    The codebook's threshold and budget come with every update, so an actor matches ACCHs to
+    states exactly as the learner does (and, once the codebook is full, sends no new ACCHs)."""
+
+    def __init__(self, run_id: str, n_bins: int):
         self.run_id = run_id
-        self.codebook = Codebook(n_bins, DEFAULT_STATE_METRIC, threshold)
+        self.codebook = Codebook(n_bins, DEFAULT_STATE_METRIC)
         self.q = np.zeros((0, 5), dtype=np.float32)
         self.version = 0
         self.rejected: Counter = Counter()
@@ -107,6 +109,11 @@ class Replica:
         if update.acchs.shape[0] and update.acchs.shape[1] != self.codebook.n_bins:
             self.rejected["bins"] += 1
             return
+        try:
+            self.codebook.set_rule(update.metric, update.threshold, update.budget)
+        except ValueError:
+            self.rejected["metric"] += 1
+            return
         if not self.codebook.extend(update.first_id, update.acchs):
             self.needs_codebook = True   # missed a delta: ask for the full set
 
@@ -115,8 +122,9 @@ class Replica:
         if snapshot is not None and snapshot.version > self.version:
             self.q, self.version = snapshot.q, snapshot.version
 
-    def state_id(self, acch: np.ndarray) -> int:
-        return self.codebook.lookup(acch)
+    def state_id(self, acch: np.ndarray) -> tuple[int, int]:
+        """(state, nearest): the state id or -1 for a new state, and the nearest stored state."""
+        return self.codebook.classify(acch)
 
     def q_values(self, state: int) -> np.ndarray | None:
         return self.q[state] if 0 <= state < self.q.shape[0] else None
@@ -179,7 +187,7 @@ class Actor:
         self.run_id = run_id
         self.env = env or AcchServoEnv(joint_noise_deg=config.joint_noise_deg)
         self.rng = np.random.default_rng([config.seed, config.actor_index])
-        self.replica = Replica(run_id, self.env.observation_space.shape[0], config.state_threshold)
+        self.replica = Replica(run_id, self.env.observation_space.shape[0])
         self.batches = BatchBuilder(run_id, config.actor_id, uuid.uuid4().hex[:12])
         self.transitions_sent = 0
         self.episodes_done = 0
@@ -187,11 +195,14 @@ class Actor:
         self.publish = None   # set by run(): callable(batch bytes)
 
     # -- the loop -------------------------------------------------------------------------
-    def choose(self, state: int, epsilon: float) -> int:
+    def choose(self, state: int, epsilon: float, previous: int | None = None, turns_in_place: int = 0,
+               rise: bool = False) -> int:
+        """Epsilon-greedy on the Q-values of ``state`` (for a new state: of its nearest one);
+        the greedy choice follows the controller's rules (actions.greedy_action)."""
         q = self.replica.q_values(state)
         if q is None or self.rng.random() < epsilon:
             return int(self.rng.integers(5))
-        return int(np.argmax(q))
+        return greedy_action(q, previous, turns_in_place, rise)
 
     def flush(self) -> None:
         batch = self.batches.take()
@@ -204,22 +215,25 @@ class Actor:
         env, replica, batches = self.env, self.replica, self.batches
         epsilon = self.config.epsilon(episode_id)
         obs, info = env.reset(seed=int(self.rng.integers(2**31)), options={"object_roll_deg": object_roll})
-        state = replica.state_id(obs)
+        state, nearest = replica.state_id(obs)
         looked_up_at = replica.codebook.size   # the codebook size that lookup searched
         total, t0, steps = 0.0, time.perf_counter(), 0
         terminated = truncated = False
+        action, turns = None, 0
         while not (terminated or truncated) and not self.stop_requested:
             poll()
             if state < 0 and replica.codebook.size > looked_up_at:
-                state = replica.state_id(obs)    # the learner added states meanwhile
-            action = self.choose(state, epsilon)
+                state, nearest = replica.state_id(obs)    # the learner added states meanwhile
+            rise = must_rise(steps, env.max_steps, info["commanded_elevation_deg"])
+            action = self.choose(state if state >= 0 else nearest, epsilon, action, turns, rise)
+            turns = turns_after(turns, action)
             version = replica.version
             next_obs, reward, terminated, truncated, info = env.step(action)
-            next_state = replica.state_id(next_obs)
+            next_state, next_nearest = replica.state_id(next_obs)
             looked_up_at = replica.codebook.size
             batches.add(episode_id, steps, batches.ref(state, obs), action, reward,
                         batches.ref(next_state, next_obs), terminated, truncated, version)
-            obs, state = next_obs, next_state
+            obs, state, nearest = next_obs, next_state, next_nearest
             total += reward
             steps += 1
             if batches.due(self.config.batch_size):

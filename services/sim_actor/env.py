@@ -15,9 +15,10 @@ noisy joints put it.
 
 An episode starts at elevation 0, roll 0 (as in the paper's tests) with the pack at
 ``options["object_roll_deg"]`` (uniform in [0, 360) when not given). It terminates when the
-elevation reaches 90: **goal** when the final image's ACCH lies within ``goal_threshold`` of
-the goal ACCH (rendered noise-free at elevation 90, gripper roll = object roll), else **crash**.
-The reward is judged from the image alone. Truncation after ``max_steps``.
+elevation reaches 90: **goal** when the final image is turned by at most ``goal_tolerance_deg``
+against the goal image (rendered noise-free at elevation 90, gripper roll = object roll), as
+read from the two images' ACCHs, else **crash**. The reward is judged from the images alone.
+Truncation after ``max_steps``.
 
 The half-turn symmetry: seen from above, gripper roll r and r + 180 give the same image turned
 by half a turn, whose ACCHs are identical, and a parallel gripper grasps the box equally well at
@@ -34,19 +35,18 @@ import gymnasium as gym
 import numpy as np
 
 from services.acch import (DEFAULT_RADIUS, acch, acch_length, cross_color_part, disk_mask,
-                           distance)
+                           distance, rotation_deg)
 
+from .actions import ACTIONS_DEG, N_ACTIONS  # noqa: F401 (re-exported)
 from .palette_cache import scene_palette
 from .physics import DEFAULT_CAMERA_DISTANCE_M, KatanaPhysics
 
-ACTIONS_DEG = ((0.0, 5.0), (0.0, -5.0), (5.0, 0.0), (5.0, 5.0), (5.0, -5.0))
-N_ACTIONS = len(ACTIONS_DEG)
 GOAL_ELEVATION_DEG = 90.0
 
 # Defaults, with the reasons in docs/calibration.md and the README.
 DEFAULT_JOINT_NOISE_DEG = 0.5
 DEFAULT_MAX_STEPS = 100
-DEFAULT_GOAL_THRESHOLD = 0.08
+DEFAULT_GOAL_TOLERANCE_DEG = 2.5
 
 
 @dataclass(frozen=True)
@@ -54,13 +54,16 @@ class GoalCheck:
     """How the final image is compared with the goal image (docs/calibration.md).
 
     A finer ACCH than the state's (36 angle bins of 5 deg, radius 12 px) over the camera's
-    disk, compared by the L1 distance of the cross-colour parts (``cross_color_part``): those
-    pairs carry the orientation, while same-colour pairs mostly measure areas, which the joint
-    noise changes through the camera's distance. Judged from the image alone.
+    disk. Goal: the rotation read from the two ACCHs' angular harmonics
+    (``services.acch.rotation_deg``) is at most ``tolerance_deg``, and the L1 distance of their
+    cross-colour parts is at most ``max_distance`` (the same view, not another face turned
+    into line). A tolerance of 2.5 deg, half a roll step, makes exactly one reachable gripper
+    roll a goal for almost every object roll: the nearest one.
     """
     radius: float = 12.0
     n_angle_bins: int = 36
-    threshold: float = DEFAULT_GOAL_THRESHOLD
+    tolerance_deg: float = DEFAULT_GOAL_TOLERANCE_DEG
+    max_distance: float = 0.15
 
 
 def roll_error_deg(gripper_roll_deg: float, object_roll_deg: float, period: float = 180.0) -> float:
@@ -85,7 +88,7 @@ class AcchServoEnv(gym.Env):
     def __init__(self, render_mode: str | None = None,
                  joint_noise_deg: float = DEFAULT_JOINT_NOISE_DEG,
                  max_steps: int = DEFAULT_MAX_STEPS,
-                 goal_threshold: float = DEFAULT_GOAL_THRESHOLD,
+                 goal_tolerance_deg: float = DEFAULT_GOAL_TOLERANCE_DEG,
                  rewards: Rewards | None = None,
                  camera_distance_m: float = DEFAULT_CAMERA_DISTANCE_M,
                  n_colors: int = 20, n_angle_bins: int = 10, radius: float = DEFAULT_RADIUS):
@@ -95,12 +98,12 @@ class AcchServoEnv(gym.Env):
             raise ValueError(f"joint_noise_deg must be a finite number >= 0, got {joint_noise_deg!r}")
         if not (isinstance(max_steps, (int, np.integer)) and max_steps >= 1):
             raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
-        if not (math.isfinite(goal_threshold) and goal_threshold > 0):
-            raise ValueError(f"goal_threshold must be a positive number, got {goal_threshold!r}")
+        if not (math.isfinite(goal_tolerance_deg) and 0 < goal_tolerance_deg <= 90):
+            raise ValueError(f"goal_tolerance_deg must be a number of degrees in (0, 90], got {goal_tolerance_deg!r}")
         self.render_mode = render_mode
         self.joint_noise_deg = float(joint_noise_deg)
         self.max_steps = int(max_steps)
-        self.goal_check = GoalCheck(threshold=float(goal_threshold))
+        self.goal_check = GoalCheck(tolerance_deg=float(goal_tolerance_deg))
         self.rewards = rewards or Rewards()
         self.n_colors, self.n_angle_bins, self.radius = n_colors, n_angle_bins, radius
         self.physics = KatanaPhysics(camera_distance_m=camera_distance_m)
@@ -123,14 +126,19 @@ class AcchServoEnv(gym.Env):
         return acch(self.palette.labels(rgb), self.n_colors, self.n_angle_bins, self.radius, self.mask)
 
     def goal_features(self, rgb: np.ndarray) -> np.ndarray:
-        """What the goal check compares: the cross-colour part of a finer ACCH."""
+        """What the goal check compares: a finer ACCH of the camera's disk."""
         check = self.goal_check
-        fine = acch(self.palette.labels(rgb), self.n_colors, check.n_angle_bins, check.radius, self.mask)
-        return cross_color_part(fine, self.n_colors, check.n_angle_bins)
+        return acch(self.palette.labels(rgb), self.n_colors, check.n_angle_bins, check.radius, self.mask)
 
-    def goal_distance(self, rgb: np.ndarray, object_roll_deg: float) -> float:
-        """Distance of an image from the goal image of this object roll (0: identical)."""
-        return distance(self.goal_features(rgb), self._goal_of(object_roll_deg), "l1")
+    def goal_comparison(self, rgb: np.ndarray, object_roll_deg: float) -> tuple[float, float]:
+        """(rotation in deg, cross-colour L1 distance) of an image against the goal image."""
+        n, bins = self.n_colors, self.goal_check.n_angle_bins
+        mine, goal = self.goal_features(rgb), self._goal_of(object_roll_deg)
+        return (rotation_deg(mine, goal, n, bins),
+                distance(cross_color_part(mine, n, bins), cross_color_part(goal, n, bins), "l1"))
+
+    def is_goal(self, rotation: float, dist: float) -> bool:
+        return abs(rotation) <= self.goal_check.tolerance_deg and dist <= self.goal_check.max_distance
 
     def _move(self, noise: bool) -> np.ndarray:
         joints = self.physics.inverse_kinematics(self.elevation_deg, self.roll_deg)
@@ -194,18 +202,18 @@ class AcchServoEnv(gym.Env):
         self.steps += 1
         obs = self._move(noise=True)
         terminated = self.elevation_deg >= GOAL_ELEVATION_DEG
-        goal_distance = None
+        comparison = None
         outcome = None
         reward = self.rewards.intermediate
         if terminated:
-            goal_distance = self.goal_distance(self._image, self.object_roll_deg)
-            outcome = "goal" if goal_distance <= self.goal_check.threshold else "crash"
+            comparison = self.goal_comparison(self._image, self.object_roll_deg)
+            outcome = "goal" if self.is_goal(*comparison) else "crash"
             reward = self.rewards.goal if outcome == "goal" else self.rewards.crash
         truncated = not terminated and self.steps >= self.max_steps
         if truncated:
             outcome = "timeout"
         reward -= self.rewards.step_cost
-        return obs, float(reward), terminated, truncated, self._info(outcome, goal_distance)
+        return obs, float(reward), terminated, truncated, self._info(outcome, comparison)
 
     def render(self):
         if self.render_mode == "rgb_array":
@@ -215,7 +223,7 @@ class AcchServoEnv(gym.Env):
     def close(self):
         self.physics.close()
 
-    def _info(self, outcome: str | None, goal_distance: float | None) -> dict:
+    def _info(self, outcome: str | None, comparison: tuple[float, float] | None) -> dict:
         achieved = self.physics.achieved_pose()
         return {
             "gripper_elevation_deg": achieved.gripper_elevation_deg,
@@ -226,7 +234,8 @@ class AcchServoEnv(gym.Env):
             "roll_error_deg": roll_error_deg(achieved.gripper_roll_deg, self.object_roll_deg),
             "roll_error_360_deg": roll_error_deg(achieved.gripper_roll_deg, self.object_roll_deg, 360.0),
             "off_axis_m": achieved.off_axis_m,
-            "goal_distance": goal_distance,
+            "goal_rotation_deg": None if comparison is None else comparison[0],
+            "goal_distance": None if comparison is None else comparison[1],
             "outcome": outcome,
             "steps": self.steps,
         }
