@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def run_one(job: tuple[str, int, int, int, int]) -> dict:
     algo, seed, total_steps, every, n_rolls, extra, out = job
-    from protocol.messages import decode
+    from in_process import connect
     from services.evaluation.policy import GreedyPolicy, rollout
     from services.learner.core import LearnerSettings, TabularLearner
     from services.sim_actor.actor import Actor, ActorConfig
@@ -40,16 +40,7 @@ def run_one(job: tuple[str, int, int, int, int]) -> dict:
     learner = TabularLearner(settings)
     actor = Actor(ActorConfig(seed=seed), f"curve-{algo}-{seed}")
     replica = actor.replica
-    book = learner.codebook
-    replica.codebook.set_rule(book.metric, book.threshold, book.budget)
-
-    def publish(payload: bytes) -> None:
-        learner.apply(decode(payload))
-        learner.plan()
-        learner.changed = False
-        replica.codebook.extend(replica.codebook.size, learner.codebook.acchs[replica.codebook.size:])
-        replica.q, replica.version = learner.q.astype(np.float32), replica.version + 1
-    actor.publish = publish
+    connect(learner, actor)
 
     eval_env = AcchServoEnv()
     # held out (never trained on: actors train on whole degrees), spread over 0..360 and over

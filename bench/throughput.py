@@ -29,6 +29,8 @@ from protocol.messages import (EpisodeSummary, LearnerStatus, QTableSnapshot, Tr
                                decode, encode)
 from services import processes  # noqa: E402
 
+from in_process import connect  # noqa: E402
+
 RANDOM = ["--epsilon-start", "1", "--epsilon-end", "1"]
 
 
@@ -40,18 +42,7 @@ def in_process_steps_per_s(seconds: float) -> float:
 
     learner = TabularLearner(LearnerSettings())
     actor = Actor(ActorConfig(epsilon_start=1.0, epsilon_end=1.0), "bench")
-    replica = actor.replica
-
-    book = learner.codebook
-    replica.codebook.set_rule(book.metric, book.threshold, book.budget)
-
-    def publish(payload: bytes) -> None:
-        learner.apply(decode(payload))
-        learner.plan()
-        learner.changed = False
-        replica.codebook.extend(replica.codebook.size, learner.codebook.acchs[replica.codebook.size:])
-        replica.q, replica.version = learner.q.astype(np.float32), replica.version + 1
-    actor.publish = publish
+    connect(learner, actor)
     steps, episode = 0, 0
     actor.episode(0, 0.0, lambda: None)   # warm-up
     t0 = time.perf_counter()

@@ -3,15 +3,7 @@
 Observation: the ACCH (float32, 2100 bins) of the gripper camera's 200x200 image. The arm's
 pose is (gripper elevation, gripper roll); each action changes it, inverse kinematics gives the
 joint angles, Gaussian noise is added to every joint, and the camera renders from where the
-noisy joints put it.
-
-| action | dElevation | dRoll | note                         |
-| ------ | ---------- | ----- | ---------------------------- |
-| 0      | 0          | +5    | turn in place                |
-| 1      | 0          | -5    | turn in place                |
-| 2      | +5         | 0     | the paper's "action 3": rise |
-| 3      | +5         | +5    | rise and turn                |
-| 4      | +5         | -5    | rise and turn                |
+noisy joints put it. The five actions: the table in ``actions.py``.
 
 An episode starts at elevation 0, roll 0 (as in the paper's tests) with the pack at
 ``options["object_roll_deg"]`` (uniform in [0, 360) when not given). It terminates when the
