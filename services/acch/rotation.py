@@ -28,22 +28,31 @@ def _phasors(n_angle_bins: int, k: int) -> np.ndarray:
     return np.exp(1j * 2.0 * np.pi * k * (np.arange(n_angle_bins) + 0.5) / n_angle_bins)
 
 
-def harmonics(hist: np.ndarray, n_colors: int, n_angle_bins: int, k: int = 1) -> np.ndarray:
-    """The k-th angular harmonic of every cross-colour pair (complex, one per pair)."""
-    part = cross_color_part(hist, n_colors, n_angle_bins)
-    part = part.reshape(*part.shape[:-1], -1, n_angle_bins).astype(np.float64)
+def part_harmonics(part: np.ndarray, n_angle_bins: int, k: int = 1) -> np.ndarray:
+    """The k-th angular harmonic of every pair of a cross-colour part (``cross_color_part``)."""
+    part = np.asarray(part).reshape(*np.shape(part)[:-1], -1, n_angle_bins).astype(np.float64)
     return part @ _phasors(n_angle_bins, k)
+
+
+def harmonics(hist: np.ndarray, n_colors: int, n_angle_bins: int, k: int = 1) -> np.ndarray:
+    """The k-th angular harmonic of every cross-colour pair of an ACCH (complex, one per pair)."""
+    return part_harmonics(cross_color_part(hist, n_colors, n_angle_bins), n_angle_bins, k)
 
 
 def rotation_deg(a: np.ndarray, b: np.ndarray, n_colors: int, n_angle_bins: int) -> float:
     """The rotation of view ``a`` against view ``b`` in degrees, in (-90, 90].
 
     Only relative: 0 for a view and itself; the sign follows the image's angle convention."""
-    coarse = math.degrees(np.angle(np.vdot(harmonics(b, n_colors, n_angle_bins, 1),
-                                           harmonics(a, n_colors, n_angle_bins, 1)))) / 2.0
+    part_a = cross_color_part(a, n_colors, n_angle_bins)
+    part_b = cross_color_part(b, n_colors, n_angle_bins)
+
+    def phase_deg(k: int) -> float:
+        return math.degrees(np.angle(np.vdot(part_harmonics(part_b, n_angle_bins, k),
+                                             part_harmonics(part_a, n_angle_bins, k))))
+
+    coarse = phase_deg(1) / 2.0
     if n_angle_bins < 20:
         return coarse
-    fine = math.degrees(np.angle(np.vdot(harmonics(b, n_colors, n_angle_bins, 2),
-                                         harmonics(a, n_colors, n_angle_bins, 2)))) / 4.0
+    fine = phase_deg(2) / 4.0
     best = min((fine + 90.0 * m for m in (-2, -1, 0, 1, 2)), key=lambda f: abs(f - coarse))
     return float((best + 90.0) % 180.0 - 90.0)

@@ -25,7 +25,7 @@ one, so without a limit the codebook grows for ever (``cross_l1`` at 0.12: 16,62
 2000 episodes, still about 8 more per episode; the default: about 4,700 after 2500 episodes,
 0.8 more per episode). Once it holds ``budget`` states it stops growing and every ACCH is
 matched to its nearest stored one, however far: the paper's rule for acting. The learner sends
-its threshold and budget with every codebook update, so replicas decide exactly as it does.
+its metric, threshold and budget with every codebook update, so replicas decide exactly as it does.
 
 Search: L1 of non-negative vectors is ``|a| + |b| - 2 sum min(a, b)``, and the sum needs only
 the query's non-zero bins, so the stored features are kept bin-major and the kernel walks the
@@ -39,7 +39,7 @@ import numba
 import numpy as np
 
 from services.acch import cross_color_part
-from services.acch.rotation import _phasors
+from services.acch.rotation import part_harmonics
 
 METRICS = {"cross_l1": 0.0, "cross_l1_rot": 0.08}   # metric -> weight of the rotation (per deg)
 DEFAULT_STATE_METRIC = "cross_l1_rot"
@@ -86,21 +86,14 @@ class Codebook:
     def __init__(self, n_bins: int, metric: str = DEFAULT_STATE_METRIC,
                  threshold: float = DEFAULT_STATE_THRESHOLD, acchs: np.ndarray | None = None,
                  n_colors: int = 20, n_angle_bins: int = 10, budget: int = DEFAULT_STATE_BUDGET):
-        if metric not in METRICS:
-            raise ValueError(f"codebook metric must be one of {sorted(METRICS)}, got {metric!r}")
+        self.set_rule(metric, threshold, budget)
         self.n_bins = int(n_bins)
-        self.metric = metric
-        self.threshold = float(threshold)
-        if int(budget) < 1:
-            raise ValueError(f"codebook budget must be at least 1 state, got {budget!r}")
-        self.budget = int(budget)
         self.n_colors, self.n_angle_bins = n_colors, n_angle_bins
         n_features = cross_color_part(np.zeros(self.n_bins, np.float32), n_colors, n_angle_bins).shape[0]
         capacity = 64
         self._acchs = np.zeros((capacity, self.n_bins), dtype=np.float32)
         self._features_t = np.zeros((n_features, capacity), dtype=np.float32)
         self._sums = np.zeros(capacity, dtype=np.float64)
-        self.weight = METRICS[metric]
         n_cross_pairs = n_features // n_angle_bins
         self._h_re = np.zeros((capacity, n_cross_pairs), dtype=np.float64)
         self._h_im = np.zeros((capacity, n_cross_pairs), dtype=np.float64)
@@ -118,25 +111,24 @@ class Codebook:
     def features(self, acch: np.ndarray) -> np.ndarray:
         return cross_color_part(acch, self.n_colors, self.n_angle_bins)
 
-    def _harmonic(self, f: np.ndarray) -> np.ndarray:
-        return f.reshape(-1, self.n_angle_bins).astype(np.float64) @ _phasors(self.n_angle_bins, 1)
-
     def match(self, acch: np.ndarray) -> tuple[int, float]:
         """(id, distance) of the nearest stored ACCH; (-1, inf) when the codebook is empty."""
         if self.size == 0:
             return -1, float("inf")
         f = self.features(acch)
         idx = np.flatnonzero(f)
-        h = self._harmonic(f) if self.weight else np.zeros(0, np.complex128)
+        h = part_harmonics(f, self.n_angle_bins) if self.weight else np.zeros(0, np.complex128)
         index, dist = _nearest(self._features_t, self._sums, self.size, idx,
                                f[idx].astype(np.float32), float(f.sum(dtype=np.float64)),
                                self._h_re, self._h_im, h.real.copy(), h.imag.copy(), self.weight)
         return int(index), float(dist)
 
     def set_rule(self, metric: str, threshold: float, budget: int) -> None:
-        """Adopt another codebook's matching rule (a replica follows its learner's)."""
+        """The matching rule; a replica adopts its learner's from every update."""
         if metric not in METRICS:
             raise ValueError(f"codebook metric must be one of {sorted(METRICS)}, got {metric!r}")
+        if int(budget) < 1:
+            raise ValueError(f"codebook budget must be at least 1 state, got {budget!r}")
         self.metric, self.weight = metric, METRICS[metric]
         self.threshold, self.budget = float(threshold), int(budget)
 
@@ -168,7 +160,7 @@ class Codebook:
         self._acchs[self.size] = acch
         self._features_t[:, self.size] = f
         self._sums[self.size] = float(f.sum(dtype=np.float64))
-        h = self._harmonic(f)
+        h = part_harmonics(f, self.n_angle_bins)
         self._h_re[self.size], self._h_im[self.size] = h.real, h.imag
         self.size += 1
         return self.size - 1

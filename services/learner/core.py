@@ -65,7 +65,6 @@ class TabularLearner:
         self._q = np.zeros((64, N_ACTIONS), dtype=np.float64)        # grown by doubling
         self._visits = np.zeros((64, N_ACTIONS), dtype=np.int64)
         self.model = TransitionModel() if settings.algo == "dyna" else None
-        self.plan_sweeps_done = 0
         self.rng = np.random.default_rng(settings.seed)
         self.transitions_applied = 0
         self.applied_per_actor: dict[str, int] = defaultdict(int)
@@ -207,7 +206,6 @@ class TabularLearner:
             return 0
         sweeps, _ = self.model.plan(self._q, self._visits, self.settings.gamma,
                                     self.settings.plan_sweeps, self.settings.plan_tol)
-        self.plan_sweeps_done += sweeps
         return sweeps
 
     def drop_actor_episode(self, actor: str) -> None:
