@@ -72,6 +72,13 @@ def all_alive(run_id: str) -> str:
     return f"{run_prefix(run_id)}/alive/**"
 
 
+def alive_role(run_id: str, role: str) -> str:
+    """The liveliness tokens of every service of one role."""
+    if role not in ROLES:
+        raise ValueError(f"role must be one of {ROLES}, got {role!r}")
+    return f"{run_prefix(run_id)}/alive/{role}/*"
+
+
 def parse_alive(key: str) -> tuple[str, str] | None:
     """(role, id) of a liveliness key, or None if it is not one."""
     parts = str(key).split("/")

@@ -317,6 +317,28 @@ def test_monitor_tracks_actors_leaving_and_joining(tmp_path, endpoint):
             session.close()
 
 
+def test_auto_actors_share_the_rolls_among_themselves(tmp_path, endpoint):
+    """Replicas started alike (compose --scale) split the rolls by their live peers."""
+    run = "t-auto"
+    flags = ["-e", endpoint, "--run-id", run]
+    actor = ["actor", "--actor-index", "auto", "--episodes", "20", *flags]
+    with router(endpoint, tmp_path), service("learner", "--out", tmp_path / "l", *flags), \
+            service("monitor", "--out", tmp_path / "m", *flags):
+        with service(*actor, log_path=tmp_path / "a1.log") as a1, service(*actor, log_path=tmp_path / "a2.log") as a2:
+            assert a1.wait(180) == 0 and a2.wait(180) == 0
+        wait_for(lambda: len(read_jsonl(tmp_path / "m" / "episodes.jsonl")) >= 40, 20, message="40 episodes")
+    by_actor = {}
+    for e in read_jsonl(tmp_path / "m" / "episodes.jsonl"):
+        by_actor.setdefault(e["actor_id"], []).append((e["wall_time"], int(e["object_roll_deg"])))
+    assert len(by_actor) == 2 and all(len(r) == 20 for r in by_actor.values())
+    # while both are up, actor k of 2 takes the rolls r with r mod 2 == k: one parity each
+    (a, ea), (b, eb) = by_actor.items()
+    both = (max(ea[0][0], eb[0][0]), min(ea[-1][0], eb[-1][0]))
+    parities = [{r % 2 for t, r in eps[1:] if both[0] < t <= both[1]} for eps in (ea, eb)]
+    assert all(len(p) == 1 for p in parities) and parities[0] != parities[1], by_actor
+    assert "now actor" in (tmp_path / "a1.log").read_text()
+
+
 def test_learner_resume_continues_versions_and_counters(tmp_path, endpoint):
     import zenoh
     run, out = "t-resume", tmp_path / "learner"
@@ -370,6 +392,7 @@ def test_each_service_runs_as_a_module(module):
 
 @pytest.mark.parametrize("argv,message", [
     (["actor", "--actor-index", "3", "--actors", "2"], "below the actor count"),
+    (["actor", "--actor-index", "first"], "integer or 'auto'"),
     (["actor", "-e", "tcp/127.0.0.1:99999"], "port in 0..65535"),
     (["learner", "--out", "x", "--alpha", "2"], "alpha"),
     (["train", "--episodes", "0"], "--episodes"),

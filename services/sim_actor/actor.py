@@ -3,7 +3,8 @@
 Acts epsilon-greedily from replicas of the learner's codebook and Q-table (snapshot queries at
 start, then the broadcasts), and publishes every transition (batched, flushed within 50 ms)
 and an episode summary. Actor k of N takes the object rolls with roll mod N == k of 0..359,
-shuffled anew for every pass.
+shuffled anew for every pass. With ``--actor-index auto`` (compose replicas) k and N come from
+the run's live actors instead (``Shard``), re-read before every episode.
 
 Exploration: epsilon falls linearly from ``--epsilon-start`` to ``--epsilon-end`` over
 ``--epsilon-episodes`` of this actor's episodes, then stays.
@@ -15,6 +16,7 @@ import argparse
 import sys
 import time
 import uuid
+import zlib
 from collections import Counter
 
 import numpy as np
@@ -34,7 +36,7 @@ FLUSH_SECONDS = 0.05
 
 class ActorConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    actor_index: int = Field(0, ge=0)
+    actor_index: int | None = Field(0, ge=0)   # None: auto (Shard)
     n_actors: int = Field(1, ge=1)
     actor_id: str = "0"
     episodes: int | None = Field(None, ge=1)
@@ -48,7 +50,7 @@ class ActorConfig(BaseModel):
 
     @model_validator(mode="after")
     def _check(self) -> "ActorConfig":
-        if self.actor_index >= self.n_actors:
+        if self.actor_index is not None and self.actor_index >= self.n_actors:
             raise ValueError(f"actor index {self.actor_index} must be below the actor count {self.n_actors}")
         keys.check_chunk("actor id", self.actor_id)
         return self
@@ -57,14 +59,65 @@ class ActorConfig(BaseModel):
         frac = min(1.0, episode / self.epsilon_episodes)
         return self.epsilon_start + (self.epsilon_end - self.epsilon_start) * frac
 
-    def object_rolls(self) -> list[int]:
-        return [r for r in range(360) if r % self.n_actors == self.actor_index]
+
+
+def object_rolls(index: int, count: int) -> list[int]:
+    """Actor k of N takes the object rolls r of 0..359 with r mod N == k."""
+    return [r for r in range(360) if r % count == index]
+
+
+class Shard:
+    """Which actor of how many this one is: fixed (``--actor-index k --actors N``), or auto.
+
+    Auto: the run's live actors (their liveliness tokens), sorted by id; this actor is number
+    k of the N found. Every replica reads the same list, so together they cover every roll;
+    read again before every episode (one liveliness query, about a millisecond), the shares
+    follow replicas being added or stopped."""
+
+    def __init__(self, config: "ActorConfig"):
+        self.config = config
+        # auto starts at "0 of 0", so the first refresh reports the share it finds
+        self.index, self.count = (0, 0) if config.actor_index is None else (config.actor_index, config.n_actors)
+
+    @property
+    def auto(self) -> bool:
+        return self.config.actor_index is None
+
+    def refresh(self, session, run_id: str) -> bool:
+        """Re-read the live actors (auto only); True when this actor's share changed."""
+        if not self.auto:
+            return False
+        ids = {self.config.actor_id}
+        for reply in session.liveliness().get(keys.alive_role(run_id, "actor"), timeout=1.0):
+            parsed = keys.parse_alive(reply.ok.key_expr) if reply.ok is not None else None
+            if parsed is not None:
+                ids.add(parsed[1])
+        ordered = sorted(ids)
+        share = (ordered.index(self.config.actor_id), len(ordered))
+        changed = share != (self.index, self.count)
+        self.index, self.count = share
+        return changed
+
+    def rolls(self) -> list[int]:
+        return object_rolls(self.index, self.count)
+
+
+def _actor_index(text: str) -> int | None:
+    if text == "auto":
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer or 'auto', got {text!r}") from None
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--actor-index", type=int, default=0, help="k of --actors N: takes rolls r with r mod N == k")
+    parser.add_argument("--actor-index", type=_actor_index, default=0, metavar="K|auto",
+                        help="k of --actors N: takes rolls r with r mod N == k; 'auto': k and N "
+                             "from the run's live actors (for compose replicas)")
     parser.add_argument("--actors", type=int, default=1, dest="n_actors", help="N, the number of actors")
-    parser.add_argument("--actor-id", default=None, help="id in keys and counters (default: the index)")
+    parser.add_argument("--actor-id", default=None,
+                        help="id in keys and counters (default: the index; with auto, a random one)")
     parser.add_argument("--episodes", type=int, default=None, help="stop after this many episodes (default: run until stopped)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--epsilon-start", type=float, default=1.0)
@@ -79,7 +132,10 @@ def config_from_args(args: argparse.Namespace) -> ActorConfig:
     fields = {k: getattr(args, k) for k in ("actor_index", "n_actors", "episodes", "seed", "epsilon_start",
                                              "epsilon_end", "epsilon_episodes", "batch_size",
                                              "joint_noise_deg")}
-    fields["actor_id"] = args.actor_id if args.actor_id is not None else str(args.actor_index)
+    if args.actor_id is not None:
+        fields["actor_id"] = args.actor_id
+    else:
+        fields["actor_id"] = str(args.actor_index) if args.actor_index is not None else f"a{uuid.uuid4().hex[:8]}"
     try:
         return ActorConfig(**fields)
     except ValidationError as exc:
@@ -186,7 +242,9 @@ class Actor:
         self.config = config
         self.run_id = run_id
         self.env = env or AcchServoEnv(joint_noise_deg=config.joint_noise_deg)
-        self.rng = np.random.default_rng([config.seed, config.actor_index])
+        self.shard = Shard(config)
+        stream = config.actor_index if config.actor_index is not None else zlib.crc32(config.actor_id.encode())
+        self.rng = np.random.default_rng([config.seed, stream])
         self.replica = Replica(run_id, self.env.observation_space.shape[0])
         self.batches = BatchBuilder(run_id, config.actor_id, uuid.uuid4().hex[:12])
         self.transitions_sent = 0
@@ -277,14 +335,17 @@ class Actor:
                 self.replica.needs_codebook = False
                 self._fetch_snapshots(session)
 
-        rolls = cfg.object_rolls()
         try:
             episode_id = 0
             while not self.stop_requested and (cfg.episodes is None or episode_id < cfg.episodes):
+                self._refresh_shard(session)
+                rolls = self.shard.rolls()
                 order = self.rng.permutation(len(rolls))
                 for i in order:
                     if self.stop_requested or (cfg.episodes is not None and episode_id >= cfg.episodes):
                         break
+                    if self.shard.auto and i != order[0] and self._refresh_shard(session):
+                        break   # replicas came or went: start a pass over the new share
                     summary = self.episode(episode_id, float(rolls[i]), poll)
                     if summary is None:
                         break
@@ -296,6 +357,13 @@ class Actor:
             inbox.close()
             for entity in (*subs, token):
                 entity.undeclare()
+
+    def _refresh_shard(self, session) -> bool:
+        changed = self.shard.refresh(session, self.run_id)
+        if changed:
+            print(f"actor {self.config.actor_id}: now actor {self.shard.index} of {self.shard.count}, "
+                  f"{len(self.shard.rolls())} object rolls", flush=True)
+        return changed
 
     def _wait_for_learner(self, session) -> bool:
         """Publish nothing until a learner is there to apply it (its liveliness token)."""
@@ -325,9 +393,12 @@ def run(args: argparse.Namespace) -> int:
 
     stop_on_signals(lambda: setattr(actor, "stop_requested", True))
     with open_session(args, "actor") as session:
-        rolls = config.object_rolls()
-        print(f"actor {config.actor_id}: run {args.run_id}, {len(rolls)} object rolls "
-              f"({rolls[0]}, {rolls[1] if len(rolls) > 1 else ''}...), publishing "
+        if config.actor_index is None:
+            share = "its share of the object rolls among the live actors"
+        else:
+            rolls = object_rolls(config.actor_index, config.n_actors)
+            share = f"{len(rolls)} object rolls ({rolls[0]}, {rolls[1] if len(rolls) > 1 else ''}...)"
+        print(f"actor {config.actor_id}: run {args.run_id}, {share}, publishing "
               f"{keys.transitions(args.run_id, config.actor_id)}", flush=True)
         actor.run(session)
     print(f"actor {config.actor_id}: stopped after {actor.episodes_done} episodes, "

@@ -1,0 +1,68 @@
+# acch-servo as containers: the same topology as `acch-servo train` (a zenoh router, the
+# learner, N simulation actors, the monitor), every service on the host's network with zenoh on
+# 127.0.0.1, so nothing leaves the machine.
+#
+#   docker compose up -d --build                      (or docker-compose 1.29: same verbs)
+#   docker compose up -d --scale sim_actor=4          (each replica takes its share of the rolls)
+#   docker compose exec monitor acch-servo watch --run-id compose     (live status)
+#   docker compose down                               (the learner checkpoints on SIGTERM)
+#
+# Settings: environment variables (or a .env file beside this one; see .env.example), each with
+# its default below, in this one block. Results land in ${ACCH_RUNS}/${ACCH_RUN_ID}/.
+# Several hosts: README, "Compose".
+
+x-settings: &settings
+  ACCH_RUN_ID: ${ACCH_RUN_ID:-compose}              # every zenoh key lives under acchservo/<run id>/
+  ACCH_ROUTER: ${ACCH_ROUTER:-tcp/127.0.0.1:7447}   # where the learner, actors and monitor connect
+  ACCH_ROUTER_LISTEN: ${ACCH_ROUTER_LISTEN:-tcp/127.0.0.1:7447}   # where the router listens
+  ACCH_ALGO: ${ACCH_ALGO:-dyna}                     # dyna | q | mc
+  ACCH_SEED: ${ACCH_SEED:-0}
+  ACCH_NOISE_DEG: ${ACCH_NOISE_DEG:-0.5}            # joint noise sigma of the actors
+  ACCH_ACTOR_EPISODES: ${ACCH_ACTOR_EPISODES:-}     # episodes per actor replica; empty: until stopped
+  ACCH_CHECKPOINT_EVERY: ${ACCH_CHECKPOINT_EVERY:-30}   # seconds between learner checkpoints
+  ACCH_LEARNER_ARGS: ${ACCH_LEARNER_ARGS:-}         # extra learner flags, e.g. --alpha 0.3
+  ACCH_SERVO_CACHE: /runs/cache                     # palette and compiled kernels, shared by all
+  NUMBA_CACHE_DIR: /runs/cache/numba
+
+x-service: &service
+  image: ${ACCH_IMAGE:-acch-servo:latest}
+  build:                                            # one image for all four; built once, then cached
+    context: .
+    network: host
+    args:
+      BASE_IMAGE: ${BASE_IMAGE:-python:3.11-slim}   # no registry? docker/base-image.sh makes a local one
+  network_mode: host
+  environment: *settings
+  volumes:
+    - ${ACCH_RUNS:-./runs}:/runs                    # the run folder: checkpoints, status JSONL, figures
+  entrypoint: ["sh", "-c"]
+  stop_grace_period: 60s
+
+services:
+  router:
+    <<: *service
+    command: ['exec acch-servo router -l "$$ACCH_ROUTER_LISTEN" --run-id "$$ACCH_RUN_ID"']
+
+  learner:
+    <<: *service
+    depends_on: [router]
+    command:
+      - >-
+        exec acch-servo learner --out "/runs/$$ACCH_RUN_ID" --algo "$$ACCH_ALGO" --seed "$$ACCH_SEED"
+        --checkpoint-every "$$ACCH_CHECKPOINT_EVERY"
+        $$( [ -f "/runs/$$ACCH_RUN_ID/checkpoint.msgpack" ] && echo --resume )
+        -e "$$ACCH_ROUTER" --run-id "$$ACCH_RUN_ID" $$ACCH_LEARNER_ARGS
+
+  sim_actor:
+    <<: *service
+    depends_on: [router, learner]
+    command:
+      - >-
+        exec acch-servo actor --actor-index auto --seed "$$ACCH_SEED" --noise-deg "$$ACCH_NOISE_DEG"
+        $${ACCH_ACTOR_EPISODES:+--episodes "$$ACCH_ACTOR_EPISODES"}
+        -e "$$ACCH_ROUTER" --run-id "$$ACCH_RUN_ID"
+
+  monitor:
+    <<: *service
+    depends_on: [router]
+    command: ['exec acch-servo monitor --out "/runs/$$ACCH_RUN_ID" -e "$$ACCH_ROUTER" --run-id "$$ACCH_RUN_ID"']
