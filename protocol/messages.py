@@ -14,6 +14,7 @@ is a short word that services count rejections by.
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Any, Literal
 
 import msgpack
@@ -56,7 +57,7 @@ def decode_array(value: Any) -> np.ndarray:
         raise ValueError("array shape must be a list of non-negative integers")
     if not isinstance(data, (bytes, bytearray)):
         raise ValueError("array data must be bytes")
-    expected = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+    expected = math.prod(shape) * np.dtype(dtype).itemsize   # Python ints: a huge shape cannot wrap
     if expected != len(data):
         raise ValueError(f"array data holds {len(data)} bytes, shape {list(shape)} of {dtype} needs {expected}")
     return np.frombuffer(data, dtype=dtype).reshape(shape)
@@ -149,11 +150,15 @@ class EpisodeSummary(Message):
     transitions_sent: int = Field(ge=0)   # this actor's total so far, this episode included
     env_steps_per_s: float = Field(ge=0)
     wall_time: float
+    rejected: dict[str, int] = Field(default_factory=dict)   # the actor's dropped messages by reason
 
 
 class QTableSnapshot(Message):
-    """The learner's table. ``q`` has shape (n_states, 5); ``version`` strictly increases."""
+    """The learner's table. ``q`` has shape (n_states, 5); ``version`` strictly increases within
+    one ``learner_incarnation`` (a learner resumed from a checkpoint continues its versions
+    under a new incarnation, and replicas adopt its table and codebook)."""
     kind: Literal["qtable"] = "qtable"
+    learner_incarnation: str = Field("", max_length=64)
     version: int = Field(ge=0)
     n_states: int = Field(ge=0)
     q: Array
@@ -170,6 +175,7 @@ class QTableSnapshot(Message):
 class CodebookUpdate(Message):
     """Stored ACCHs ``first_id``, ``first_id + 1``, ...: a delta, or the full set from 0."""
     kind: Literal["codebook"] = "codebook"
+    learner_incarnation: str = Field("", max_length=64)
     first_id: int = Field(ge=0)
     acchs: Array
     total: int = Field(ge=0)   # the codebook's size after this update
@@ -221,6 +227,7 @@ class MonitorStatus(Message):
     converged: bool
     transitions_applied: int
     wall_time: float
+    rejected: dict[str, int] = Field(default_factory=dict)   # the monitor's dropped messages by reason
 
 
 KINDS = {cls.model_fields["kind"].default: cls for cls in
@@ -261,4 +268,21 @@ def decode(payload: bytes, expected: type[Message] | None = None, run_id: str | 
         return cls.model_validate(raw)
     except ValidationError as exc:
         first = exc.errors()[0]
-        raise ProtocolError("invalid", f"{'.'.join(map(str, first['loc']))}: {first['msg']}"[:300]) from None
+        detail = f"{'.'.join(map(str, first['loc']))}: {first['msg']}"
+        raise ProtocolError(_reason(first), detail[:300]) from None
+
+
+def _reason(error: dict) -> str:
+    """One word for a failed field check: non_finite, out_of_range, shape, type or invalid."""
+    msg = error["msg"]
+    if "NaN or infinite" in msg:
+        return "non_finite"
+    if "out of range" in msg or "refers to" in msg or error["type"].startswith(("greater", "less")) \
+            or "must be >= 0" in msg or "exceed" in msg:
+        return "out_of_range"
+    if "shape" in msg or "holds 1.." in msg or "bytes, shape" in msg or "first_id + rows" in msg:
+        return "shape"
+    if error["type"] in ("missing", "extra_forbidden", "literal_error") or error["type"].endswith(("_type", "_parsing")) \
+            or "must be" in msg or "must hold" in msg or "is not allowed" in msg:
+        return "type"
+    return "invalid"

@@ -141,6 +141,9 @@ def run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UsageError(f"--out {out} cannot be created: {exc.strerror}") from None
+    if (out / "checkpoint.msgpack").is_file():
+        raise UsageError(f"{out} already holds a trained checkpoint; give another --out or --run-id "
+                         "(to continue it, run the learner with --resume)")
     session_flags = ["-e", endpoint, "--run-id", run_id]
     episodes = args.episodes if args.episodes is not None else (None if args.minutes else DEFAULT_EPISODES)
     shares = _split(episodes, args.actors) if episodes is not None else [None] * args.actors

@@ -1,5 +1,7 @@
 """Learner checkpoints: one file, written atomically (temporary file, fsync, rename), with a
-SHA-256 of its body so a cut or damaged file is refused rather than half-read.
+SHA-256 of its body so a cut or damaged file is refused rather than half-read. The one before
+stays beside it as ``checkpoint.prev.msgpack`` (a hard link moved into place before the new
+file is renamed over the old), so a damaged file never leaves a run without a good one.
 
 File: msgpack map ``{"format": 1, "sha256": hex, "body": bytes}``; the body is a msgpack map
 with the codebook, Q-table and visit counts (arrays as in protocol/messages.py) and the
@@ -36,8 +38,21 @@ def save(path: Path, arrays: dict[str, np.ndarray], meta: dict) -> Path:
         handle.write(blob)
         handle.flush()
         os.fsync(handle.fileno())
+    if path.is_file():
+        link = path.with_name(f".{path.name}.{os.getpid()}.prev")
+        try:
+            os.link(path, link)
+            os.replace(link, previous_path(path))
+        except OSError:   # a file system without hard links: keep a copy instead
+            previous_path(path).write_bytes(path.read_bytes())
     os.replace(tmp, path)
     return path
+
+
+def previous_path(path: Path) -> Path:
+    """Where the checkpoint before ``path`` is kept."""
+    path = Path(path)
+    return path.with_name(path.name.replace(".msgpack", "") + ".prev.msgpack")
 
 
 def load(path: Path) -> tuple[dict[str, np.ndarray], dict]:

@@ -117,6 +117,13 @@ class TabularLearner:
             self._q[state] = prior + self.rng.uniform(-scale, scale, N_ACTIONS)
         return state
 
+    def _check_ids(self, batch: TransitionBatch, refs: np.ndarray) -> None:
+        """Raise ProtocolError for a batch that refers to states the codebook does not hold."""
+        if refs.size and int(refs.max()) >= self.codebook.size + batch.new_acchs.shape[0]:
+            raise ProtocolError("state_out_of_range", f"state id {int(refs.max())} >= {self.codebook.size} states")
+        if batch.new_acchs.shape[0] and batch.new_acchs.shape[1] != self.codebook.n_bins:
+            raise ProtocolError("bins", f"ACCHs of {batch.new_acchs.shape[1]} bins, expected {self.codebook.n_bins}")
+
     def _resolve(self, batch: TransitionBatch, refs: np.ndarray, new_ids: dict) -> np.ndarray:
         out = np.empty(refs.shape[0], dtype=np.int64)
         for i, ref in enumerate(refs.tolist()):
@@ -143,17 +150,19 @@ class TabularLearner:
         n = len(batch)
         known = self.expected_seq.get(actor)
         expected = known[1] if known is not None and known[0] == incarnation else 0
-        skip = 0
-        if batch.first_seq > expected:
-            self.gaps += batch.first_seq - expected
-        elif batch.first_seq < expected:
-            skip = min(n, expected - batch.first_seq)
+        skip = min(n, max(0, expected - batch.first_seq))
+        if skip == n:
             self.duplicates += skip
-            if skip == n:
-                return 0
+            return 0
         new_ids: dict[int, int] = {}
+        self._check_ids(batch, batch.state[skip:])           # a bad batch changes nothing
+        self._check_ids(batch, batch.next_state[skip:])
         states = self._resolve(batch, batch.state[skip:], new_ids)
         next_states = self._resolve(batch, batch.next_state[skip:], new_ids)
+        if known is not None and known[0] != incarnation:
+            self.drop_actor_episode(actor)   # the actor restarted: its old episode never ends
+        self.gaps += max(0, batch.first_seq - expected)
+        self.duplicates += skip
         rows = slice(skip, n)
         actions = batch.action[rows].astype(np.int64)
         rewards = batch.reward[rows].astype(np.float64) + self.settings.reward_offset

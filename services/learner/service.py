@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import uuid
 from collections import Counter
 from pathlib import Path
 
@@ -92,6 +93,7 @@ class LearnerService:
         self.run_id = run_id
         self.learner = TabularLearner(config.learning)
         self.version = 0
+        self.incarnation = uuid.uuid4().hex[:12]   # replicas adopt a new learner's table and codebook
         self.rejected: Counter = Counter()
         self.broadcast_states = 0       # codebook rows already broadcast
         self.snapshot_bytes: bytes | None = None
@@ -121,7 +123,15 @@ class LearnerService:
         try:
             arrays, meta = checkpoint.load(self.path)
         except checkpoint.CheckpointError as exc:
-            raise UsageError(f"cannot resume: {exc}") from None
+            previous = checkpoint.previous_path(self.path)
+            try:
+                _, prev_meta = checkpoint.load(previous)
+                hint = (f"; the one before, {previous} (version {prev_meta['version']}, saved "
+                        f"{time.strftime('%Y-%m-%d %H:%M:%S', time.localtime(prev_meta['saved_at']))}), "
+                        f"is good: copy it to {self.path} to resume from it")
+            except checkpoint.CheckpointError:
+                hint = "; no good earlier checkpoint is beside it"
+            raise UsageError(f"cannot resume: {exc}{hint} (nothing was changed)") from None
         if meta.get("settings", {}).get("algo") != self.config.learning.algo:
             raise UsageError(f"cannot resume: checkpoint {self.path} was trained with --algo "
                              f"{meta.get('settings', {}).get('algo')}, not {self.config.learning.algo}")
@@ -143,6 +153,7 @@ class LearnerService:
         self.rejected.update(counters["rejected"])
         self.version = int(meta["version"])
         self.broadcast_states = 0
+        learner.changed = True      # broadcast the resumed table and codebook at once
         self.resumed_from = {"version": self.version, "transitions_applied": learner.transitions_applied,
                              "saved_at": meta["saved_at"]}
 
@@ -177,20 +188,26 @@ class LearnerService:
             batch = decode(payload, TransitionBatch, run_id=self.run_id)
             if batch.new_acchs.shape[0] and batch.new_acchs.shape[1] != self.learner.codebook.n_bins:
                 raise ProtocolError("bins", f"ACCHs of {batch.new_acchs.shape[1]} bins")
+            gaps = self.learner.gaps
             applied = self.learner.apply(batch)
+            if self.learner.gaps > gaps:
+                print(f"learner: {self.learner.gaps - gaps} transitions of actor {batch.actor_id} never arrived "
+                      f"(sent while no learner ran, or lost); {self.learner.gaps} in all", flush=True)
         except ProtocolError as exc:
             self.rejected[exc.reason] += 1
             return
         self._rate_n += applied
 
     def qtable_message(self) -> QTableSnapshot:
-        return QTableSnapshot(run_id=self.run_id, version=self.version, n_states=self.learner.n_states,
+        return QTableSnapshot(run_id=self.run_id, learner_incarnation=self.incarnation, version=self.version,
+                              n_states=self.learner.n_states,
                               q=self.learner.q.astype(np.float32), wall_time=time.time())
 
     def codebook_message(self, first_id: int = 0) -> CodebookUpdate:
         acchs = self.learner.codebook.acchs
         codebook = self.learner.codebook
-        return CodebookUpdate(run_id=self.run_id, first_id=first_id, acchs=acchs[first_id:].copy(),
+        return CodebookUpdate(run_id=self.run_id, learner_incarnation=self.incarnation, first_id=first_id,
+                              acchs=acchs[first_id:].copy(),
                               total=len(acchs), metric=codebook.metric, threshold=codebook.threshold,
                               budget=codebook.budget)
 
@@ -220,6 +237,7 @@ class LearnerService:
         subscriber = session.declare_subscriber(keys.all_transitions(run), inbox.callback("transitions"))
         q_queryable = session.declare_queryable(keys.qtable(run), self._query_callback(inbox, "q"))
         cb_queryable = session.declare_queryable(keys.codebook(run), self._query_callback(inbox, "codebook"))
+        actors = session.liveliness().declare_subscriber(keys.alive_role(run, "actor"), inbox.callback("alive"))
         token = session.liveliness().declare_token(keys.alive(run, "learner", "0"))
         self.snapshot_bytes = encode(self.qtable_message())
         period = 1.0 / self.config.broadcast_hz
@@ -241,11 +259,15 @@ class LearnerService:
                 if now - last_checkpoint >= self.config.checkpoint_every_s:
                     self.save_checkpoint()
                     last_checkpoint = now
-            # stopping: take what has already arrived, then save
-            quiet_since = time.time()
-            while time.time() - quiet_since < 0.3:
+            # stopping: take what is on its way (until 0.3 s of quiet, at most 1 s: actors that
+            # keep sending must not hold the stop off), then stop listening, drain, save
+            quiet_since = stop_at = time.time()
+            while time.time() - quiet_since < 0.3 and time.time() - stop_at < 1.0:
                 if self._drain(inbox, timeout=0.05):
                     quiet_since = time.time()
+            subscriber.undeclare()
+            while self._drain(inbox, timeout=0.0):
+                pass
             if self.learner.changed:
                 self.learner.plan()
                 self._broadcast(pub_q, pub_codebook)
@@ -253,8 +275,11 @@ class LearnerService:
             self.save_checkpoint()
         finally:
             inbox.close()
-            for entity in (subscriber, q_queryable, cb_queryable, token):
-                entity.undeclare()
+            for entity in (subscriber, actors, q_queryable, cb_queryable, token):
+                try:
+                    entity.undeclare()
+                except Exception:  # noqa: BLE001 - already undeclared
+                    pass
 
     def _query_callback(self, inbox: Inbox, tag: str):
         def on_query(query) -> None:
@@ -268,6 +293,10 @@ class LearnerService:
             tag, payload = item[0], item[1]
             if tag == "transitions":
                 self.handle_transitions(payload)
+            elif tag == "alive":
+                parsed = keys.parse_alive(item[2])
+                if parsed is not None and str(item[3]).endswith("DELETE"):
+                    self.learner.drop_actor_episode(parsed[1])   # a dead actor's MC episode never ends
             elif tag == "query_q":
                 payload.reply(keys.qtable(self.run_id), self.snapshot_bytes)
                 payload.drop()
@@ -292,8 +321,12 @@ class LearnerService:
 
 def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
-    if config.resume and not (config.out / checkpoint.CHECKPOINT_NAME).is_file():
-        raise UsageError(f"--resume: no checkpoint at {config.out / checkpoint.CHECKPOINT_NAME}")
+    existing = config.out / checkpoint.CHECKPOINT_NAME
+    if config.resume and not existing.is_file():
+        raise UsageError(f"--resume: no checkpoint at {existing}")
+    if not config.resume and existing.is_file():
+        raise UsageError(f"{existing} already exists: give --resume to continue that run, "
+                         "or another --out for a new one")
     try:
         config.out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

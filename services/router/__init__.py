@@ -22,7 +22,8 @@ def run(args: argparse.Namespace) -> int:
     stop_on_signals(stop.set)
     args.mode = args.mode or "router"
     with open_session(args, "router") as session:
-        endpoints = ", ".join(args.listen or ["tcp/127.0.0.1:7447"])
+        endpoints = ", ".join(args.listen) if args.listen else \
+            (f"the endpoints of {args.config}" if args.config else "tcp/127.0.0.1:7447")
         print(f"router: listening on {endpoints} (zenoh id {session.zid()})", flush=True)
         while not stop.wait(0.5):
             pass

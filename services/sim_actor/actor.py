@@ -155,6 +155,7 @@ class Replica:
         self.codebook = Codebook(n_bins, DEFAULT_STATE_METRIC)
         self.q = np.zeros((0, 5), dtype=np.float32)
         self.version = 0
+        self.learner_incarnation: str | None = None
         self.rejected: Counter = Counter()
         self.needs_codebook = False
 
@@ -165,6 +166,14 @@ class Replica:
         if update.acchs.shape[0] and update.acchs.shape[1] != self.codebook.n_bins:
             self.rejected["bins"] += 1
             return
+        if update.learner_incarnation != self.learner_incarnation:
+            # a learner (re)started, perhaps from an older checkpoint: take its codebook whole
+            if update.first_id != 0:
+                self.needs_codebook = True
+                return
+            self.codebook = Codebook(self.codebook.n_bins, update.metric)
+            self.learner_incarnation, self.version = update.learner_incarnation, 0
+            self.q = np.zeros((0, 5), dtype=np.float32)
         try:
             self.codebook.set_rule(update.metric, update.threshold, update.budget)
         except ValueError:
@@ -175,7 +184,11 @@ class Replica:
 
     def on_qtable(self, payload: bytes) -> None:
         snapshot = decode_counted(payload, QTableSnapshot, self.run_id, self.rejected)
-        if snapshot is not None and snapshot.version > self.version:
+        if snapshot is None:
+            return
+        if snapshot.learner_incarnation != self.learner_incarnation:
+            self.needs_codebook = True   # a new learner: its codebook first, then its table
+        elif snapshot.version > self.version and snapshot.n_states <= self.codebook.size:
             self.q, self.version = snapshot.q, snapshot.version
 
     def state_id(self, acch: np.ndarray) -> tuple[int, int]:
@@ -251,6 +264,9 @@ class Actor:
         self.episodes_done = 0
         self.stop_requested = False
         self.publish = None   # set by run(): callable(batch bytes)
+        probe = Codebook(self.replica.codebook.n_bins, DEFAULT_STATE_METRIC)   # compile (or load) the
+        probe.add(np.zeros(probe.n_bins, np.float32))                         # search kernel now, not
+        probe.classify(np.zeros(probe.n_bins, np.float32))                    # in the first step
 
     # -- the loop -------------------------------------------------------------------------
     def choose(self, state: int, epsilon: float, previous: int | None = None, turns_in_place: int = 0,
@@ -306,7 +322,8 @@ class Actor:
             roll_error_deg=info["roll_error_deg"], roll_error_360_deg=info["roll_error_360_deg"],
             outcome=info["outcome"], steps=steps, episode_return=total,
             policy_version=replica.version, epsilon=epsilon, transitions_sent=self.transitions_sent,
-            env_steps_per_s=steps / elapsed if elapsed > 0 else 0.0, wall_time=time.time())
+            env_steps_per_s=steps / elapsed if elapsed > 0 else 0.0, wall_time=time.time(),
+            rejected=dict(self.replica.rejected))
 
     def run(self, session) -> None:
         import zenoh

@@ -1,0 +1,189 @@
+"""Faults with real processes on loopback: kill -9 an actor or the learner, restart the router,
+damage a checkpoint. Each test prints the figures it measured (README, "Reliability")."""
+
+import shutil
+import signal
+import threading
+import time
+from collections import defaultdict
+
+import pytest
+
+from conftest import router, service, wait_for, zenoh_client
+from protocol import keys
+from protocol.messages import LearnerStatus, MonitorStatus, QTableSnapshot, TransitionBatch, decode
+from services import processes
+from services.learner import checkpoint
+
+
+class Observer:
+    """A zenoh client that watches a run: every transition batch, the learner's and the
+    monitor's status, the Q broadcasts and the actors' liveliness, with arrival times."""
+
+    def __init__(self, endpoint: str, run: str):
+        self.session = zenoh_client(endpoint)
+        self.lock = threading.Lock()
+        self.batches = defaultdict(list)   # actor -> [(time, incarnation, first_seq, n, last terminated, version)]
+        self.learner: LearnerStatus | None = None
+        self.monitor: MonitorStatus | None = None
+        self.q_versions: list[tuple[float, str, int]] = []
+        self.alive_events: list[tuple[float, str, str]] = []
+        s = self.session
+        self.entities = [
+            s.declare_subscriber(keys.all_transitions(run), self._on_batch),
+            s.declare_subscriber(keys.learner_status(run), self._on("learner", LearnerStatus)),
+            s.declare_subscriber(keys.monitor_status(run), self._on("monitor", MonitorStatus)),
+            s.declare_subscriber(keys.qtable(run), self._on_q),
+            s.liveliness().declare_subscriber(keys.alive_role(run, "actor"), self._on_alive),
+        ]
+
+    def _on_batch(self, sample):
+        b = decode(sample.payload.to_bytes(), TransitionBatch)
+        with self.lock:
+            self.batches[b.actor_id].append((time.time(), b.incarnation, b.first_seq, len(b),
+                                             bool(b.terminated[-1] or b.truncated[-1]), int(b.policy_version[0])))
+
+    def _on(self, attr, cls):
+        def callback(sample):
+            setattr(self, attr, decode(sample.payload.to_bytes(), cls))
+        return callback
+
+    def _on_q(self, sample):
+        snap = decode(sample.payload.to_bytes(), QTableSnapshot)
+        self.q_versions.append((time.time(), snap.learner_incarnation, snap.version))
+
+    def _on_alive(self, sample):
+        self.alive_events.append((time.time(), str(sample.key_expr).rsplit("/", 1)[1], str(sample.kind)))
+
+    def sent(self, actor: str, incarnation: str | None = None) -> int:
+        """Rows the actor has published (of one incarnation; default its latest)."""
+        with self.lock:
+            rows = self.batches[actor]
+            inc = incarnation or (rows[-1][1] if rows else None)
+            return max((b[2] + b[3] for b in rows if b[1] == inc), default=0)
+
+    def applied(self, actor: str) -> int:
+        return self.learner.applied_per_actor.get(actor, 0) if self.learner else 0
+
+    def close(self):
+        for e in self.entities:
+            e.undeclare()
+        self.session.close()
+
+
+@pytest.fixture
+def observe():
+    made = []
+
+    def make(endpoint, run):
+        made.append(Observer(endpoint, run))
+        return made[-1]
+    yield make
+    for o in made:
+        o.close()
+
+
+def test_kill_actor_mid_episode(tmp_path, endpoint, observe):
+    run = "t-kill-actor"
+    flags = ["-e", endpoint, "--run-id", run]
+    with router(endpoint, tmp_path), service("learner", "--out", tmp_path / "l", "--algo", "mc", *flags), \
+            service("monitor", *flags):
+        obs = observe(endpoint, run)
+        with service("actor", "--actor-id", "a", *flags) as a, service("actor", "--actor-id", "b", *flags):
+            wait_for(lambda: obs.sent("a") > 300 and obs.monitor and "a" in obs.monitor.actors_alive, 90,
+                     message="actor a under way")
+            dropped_before = obs.learner.episodes_dropped
+
+            def mid_episode():   # a's last batch arrived just now and did not end its episode
+                rows = obs.batches["a"]
+                return rows and not rows[-1][4] and time.time() - rows[-1][0] < 0.005
+            wait_for(mid_episode, 30, interval=0.0005, message="actor a mid-episode")
+            a.kill()
+            killed = time.time()
+            sent_a = obs.sent("a")
+            wait_for(lambda: "a" not in obs.monitor.actors_alive, 5, interval=0.01, message="monitor drops a")
+            detected = time.time() - killed
+            # what a sent stays applied; its unfinished Monte-Carlo episode is dropped
+            wait_for(lambda: obs.applied("a") == sent_a, 5, message="a's transitions applied")
+            wait_for(lambda: obs.learner.episodes_dropped > dropped_before, 5, message="a's episode dropped")
+            # the other actor and the learner keep going
+            b_before = obs.applied("b")
+            wait_for(lambda: obs.applied("b") > b_before + 100, 30, message="b goes on")
+            assert obs.applied("a") == sent_a
+            # a restarted actor with the same id holds the current Q version at once
+            with service("actor", "--actor-id", "a", *flags):
+                up = wait_for(lambda: next((t for t, who, kind in obs.alive_events
+                                            if who == "a" and t > killed and kind.endswith("PUT")), None), 90,
+                              message="a back")
+                current = max(v for t, inc, v in obs.q_versions if t <= up)
+                first = wait_for(lambda: next((b for b in obs.batches["a"] if b[0] > up), None), 30,
+                                 message="a's first batch")
+                held_after = first[0] - up
+                assert first[5] >= current, (first, current)
+                wait_for(lambda: obs.applied("a") > sent_a, 10, message="restarted a applied")
+    print(f"\nkill -9 actor: monitor reported it gone in {detected * 1000:.0f} ms; {sent_a} sent = applied; "
+          f"restarted actor's first batch at Q v{first[5]} (current v{current}) {held_after * 1000:.0f} ms "
+          f"after its session was up")
+    assert detected <= 2.0
+    assert held_after <= 1.0
+
+
+def test_kill_learner_and_resume(tmp_path, endpoint, observe):
+    run = "t-kill-learner"
+    flags = ["-e", endpoint, "--run-id", run]
+    out = tmp_path / "l"
+    ckpt = out / checkpoint.CHECKPOINT_NAME
+    learner_argv = ["learner", "--out", out, "--checkpoint-every", "2", *flags]
+    with router(endpoint, tmp_path), service("monitor", *flags):
+        obs = observe(endpoint, run)
+        learner = processes.start(learner_argv, tmp_path / "learner1.log")
+        try:
+            with service("actor", "--actor-id", "a", *flags, log_path=tmp_path / "actor.log") as actor:
+                wait_for(lambda: ckpt.is_file() and obs.applied("a") > 300, 90, message="training under way")
+                saved = ckpt.stat().st_mtime
+                wait_for(lambda: ckpt.stat().st_mtime > saved, 10, message="a fresh checkpoint")
+                time.sleep(1.0)                       # some transitions after it
+                learner.kill()
+                learner.wait()
+                killed = time.time()
+                _, meta = checkpoint.load(ckpt)
+                v_kill = max(v for t, inc, v in obs.q_versions)
+                sent_at_kill = obs.sent("a")
+                time.sleep(2.0)                       # the outage: the actor keeps running
+                assert actor.poll() is None and obs.sent("a") > sent_at_kill
+                learner = processes.start([*learner_argv, "--resume"], tmp_path / "learner2.log")
+                restarted = time.time()
+                incarnations = {inc for t, inc, v in obs.q_versions if t < killed}
+                new_q = wait_for(lambda: next(((t, inc, v) for t, inc, v in obs.q_versions
+                                               if t > restarted and inc not in incarnations), None), 60,
+                                 message="the resumed learner's broadcast")
+                # versions and counters continue from the checkpoint
+                assert new_q[2] > meta["version"]
+                wait_for(lambda: obs.learner.version > meta["version"] and
+                         obs.learner.transitions_applied > meta["counters"]["transitions_applied"], 30,
+                         message="resumed learner applying")
+                back = wait_for(lambda: next((b for b in obs.batches["a"] if b[0] > new_q[0] and
+                                              meta["version"] < b[5] <= obs.learner.version), None), 30,
+                                message="actor acting on the new broadcasts")
+                recovered = back[0] - restarted
+                applied_then = obs.applied("a")
+                wait_for(lambda: obs.applied("a") > applied_then + 200, 30, message="training goes on")
+                # SIGTERM loses nothing: all that was published before the signal is in the checkpoint
+                sent_at_term = obs.sent("a")
+                learner.send_signal(signal.SIGTERM)
+                assert learner.wait(60) == 0
+                _, final = checkpoint.load(ckpt)
+        finally:
+            processes.stop(learner)
+    counters = final["counters"]
+    assert final["expected_seq"]["a"][1] >= sent_at_term
+    # every row the actor sent is applied or reported lost (the gaps): nothing vanishes unseen
+    end = final["expected_seq"]["a"][1]
+    assert counters["applied_per_actor"]["a"] + counters["gaps"] == end
+    lost = counters["gaps"]
+    unsaved = sent_at_kill - meta["counters"]["applied_per_actor"]["a"]
+    print(f"\nkill -9 learner: resumed at v{meta['version']} (it had reached v{v_kill}); "
+          f"{lost} transitions lost and reported ({unsaved} applied after the last checkpoint, "
+          f"{lost - unsaved} sent during the {restarted - killed:.1f} s outage); actor on the new "
+          f"broadcasts {recovered:.2f} s after the restart")
+    assert lost >= unsaved > 0
