@@ -68,7 +68,7 @@ Array = Annotated[np.ndarray, BeforeValidator(decode_array), PlainSerializer(enc
 
 class Message(BaseModel):
     model_config = ConfigDict(arbitrary_types_allowed=True, populate_by_name=True, frozen=False,
-                              extra="forbid")
+                              extra="forbid", allow_inf_nan=False)
     schema_version: Literal[SCHEMA_VERSION] = Field(SCHEMA_VERSION, alias="schema")
     run_id: str
 
@@ -197,16 +197,16 @@ class CodebookUpdate(Message):
 
 class LearnerStatus(Message):
     kind: Literal["learner_status"] = "learner_status"
-    algo: str
-    version: int
-    n_states: int
-    transitions_applied: int
-    updates_per_s: float
+    algo: str = Field(max_length=40)
+    version: int = Field(ge=0)
+    n_states: int = Field(ge=0)
+    transitions_applied: int = Field(ge=0)
+    updates_per_s: float = Field(ge=0)
     applied_per_actor: dict[str, int]
-    gaps: int
-    duplicates: int
+    gaps: int = Field(ge=0)
+    duplicates: int = Field(ge=0)
     rejected: dict[str, int]
-    episodes_dropped: int = 0
+    episodes_dropped: int = Field(0, ge=0)
     wall_time: float
 
 
@@ -275,11 +275,13 @@ def decode(payload: bytes, expected: type[Message] | None = None, run_id: str | 
 def _reason(error: dict) -> str:
     """One word for a failed field check: non_finite, out_of_range, shape, type or invalid."""
     msg = error["msg"]
-    if "NaN or infinite" in msg:
+    if "NaN or infinite" in msg or error["type"] == "finite_number":
         return "non_finite"
     if "out of range" in msg or "refers to" in msg or error["type"].startswith(("greater", "less")) \
             or "must be >= 0" in msg or "exceed" in msg:
         return "out_of_range"
+    if "must be a map" in msg:
+        return "type"
     if "shape" in msg or "holds 1.." in msg or "bytes, shape" in msg or "first_id + rows" in msg:
         return "shape"
     if error["type"] in ("missing", "extra_forbidden", "literal_error") or error["type"].endswith(("_type", "_parsing")) \

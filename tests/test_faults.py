@@ -187,3 +187,85 @@ def test_kill_learner_and_resume(tmp_path, endpoint, observe):
           f"{lost - unsaved} sent during the {restarted - killed:.1f} s outage); actor on the new "
           f"broadcasts {recovered:.2f} s after the restart")
     assert lost >= unsaved > 0
+
+
+def test_router_restart_reconnects_everyone(tmp_path, endpoint, observe):
+    run = "t-router"
+    flags = ["-e", endpoint, "--run-id", run]
+    router_proc = processes.start(["router", "-l", endpoint], tmp_path / "router1.log")
+    try:
+        wait_for(lambda: processes.port_open(endpoint), 15, message="router")
+        with service("learner", "--out", tmp_path / "l", *flags, log_path=tmp_path / "learner.log"), \
+                service("monitor", *flags), service("actor", "--actor-id", "a", *flags):
+            obs = observe(endpoint, run)
+            wait_for(lambda: obs.applied("a") > 200, 90, message="training under way")
+            router_proc.kill()
+            router_proc.wait()
+            down = time.time()
+            time.sleep(1.0)
+            router_proc = processes.start(["router", "-l", endpoint], tmp_path / "router2.log")
+            wait_for(lambda: processes.port_open(endpoint), 15, message="router back")
+            restarted = time.time()
+            # a new observer (ours is a test client, not a service): the services came back by themselves
+            obs2 = observe(endpoint, run)
+            first = wait_for(lambda: obs2.learner, 30, message="learner status again")
+            wait_for(lambda: obs2.learner.transitions_applied > first.transitions_applied, 30,
+                     message="transitions applied again")
+            resumed = time.time()
+            wait_for(lambda: obs2.monitor and obs2.monitor.actors_alive == ["a"], 30, message="monitor sees a")
+    finally:
+        processes.stop(router_proc)
+    print(f"\nrouter restart: down {restarted - down:.1f} s; training resumed {resumed - restarted:.2f} s "
+          f"after the router was back")
+    assert resumed - restarted < 15
+
+
+def _learner_once(tmp_path, endpoint, run, out, *extra):
+    """Start a learner, let it broadcast, SIGTERM it: one more checkpoint in ``out``."""
+    with service("learner", "--out", out, *extra, "-e", endpoint, "--run-id", run) as proc:
+        obs = Observer(endpoint, run)
+        try:
+            wait_for(lambda: obs.learner, 30, message="learner up")
+        finally:
+            obs.close()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 0
+
+
+@pytest.mark.parametrize("damage", ["cut", "flip"])
+def test_damaged_checkpoint_is_refused_and_the_previous_kept(tmp_path, endpoint, damage):
+    run, out = "t-damage", tmp_path / "l"
+    ckpt = out / checkpoint.CHECKPOINT_NAME
+    with router(endpoint, tmp_path):
+        _learner_once(tmp_path, endpoint, run, out)
+        _learner_once(tmp_path, endpoint, run, out, "--resume")     # now there is a previous one too
+        previous = checkpoint.previous_path(ckpt)
+        good_prev = previous.read_bytes()
+        blob = bytearray(ckpt.read_bytes())
+        if damage == "cut":
+            blob = blob[: len(blob) // 2]
+        else:
+            blob[len(blob) // 2] ^= 0xFF
+        ckpt.write_bytes(bytes(blob))
+        import subprocess
+        import sys
+        proc = subprocess.run([sys.executable, "-m", "services.cli", "learner", "--out", str(out), "--resume",
+                               "-e", endpoint, "--run-id", run], capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+        assert ("cut short" if damage == "cut" else "checksum") in proc.stderr
+        assert str(previous) in proc.stderr and "is good" in proc.stderr
+        assert ckpt.read_bytes() == bytes(blob) and previous.read_bytes() == good_prev   # nothing touched
+        # the previous one resumes, as the message says
+        shutil.copy(previous, ckpt)
+        _learner_once(tmp_path, endpoint, run, out, "--resume")
+
+
+def test_learner_refuses_to_overwrite_a_checkpoint(tmp_path, endpoint):
+    import subprocess
+    import sys
+    run, out = "t-overwrite", tmp_path / "l"
+    with router(endpoint, tmp_path):
+        _learner_once(tmp_path, endpoint, run, out)
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "learner", "--out", str(out), "-e", endpoint],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "--resume" in proc.stderr and "Traceback" not in proc.stderr

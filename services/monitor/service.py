@@ -55,6 +55,7 @@ class Monitor:
         self.learner: LearnerStatus | None = None
         self.q: np.ndarray | None = None
         self.q_version = 0
+        self.learner_incarnation: str | None = None
         self.dq_history: deque = deque()   # (time, max |dQ|)
         self.per_actor_steps: dict[str, deque] = defaultdict(lambda: deque(maxlen=200))
         self.rejected: Counter = Counter()
@@ -70,7 +71,11 @@ class Monitor:
 
     def on_qtable(self, payload: bytes) -> None:
         snapshot = decode_counted(payload, QTableSnapshot, self.run_id, self.rejected)
-        if snapshot is None or snapshot.version <= self.q_version:
+        if snapshot is None:
+            return
+        if snapshot.learner_incarnation != self.learner_incarnation:   # a (resumed) learner: start over
+            self.learner_incarnation, self.q, self.q_version = snapshot.learner_incarnation, None, 0
+        if snapshot.version <= self.q_version:
             return
         if self.q is not None and len(self.q):
             n = min(len(self.q), len(snapshot.q))
@@ -141,7 +146,7 @@ class Monitor:
             if lags else {},
             converged=self.converged(),
             transitions_applied=self.learner.transitions_applied if self.learner else 0,
-            wall_time=now)
+            wall_time=now, rejected=dict(self.rejected))
 
 
 def run(args: argparse.Namespace) -> int:
