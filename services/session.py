@@ -108,6 +108,9 @@ def open_session(args: argparse.Namespace, role: str):
         where = ", ".join(args.connect or [DEFAULT_ROUTER]) if (args.mode or args.default_mode) == "client" \
             else ", ".join(args.listen or ["the default endpoint"])
         message = str(exc).split(" at /")[0]
+        if "Address already in use" in message:
+            raise UsageError(f"{role} cannot listen on {where}: the port is in use (another router or "
+                             "program listens there); stop it or give another -l") from None
         raise UsageError(f"{role} could not open a zenoh session ({where}): {message}; "
                          "is the router running (acch-servo router), and is the port free?") from None
 

@@ -377,6 +377,17 @@ def test_learner_resume_continues_versions_and_counters(tmp_path, endpoint):
     assert after.gaps == 0 and after.duplicates == 0
 
 
+def test_router_on_a_port_in_use_is_one_sentence(tmp_path):
+    import socket
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        proc = subprocess.run([sys.executable, "-m", "services.cli", "router", "-l", f"tcp/127.0.0.1:{port}"],
+                              cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "the port is in use" in proc.stderr and "Traceback" not in proc.stderr
+
+
 def test_learner_resume_without_checkpoint_is_one_sentence(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "services.cli", "learner", "--out", str(tmp_path), "--resume"],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
@@ -396,8 +407,18 @@ def test_each_service_runs_as_a_module(module):
     (["actor", "-e", "tcp/127.0.0.1:99999"], "port in 0..65535"),
     (["learner", "--out", "x", "--alpha", "2"], "alpha"),
     (["train", "--episodes", "0"], "--episodes"),
+    (["train", "--minutes", "-5"], "--minutes must be > 0"),
+    (["learner", "--out", "x", "--state-budget", "-1"], "--state-budget: Input should be greater than or equal to 1"),
+    (["learner", "--out", "x", "--checkpoint-every", "0"], "--checkpoint-every"),
+    (["actor", "--episodes", "-1"], "--episodes"),
+    (["actor", "--noise-deg", "-1"], "--noise-deg"),
+    (["actor", "-e", "nonsense"], "is not a zenoh locator"),
+    (["actor", "--run-id", "a/b"], "run id 'a/b'"),
+    (["actor", "-c", "missing.json5"], "does not exist"),
+    (["monitor", "--window", "0"], "--window must be >= 1"),
 ])
 def test_bad_flags_are_one_sentence(argv, message, tmp_path):
+    """Every flag is checked at start-up: one sentence, exit status 2, no traceback."""
     proc = subprocess.run([sys.executable, "-m", "services.cli", *argv], cwd=tmp_path, capture_output=True,
                           text=True, timeout=120)
     assert proc.returncode == 2, proc.stderr

@@ -21,7 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from protocol import keys
 from protocol.messages import (CodebookUpdate, LearnerStatus, ProtocolError, QTableSnapshot,
                                TransitionBatch, decode, encode)
-from services.errors import UsageError
+from services.errors import UsageError, from_validation
 from services.lifecycle import stop_on_signals
 from services.session import Inbox, add_session_arguments, open_session
 
@@ -72,8 +72,7 @@ def config_from_args(args: argparse.Namespace) -> LearnerConfig:
                                      state_threshold=args.state_threshold,
                                      state_budget=args.state_budget))
     except ValidationError as exc:
-        first = exc.errors()[0]
-        raise UsageError(f"{'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+        raise from_validation(exc, {"checkpoint_every_s": "--checkpoint-every"}) from None
 
 
 def palette_reference() -> dict:

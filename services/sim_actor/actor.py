@@ -25,7 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from protocol import keys
 from protocol.messages import (CodebookUpdate, EpisodeSummary, QTableSnapshot, TransitionBatch,
                                decode_counted, encode)
-from services.errors import UsageError
+from services.errors import UsageError, from_validation
 from services.lifecycle import stop_on_signals
 from services.learner.codebook import DEFAULT_STATE_METRIC, Codebook
 from services.sim_actor.actions import greedy_action, must_rise, turns_after
@@ -139,9 +139,7 @@ def config_from_args(args: argparse.Namespace) -> ActorConfig:
     try:
         return ActorConfig(**fields)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        loc = ".".join(map(str, first["loc"]))
-        raise UsageError(f"{loc + ': ' if loc else ''}{first['msg'].removeprefix('Value error, ')}") from None
+        raise from_validation(exc, {"joint_noise_deg": "--noise-deg", "n_actors": "--actors"}) from None
 
 
 class Replica:
