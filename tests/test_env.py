@@ -209,10 +209,9 @@ def test_greedy_controller_rules():
     from services.sim_actor.actions import MAX_TURNS_IN_PLACE, greedy_action, must_rise, turns_after
 
     q = [1.0, 0.9, 0.1, 0.0, 0.2]
-    assert greedy_action(q, None) == 0
-    assert greedy_action(q, 1) == 1                    # never straight back from turning -5
-    assert greedy_action(q, 0, MAX_TURNS_IN_PLACE) == 4  # enough turning in place: rise
-    assert greedy_action(q, None, 0, rise=True) == 4     # the steps left are needed for rising
+    assert greedy_action(q) == 0                        # turning back and forth is allowed
+    assert greedy_action(q, MAX_TURNS_IN_PLACE) == 4     # enough turning in place: rise
+    assert greedy_action(q, 0, rise=True) == 4           # the steps left are needed for rising
     assert must_rise(82, 100, 0.0) and not must_rise(81, 100, 0.0) and must_rise(99, 100, 85.0)
     turns = 0
     for action in (0, 0, 3, 1):

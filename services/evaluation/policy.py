@@ -30,10 +30,9 @@ class GreedyPolicy:
         """The closest stored ACCH, however far (the paper's rule for acting)."""
         return self.codebook.match(acch)[0]
 
-    def action(self, acch: np.ndarray, previous: int | None = None, turns_in_place: int = 0,
-               rise: bool = False) -> int:
+    def action(self, acch: np.ndarray, turns_in_place: int = 0, rise: bool = False) -> int:
         """argmax Q of the nearest state over the allowed actions (actions.greedy_action)."""
-        return greedy_action(self.q[self.state(acch)], previous, turns_in_place, rise)
+        return greedy_action(self.q[self.state(acch)], turns_in_place, rise)
 
     def q_values(self, acch: np.ndarray) -> np.ndarray:
         return self.q[self.state(acch)]
@@ -42,12 +41,12 @@ class GreedyPolicy:
 def rollout(env, policy: GreedyPolicy, roll: float, seed: int) -> dict:
     """One greedy episode from elevation 0, roll 0; its end as a dict (eval.json's rows)."""
     obs, info = env.reset(seed=seed, options={"object_roll_deg": roll})
-    steps, previous, turns = 0, None, 0
+    steps, turns = 0, 0
     while True:
         rise = must_rise(steps, env.max_steps, info["commanded_elevation_deg"])
-        previous = policy.action(obs, previous, turns, rise)
-        turns = turns_after(turns, previous)
-        obs, _, terminated, truncated, info = env.step(previous)
+        action = policy.action(obs, turns, rise)
+        turns = turns_after(turns, action)
+        obs, _, terminated, truncated, info = env.step(action)
         steps += 1
         if terminated or truncated:
             break

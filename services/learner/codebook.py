@@ -9,7 +9,7 @@ cross-colour pairs carry the orientation. But not finely enough: over a grid of 
 joint noise, turning the gripper by 5 deg costs about as much L1 as the noise alone (0.11
 against 0.12 at elevation 85, 0.12 against 0.10 at elevation 0).
 
-``cross_l1_rot`` (default): that L1 plus 0.08 per degree of the rotation read between the two
+``cross_l1_rot``: that L1 plus 0.08 per degree of the rotation read between the two
 ACCHs (``services.acch.rotation``: the pooled phase of each pair's first angular harmonic).
 The rotation reads about 3.8 deg for 5 deg with the state's 10 bins, and its noise stays
 within 1.5 deg (p95), so it separates what the L1 cannot. Threshold 0.4: the joint noise
@@ -19,6 +19,13 @@ relative roll spreads by 1.5 deg (median; 1.2 deg for those near the top) with 1
 against 2.2 deg (3.1 near the top) with 2,868 states for ``cross_l1`` at 0.12. Fewer states
 for the same coverage matter: the budget below fills later. A new ACCH farther than the
 threshold from every stored one becomes a state.
+
+``cross_l1_rot_fine`` (default): the same at 0.12 per degree. At 0.08 a state near the top
+still spanned up to 5 deg of relative roll (one held elevation 85 at +1.2 and at +6.4 deg),
+across the 2.5-deg line between "rise now" and "rise and turn", so its rising Q-value averaged
+a goal and a crash. At 0.12, 2.5 deg of rotation plus the noise's L1 (about 0.12) passes the
+threshold. It costs states (about 4,450 after 2500 episodes instead of 3,450) and buys
+accuracy (README, reproduction table: runs t1 and t2 differ only in this).
 
 Budget: the joint noise keeps producing ACCHs a little beyond the threshold from every stored
 one, so without a limit the codebook grows for ever (``cross_l1`` at 0.12: 16,627 states after
@@ -41,8 +48,8 @@ import numpy as np
 from services.acch import cross_color_part
 from services.acch.rotation import part_harmonics
 
-METRICS = {"cross_l1": 0.0, "cross_l1_rot": 0.08}   # metric -> weight of the rotation (per deg)
-DEFAULT_STATE_METRIC = "cross_l1_rot"
+METRICS = {"cross_l1": 0.0, "cross_l1_rot": 0.08, "cross_l1_rot_fine": 0.12}   # -> rotation weight per deg
+DEFAULT_STATE_METRIC = "cross_l1_rot_fine"
 DEFAULT_STATE_THRESHOLD = 0.4
 DEFAULT_STATE_BUDGET = 8192
 

@@ -44,7 +44,7 @@ class LearnerSettings(BaseModel):
     inherit_q: bool | None = Field(None, description="a new state starts from its nearest state's "
                                    "Q-values; default on for dyna, off (the paper) otherwise")
     seed: int = 0
-    state_metric: Literal["cross_l1", "cross_l1_rot"] = DEFAULT_STATE_METRIC
+    state_metric: Literal["cross_l1", "cross_l1_rot", "cross_l1_rot_fine"] = DEFAULT_STATE_METRIC
     state_threshold: float = Field(DEFAULT_STATE_THRESHOLD, gt=0)
     state_budget: int = Field(DEFAULT_STATE_BUDGET, ge=1, le=1_000_000)
     plan_sweeps: int = Field(50, ge=0, description="dyna: most model sweeps per planning round")

@@ -109,7 +109,7 @@ class LearnerService:
         """Compile the JIT kernels before the first batch arrives, not while actors wait."""
         from .codebook import Codebook
 
-        probe = Codebook(self.learner.codebook.n_bins, "cross_l1_rot")
+        probe = Codebook(self.learner.codebook.n_bins, self.learner.codebook.metric)
         probe.add(np.zeros(probe.n_bins, np.float32))
         probe.match(np.zeros(probe.n_bins, np.float32))
         model = TransitionModel()

@@ -29,23 +29,22 @@ def must_rise(steps_taken: int, max_steps: int, elevation_deg: float, goal_eleva
     return max_steps - steps_taken <= rises_needed
 
 
-def greedy_action(q_values: np.ndarray, previous: int | None, turns_in_place: int = 0,
-                  rise: bool = False) -> int:
+def greedy_action(q_values: np.ndarray, turns_in_place: int = 0, rise: bool = False) -> int:
     """argmax Q over the actions the greedy controller allows.
 
-    Three rules, all about turning in place (actions 0 and 1):
+    Two rules, both about turning in place (actions 0 and 1):
 
-    * never straight back from the previous action: the pair returns the arm to where it was,
-      and a controller whose states alias two neighbouring views dithers between them;
     * at most ``MAX_TURNS_IN_PLACE`` (8, 40 deg) in a row, then rise. A tabular learner over
       aliased views believes that turning again draws a fresh view, so "turn until a confident
       view shows up" looks worth any number of steps; it is not (the views follow the pose);
     * none when ``rise`` (``must_rise``: the steps left are all needed for the rises left), so
       every episode reaches elevation 90 within the step limit.
-    """
+
+    Turning straight back is allowed: it is how an overshoot near the top is corrected. (A
+    third rule that forbade it, against dithering between two aliased states, made the tail
+    of the errors: at elevation 85 a controller one step past the goal roll could only turn on,
+    8 times, and rose 40-45 deg off; 37 of 360 rolls in run d8.)    """
     q = np.array(q_values, dtype=np.float64)
-    if previous is not None and int(previous) in (0, 1):
-        q[1 - int(previous)] = -np.inf
     if rise or turns_in_place >= MAX_TURNS_IN_PLACE:
         q[0] = q[1] = -np.inf
     return int(np.argmax(q))

@@ -267,14 +267,13 @@ class Actor:
         probe.classify(np.zeros(probe.n_bins, np.float32))                    # in the first step
 
     # -- the loop -------------------------------------------------------------------------
-    def choose(self, state: int, epsilon: float, previous: int | None = None, turns_in_place: int = 0,
-               rise: bool = False) -> int:
+    def choose(self, state: int, epsilon: float, turns_in_place: int = 0, rise: bool = False) -> int:
         """Epsilon-greedy on the Q-values of ``state`` (for a new state: of its nearest one);
         the greedy choice follows the controller's rules (actions.greedy_action)."""
         q = self.replica.q_values(state)
         if q is None or self.rng.random() < epsilon:
             return int(self.rng.integers(5))
-        return greedy_action(q, previous, turns_in_place, rise)
+        return greedy_action(q, turns_in_place, rise)
 
     def flush(self) -> None:
         batch = self.batches.take()
@@ -291,13 +290,13 @@ class Actor:
         looked_up_at = replica.codebook.size   # the codebook size that lookup searched
         total, t0, steps = 0.0, time.perf_counter(), 0
         terminated = truncated = False
-        action, turns = None, 0
+        turns = 0
         while not (terminated or truncated) and not self.stop_requested:
             poll()
             if state < 0 and replica.codebook.size > looked_up_at:
                 state, nearest = replica.state_id(obs)    # the learner added states meanwhile
             rise = must_rise(steps, env.max_steps, info["commanded_elevation_deg"])
-            action = self.choose(state if state >= 0 else nearest, epsilon, action, turns, rise)
+            action = self.choose(state if state >= 0 else nearest, epsilon, turns, rise)
             turns = turns_after(turns, action)
             version = replica.version
             next_obs, reward, terminated, truncated, info = env.step(action)
