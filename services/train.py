@@ -24,7 +24,7 @@ from services.errors import UsageError
 from services.processes import port_open
 from services.session import DEFAULT_ROUTER, Inbox, check_endpoint, open_session
 
-DEFAULT_EPISODES = 2500   # about 5 minutes with 2 actors on 2 cores (README, reproduction table)
+DEFAULT_EPISODES = 5000   # about 7.5 minutes with 2 actors on 2 cores (README, reproduction table)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
