@@ -21,6 +21,7 @@ from protocol import keys
 from protocol.messages import EpisodeSummary, LearnerStatus, MonitorStatus, ProtocolError, decode
 from services import processes
 from services.errors import UsageError
+from services.learner import checkpoint
 from services.processes import port_open
 from services.session import DEFAULT_ROUTER, Inbox, check_endpoint, open_session
 
@@ -141,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UsageError(f"--out {out} cannot be created: {exc.strerror}") from None
-    if (out / "checkpoint.msgpack").is_file():
+    if (out / checkpoint.CHECKPOINT_NAME).is_file():
         raise UsageError(f"{out} already holds a trained checkpoint; give another --out or --run-id "
                          "(to continue it, run the learner with --resume)")
     session_flags = ["-e", endpoint, "--run-id", run_id]
@@ -187,7 +188,7 @@ def run(args: argparse.Namespace) -> int:
         services.stop(["monitor"])
         services.stop(["router"])
         services.close()
-    checkpoint_file = out / "checkpoint.msgpack"
+    checkpoint_file = out / checkpoint.CHECKPOINT_NAME
     if status is not None:
         progress.show(status, final=True)
     print(f"train: {'interrupted' if interrupted else 'done'}; checkpoint {checkpoint_file}"

@@ -3,6 +3,8 @@ damage a checkpoint. Each test prints the figures it measured (README, "Reliabil
 
 import shutil
 import signal
+import subprocess
+import sys
 import threading
 import time
 from collections import defaultdict
@@ -247,8 +249,6 @@ def test_damaged_checkpoint_is_refused_and_the_previous_kept(tmp_path, endpoint,
         else:
             blob[len(blob) // 2] ^= 0xFF
         ckpt.write_bytes(bytes(blob))
-        import subprocess
-        import sys
         proc = subprocess.run([sys.executable, "-m", "services.cli", "learner", "--out", str(out), "--resume",
                                "-e", endpoint, "--run-id", run], capture_output=True, text=True, timeout=120)
         assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
@@ -261,8 +261,6 @@ def test_damaged_checkpoint_is_refused_and_the_previous_kept(tmp_path, endpoint,
 
 
 def test_learner_refuses_to_overwrite_a_checkpoint(tmp_path, endpoint):
-    import subprocess
-    import sys
     run, out = "t-overwrite", tmp_path / "l"
     with router(endpoint, tmp_path):
         _learner_once(tmp_path, endpoint, run, out)

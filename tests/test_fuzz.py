@@ -191,8 +191,7 @@ def test_garbage_on_every_key_changes_nothing(tmp_path, endpoint):
     for reason in ("msgpack", "schema_version", "wrong_kind", "type", "shape", "non_finite", "out_of_range",
                    "state_out_of_range", "wrong_run", "too_large"):
         assert learner_rejected.get(reason, 0) > 0, (reason, learner_rejected)
-    _, meta = checkpoint.load(out / "checkpoint.msgpack")
-    arrays, _ = checkpoint.load(out / "checkpoint.msgpack")
+    arrays, meta = checkpoint.load(out / "checkpoint.msgpack")
     assert np.isfinite(arrays["q"]).all()
     np.testing.assert_array_equal(arrays["q"], local.q.astype(np.float32))
     assert meta["counters"]["gaps"] == 0 and meta["counters"]["duplicates"] == 0

@@ -180,6 +180,14 @@ class Codebook:
             return index, -1
         return self.add(acch), nearest
 
+    @classmethod
+    def compile_search(cls, n_bins: int, metric: str = DEFAULT_STATE_METRIC) -> None:
+        """Compile (or load from numba's cache) the search kernel now, so the first real
+        lookup of a service does not pay for it."""
+        probe = cls(n_bins, metric)
+        probe.add(np.zeros(n_bins, np.float32))
+        probe.match(np.zeros(n_bins, np.float32))
+
     def extend(self, first_id: int, acchs: np.ndarray) -> bool:
         """Apply a broadcast delta (or full set). False when it does not follow on (a gap)."""
         acchs = np.asarray(acchs, dtype=np.float32)

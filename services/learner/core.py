@@ -117,12 +117,12 @@ class TabularLearner:
             self._q[state] = prior + self.rng.uniform(-scale, scale, N_ACTIONS)
         return state
 
-    def _check_ids(self, batch: TransitionBatch, refs: np.ndarray) -> None:
+    def _check_ids(self, batch: TransitionBatch, skip: int) -> None:
         """Raise ProtocolError for a batch that refers to states the codebook does not hold."""
-        if refs.size and int(refs.max()) >= self.codebook.size + batch.new_acchs.shape[0]:
-            raise ProtocolError("state_out_of_range", f"state id {int(refs.max())} >= {self.codebook.size} states")
-        if batch.new_acchs.shape[0] and batch.new_acchs.shape[1] != self.codebook.n_bins:
-            raise ProtocolError("bins", f"ACCHs of {batch.new_acchs.shape[1]} bins, expected {self.codebook.n_bins}")
+        limit = self.codebook.size + batch.new_acchs.shape[0]
+        for refs in (batch.state[skip:], batch.next_state[skip:]):
+            if refs.size and int(refs.max()) >= limit:
+                raise ProtocolError("state_out_of_range", f"state id {int(refs.max())} >= {self.codebook.size} states")
 
     def _resolve(self, batch: TransitionBatch, refs: np.ndarray, new_ids: dict) -> np.ndarray:
         out = np.empty(refs.shape[0], dtype=np.int64)
@@ -133,10 +133,7 @@ class TabularLearner:
                 out[i] = ref
             else:
                 if ref not in new_ids:
-                    row = batch.new_acchs[-ref - 1]
-                    if row.shape[0] != self.codebook.n_bins:
-                        raise ProtocolError("bins", f"ACCH of {row.shape[0]} bins, expected {self.codebook.n_bins}")
-                    new_ids[ref] = self._add_state(row)
+                    new_ids[ref] = self._add_state(batch.new_acchs[-ref - 1])
                 out[i] = new_ids[ref]
         return out
 
@@ -148,6 +145,8 @@ class TabularLearner:
         """
         actor, incarnation = batch.actor_id, batch.incarnation
         n = len(batch)
+        if batch.new_acchs.shape[0] and batch.new_acchs.shape[1] != self.codebook.n_bins:
+            raise ProtocolError("bins", f"ACCHs of {batch.new_acchs.shape[1]} bins, expected {self.codebook.n_bins}")
         known = self.expected_seq.get(actor)
         expected = known[1] if known is not None and known[0] == incarnation else 0
         skip = min(n, max(0, expected - batch.first_seq))
@@ -155,8 +154,7 @@ class TabularLearner:
             self.duplicates += skip
             return 0
         new_ids: dict[int, int] = {}
-        self._check_ids(batch, batch.state[skip:])           # a bad batch changes nothing
-        self._check_ids(batch, batch.next_state[skip:])
+        self._check_ids(batch, skip)           # a bad batch changes nothing
         states = self._resolve(batch, batch.state[skip:], new_ids)
         next_states = self._resolve(batch, batch.next_state[skip:], new_ids)
         if known is not None and known[0] != incarnation:

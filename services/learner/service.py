@@ -109,9 +109,7 @@ class LearnerService:
         """Compile the JIT kernels before the first batch arrives, not while actors wait."""
         from .codebook import Codebook
 
-        probe = Codebook(self.learner.codebook.n_bins, self.learner.codebook.metric)
-        probe.add(np.zeros(probe.n_bins, np.float32))
-        probe.match(np.zeros(probe.n_bins, np.float32))
+        Codebook.compile_search(self.learner.codebook.n_bins, self.learner.codebook.metric)
         model = TransitionModel()
         model.add(np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1), np.zeros(1, np.int64),
                   np.zeros(1, bool))
@@ -185,8 +183,6 @@ class LearnerService:
     def handle_transitions(self, payload: bytes) -> None:
         try:
             batch = decode(payload, TransitionBatch, run_id=self.run_id)
-            if batch.new_acchs.shape[0] and batch.new_acchs.shape[1] != self.learner.codebook.n_bins:
-                raise ProtocolError("bins", f"ACCHs of {batch.new_acchs.shape[1]} bins")
             gaps = self.learner.gaps
             applied = self.learner.apply(batch)
             if self.learner.gaps > gaps:

@@ -262,9 +262,7 @@ class Actor:
         self.episodes_done = 0
         self.stop_requested = False
         self.publish = None   # set by run(): callable(batch bytes)
-        probe = Codebook(self.replica.codebook.n_bins, DEFAULT_STATE_METRIC)   # compile (or load) the
-        probe.add(np.zeros(probe.n_bins, np.float32))                         # search kernel now, not
-        probe.classify(np.zeros(probe.n_bins, np.float32))                    # in the first step
+        Codebook.compile_search(self.replica.codebook.n_bins)   # now, not in the first step
 
     # -- the loop -------------------------------------------------------------------------
     def choose(self, state: int, epsilon: float, turns_in_place: int = 0, rise: bool = False) -> int:
@@ -358,7 +356,7 @@ class Actor:
                 for i in order:
                     if self.stop_requested or (cfg.episodes is not None and episode_id >= cfg.episodes):
                         break
-                    if self.shard.auto and i != order[0] and self._refresh_shard(session):
+                    if i != order[0] and self._refresh_shard(session):
                         break   # replicas came or went: start a pass over the new share
                     summary = self.episode(episode_id, float(rolls[i]), poll)
                     if summary is None:
@@ -381,7 +379,7 @@ class Actor:
 
     def _wait_for_learner(self, session) -> bool:
         """Publish nothing until a learner is there to apply it (its liveliness token)."""
-        selector = keys.alive(self.run_id, "learner", "0").rsplit("/", 1)[0] + "/*"
+        selector = keys.alive_role(self.run_id, "learner")
         waited = time.time()
         while not self.stop_requested:
             if any(r.ok is not None for r in session.liveliness().get(selector, timeout=1.0)):
