@@ -18,6 +18,7 @@ x-settings: &settings
   ACCH_ALGO: ${ACCH_ALGO:-dyna}                     # dyna | q | mc
   ACCH_SEED: ${ACCH_SEED:-0}
   ACCH_NOISE_DEG: ${ACCH_NOISE_DEG:-0.5}            # joint noise sigma of the actors
+  ACCH_STEP_COST: ${ACCH_STEP_COST:-0.03}           # the task's cost per step; 0 (the paper's rewards) for q and mc
   ACCH_ACTOR_EPISODES: ${ACCH_ACTOR_EPISODES:-}     # episodes per actor replica; empty: until stopped
   ACCH_CHECKPOINT_EVERY: ${ACCH_CHECKPOINT_EVERY:-30}   # seconds between learner checkpoints
   ACCH_LEARNER_ARGS: ${ACCH_LEARNER_ARGS:-}         # extra learner flags, e.g. --alpha 0.3
@@ -59,6 +60,7 @@ services:
     command:
       - >-
         exec acch-servo actor --actor-index auto --seed "$$ACCH_SEED" --noise-deg "$$ACCH_NOISE_DEG"
+        --step-cost "$$ACCH_STEP_COST"
         $${ACCH_ACTOR_EPISODES:+--episodes "$$ACCH_ACTOR_EPISODES"}
         -e "$$ACCH_ROUTER" --run-id "$$ACCH_RUN_ID"
 

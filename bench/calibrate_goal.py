@@ -11,7 +11,6 @@ the L1 distance, and the share of views judged "goal". The last line is the one-
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
@@ -35,15 +34,14 @@ def measure(env: AcchServoEnv, object_rolls, samples: int, noise_deg: float, see
         clean, rot, dist, errors, goal = [], [], [], [], []
         for roll in object_rolls:
             physics.set_object_roll(roll)
-            joints = physics.inverse_kinematics(GOAL_ELEVATION_DEG, roll + offset)
-            physics.set_joints(joints)
+            physics.move_to(GOAL_ELEVATION_DEG, roll + offset)
             clean.append(abs(env.goal_comparison(physics.render(), roll)[0]))
             for _ in range(samples):
-                physics.set_joints(joints + rng.normal(0, math.radians(noise_deg), joints.shape))
+                physics.move_to(GOAL_ELEVATION_DEG, roll + offset, noise_deg, rng)
                 r, d = env.goal_comparison(physics.render(), roll)
                 rot.append(abs(r))
                 dist.append(d)
-                goal.append(env.is_goal(r, d))
+                goal.append(env.goal_check.is_goal(r, d))
                 errors.append(roll_error_deg(physics.achieved_pose().gripper_roll_deg, roll))
         rows.append((offset, *(np.array(v) for v in (clean, rot, dist, errors, goal))))
     return rows

@@ -33,12 +33,15 @@ def run_one(job: tuple[str, int, int, int, int]) -> dict:
     from in_process import connect
     from services.evaluation.policy import GreedyPolicy, rollout
     from services.learner.core import LearnerSettings, TabularLearner
-    from services.sim_actor.actor import Actor, ActorConfig
+    from services.sim_actor.actor import Actor
+    from services.sim_actor.config import ActorConfig
+    from services.learner import Trained
     from services.sim_actor.env import AcchServoEnv
+    from services.sim_actor.task import default_step_cost
 
     settings = LearnerSettings(algo=algo, seed=seed, **extra)
     learner = TabularLearner(settings)
-    actor = Actor(ActorConfig(seed=seed), f"curve-{algo}-{seed}")
+    actor = Actor(ActorConfig(seed=seed, step_cost=default_step_cost(algo)), f"curve-{algo}-{seed}")
     replica = actor.replica
     connect(learner, actor)
 
@@ -51,7 +54,7 @@ def run_one(job: tuple[str, int, int, int, int]) -> dict:
     def evaluate(steps: int) -> None:
         if learner.n_states == 0:
             return
-        policy = GreedyPolicy(learner.codebook.acchs, learner.q, settings.model_dump())
+        policy = GreedyPolicy(Trained(learner.codebook, learner.q, {}))
         ends = [rollout(eval_env, policy, r, 1000 + i) for i, r in enumerate(rolls)]
         errors = [e["error_deg"] for e in ends]
         points.append({"env_steps": steps, "mean_error_deg": float(np.mean(errors)),
@@ -72,10 +75,9 @@ def run_one(job: tuple[str, int, int, int, int]) -> dict:
     from services.learner import checkpoint
     folder = Path(out) / f"{algo}-seed{seed}"
     folder.mkdir(parents=True, exist_ok=True)
-    checkpoint.save(folder / checkpoint.CHECKPOINT_NAME,
-                    {"codebook": learner.codebook.acchs.copy(), "q": learner.q.astype(np.float32),
-                     "visits": learner.visits.copy()},
-                    {"settings": settings.model_dump(), "version": replica.version, "env_steps": steps})
+    arrays, meta = learner.state_dict()
+    checkpoint.save(folder / checkpoint.CHECKPOINT_NAME, arrays,
+                    {**meta, "version": replica.version, "env_steps": steps})
     return {"algo": algo, "seed": seed, "points": points, "wall_s": time.perf_counter() - t0}
 
 

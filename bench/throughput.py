@@ -38,7 +38,8 @@ def in_process_steps_per_s(seconds: float) -> float:
     """The whole system in one process, no zenoh: the actor's episode loop, the learner
     applying each batch as it is flushed, and the actor's replica refreshed from it."""
     from services.learner.core import LearnerSettings, TabularLearner
-    from services.sim_actor.actor import Actor, ActorConfig
+    from services.sim_actor.actor import Actor
+    from services.sim_actor.config import ActorConfig
 
     learner = TabularLearner(LearnerSettings())
     actor = Actor(ActorConfig(epsilon_start=1.0, epsilon_end=1.0), "bench")

@@ -8,8 +8,9 @@ from __future__ import annotations
 import re
 
 ROOT = "acchservo"
-ROLES = ("learner", "actor", "monitor", "router")
-_CHUNK = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+ROLES = ("learner", "actor", "monitor")
+CHUNK_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
+_CHUNK = re.compile(CHUNK_PATTERN)
 
 
 def check_chunk(kind: str, value: str) -> str:

@@ -9,7 +9,8 @@ any msgpack reader can decode it without this package:
     q = np.frombuffer(msg["q"]["data"], dtype=msg["q"]["dtype"]).reshape(msg["q"]["shape"])
 
 ``decode`` raises one typed error, ``ProtocolError``, for anything malformed; its ``reason``
-is a short word that services count rejections by.
+is one of ``REASONS``, a short word that services count rejections by. Every check raises its
+reason by name (``reject``); pydantic's own field checks map to one through ``_PYDANTIC_REASONS``.
 """
 
 from __future__ import annotations
@@ -17,25 +18,52 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, Literal
 
+from .keys import CHUNK_PATTERN
+
 import msgpack
 import numpy as np
 from pydantic import (BaseModel, BeforeValidator, ConfigDict, Field, PlainSerializer,
                       ValidationError, model_validator)
+from pydantic_core import PydanticCustomError
 
 SCHEMA_VERSION = 1
 N_ACTIONS = 5
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_BATCH = 4096
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 _DTYPES = {"<f4", "<f8", "<i1", "<i2", "<i4", "<i8", "<u1", "|u1", "|i1", "|b1", "<u4", "<u8"}
 
 
+# Why a message is refused: the words the rejection counters use.
+REASONS = ("too_large", "msgpack", "not_a_map", "schema_version", "wrong_kind", "wrong_run", "type",
+           "shape", "non_finite", "out_of_range", "invalid", "bins", "state_out_of_range",
+           "palette_mismatch", "task_mismatch")
+
+# pydantic's own error types -> reasons
+_PYDANTIC_REASONS = {"finite_number": "non_finite", "missing": "type", "extra_forbidden": "type",
+                     "literal_error": "type", "greater_than": "out_of_range",
+                     "greater_than_equal": "out_of_range", "less_than": "out_of_range",
+                     "less_than_equal": "out_of_range", "string_too_long": "out_of_range",
+                     "string_too_short": "out_of_range", "too_long": "out_of_range",
+                     "string_pattern_mismatch": "invalid"}
+
+
 class ProtocolError(ValueError):
-    """A message that cannot be used; ``reason`` says why in one word."""
+    """A message that cannot be used; ``reason`` (one of ``REASONS``) says why in one word."""
 
     def __init__(self, reason: str, detail: str):
+        if reason not in REASONS:
+            raise ValueError(f"unknown rejection reason {reason!r}")
         super().__init__(f"{reason}: {detail}")
         self.reason = reason
+
+
+def reject(reason: str, detail: str) -> PydanticCustomError:
+    """The error a field check raises: its reason travels as the error's type."""
+    if reason not in REASONS:
+        raise ValueError(f"unknown rejection reason {reason!r}")
+    return PydanticCustomError(reason, detail.replace("{", "(").replace("}", ")"))
 
 
 def encode_array(array: np.ndarray) -> dict:
@@ -49,17 +77,18 @@ def decode_array(value: Any) -> np.ndarray:
     if isinstance(value, np.ndarray):
         return value
     if not isinstance(value, dict) or set(value) != {"dtype", "shape", "data"}:
-        raise ValueError("an array must be a map with exactly dtype, shape and data")
+        raise reject("type", "an array must be a map with exactly dtype, shape and data")
     dtype, shape, data = value["dtype"], value["shape"], value["data"]
-    if dtype not in _DTYPES:
-        raise ValueError(f"array dtype {dtype!r} is not allowed")
-    if not isinstance(shape, (list, tuple)) or not all(isinstance(n, int) and n >= 0 for n in shape):
-        raise ValueError("array shape must be a list of non-negative integers")
+    if not isinstance(dtype, str) or dtype not in _DTYPES:
+        raise reject("type", f"array dtype {str(dtype)[:40]!r} is not allowed")
+    if not isinstance(shape, (list, tuple)) or len(shape) > 4 or \
+            not all(type(n) is int and n >= 0 for n in shape):
+        raise reject("type", "array shape must be a list of at most 4 non-negative integers")
     if not isinstance(data, (bytes, bytearray)):
-        raise ValueError("array data must be bytes")
+        raise reject("type", "array data must be bytes")
     expected = math.prod(shape) * np.dtype(dtype).itemsize   # Python ints: a huge shape cannot wrap
     if expected != len(data):
-        raise ValueError(f"array data holds {len(data)} bytes, shape {list(shape)} of {dtype} needs {expected}")
+        raise reject("shape", f"array data holds {len(data)} bytes, shape {list(shape)} of {dtype} needs {expected}")
     return np.frombuffer(data, dtype=dtype).reshape(shape)
 
 
@@ -74,8 +103,10 @@ class Message(BaseModel):
 
 
 def _finite(name: str, array: np.ndarray) -> None:
-    if array.dtype.kind == "f" and not np.isfinite(array).all():
-        raise ValueError(f"{name} holds NaN or infinite values")
+    """Finite, and finite still once cast to float32 (tables and codebooks are kept so)."""
+    if array.dtype.kind == "f" and array.size and not (np.isfinite(array).all()
+                                                       and np.abs(array).max() <= FLOAT32_MAX):
+        raise reject("non_finite", f"{name} holds NaN, infinite or beyond-float32 values")
 
 
 class TransitionBatch(Message):
@@ -88,8 +119,10 @@ class TransitionBatch(Message):
     stored one, for the learner to add (or to match to a state it added meanwhile).
     """
     kind: Literal["transitions"] = "transitions"
-    actor_id: str
-    incarnation: str = ""      # changes when an actor with this id restarts
+    actor_id: str = Field(pattern=CHUNK_PATTERN)
+    incarnation: str = Field("", pattern=r"^[A-Za-z0-9_.-]{0,64}$")   # changes when an actor with this id restarts
+    palette: str = Field("", max_length=64)    # digest of the palette the actor labels pixels with
+    step_cost: float = Field(0.0, ge=0, le=1)  # the task's cost per step, already in ``reward``
     first_seq: int = Field(ge=0)
     episode_id: Array
     step: Array
@@ -106,28 +139,28 @@ class TransitionBatch(Message):
     def _check(self) -> "TransitionBatch":
         n = self.state.shape[0] if self.state.ndim == 1 else -1
         if not 1 <= n <= MAX_BATCH:
-            raise ValueError(f"a batch holds 1..{MAX_BATCH} transitions, got shape {self.state.shape}")
+            raise reject("shape", f"a batch holds 1..{MAX_BATCH} transitions, got shape {self.state.shape}")
         for name in ("episode_id", "step", "state", "action", "reward", "next_state", "terminated",
                      "truncated", "policy_version"):
             column = getattr(self, name)
             if column.shape != (n,):
-                raise ValueError(f"column {name} has shape {column.shape}, expected ({n},)")
+                raise reject("shape", f"column {name} has shape {column.shape}, expected ({n},)")
         for name in ("episode_id", "step", "state", "action", "next_state", "policy_version"):
             if getattr(self, name).dtype.kind not in "iu":
-                raise ValueError(f"column {name} must hold integers")
+                raise reject("type", f"column {name} must hold integers")
         if self.new_acchs.ndim != 2 or self.new_acchs.dtype.kind != "f":
-            raise ValueError("new_acchs must be a 2-D float array")
+            raise reject("type", "new_acchs must be a 2-D float array")
         _finite("reward", self.reward)
         _finite("new_acchs", self.new_acchs)
         if ((self.action < 0) | (self.action >= N_ACTIONS)).any():
-            raise ValueError(f"action out of range 0..{N_ACTIONS - 1}")
+            raise reject("out_of_range", f"action out of range 0..{N_ACTIONS - 1}")
         m = self.new_acchs.shape[0]
         for name in ("state", "next_state"):
             ids = getattr(self, name)
             if (ids < -m).any():
-                raise ValueError(f"{name} refers to new ACCH rows that the batch does not hold")
+                raise reject("out_of_range", f"{name} refers to new ACCH rows that the batch does not hold")
         if (self.step < 0).any() or (self.episode_id < 0).any() or (self.policy_version < 0).any():
-            raise ValueError("episode ids, steps and policy versions must be >= 0")
+            raise reject("out_of_range", "episode ids, steps and policy versions must be >= 0")
         return self
 
     def __len__(self) -> int:
@@ -167,7 +200,7 @@ class QTableSnapshot(Message):
     @model_validator(mode="after")
     def _check(self) -> "QTableSnapshot":
         if self.q.shape != (self.n_states, N_ACTIONS) or self.q.dtype.kind != "f":
-            raise ValueError(f"q must be a float array of shape ({self.n_states}, {N_ACTIONS}), got {self.q.shape}")
+            raise reject("shape", f"q must be a float array of shape ({self.n_states}, {N_ACTIONS}), got {self.q.shape}")
         _finite("q", self.q)
         return self
 
@@ -186,27 +219,33 @@ class CodebookUpdate(Message):
     @model_validator(mode="after")
     def _check(self) -> "CodebookUpdate":
         if self.acchs.ndim != 2 or self.acchs.dtype.kind != "f":
-            raise ValueError("acchs must be a 2-D float array")
+            raise reject("type", "acchs must be a 2-D float array")
         _finite("acchs", self.acchs)
         if self.first_id + self.acchs.shape[0] != self.total:
-            raise ValueError("first_id + rows must equal total")
+            raise reject("shape", "first_id + rows must equal total")
         if self.total > self.budget:
-            raise ValueError("total must not exceed budget")
+            raise reject("out_of_range", "total must not exceed budget")
         return self
 
 
-class LearnerStatus(Message):
+class LearnerCounters(BaseModel):
+    """What the learner counts: kept by ``TabularLearner``, written into its checkpoints, read
+    back on resume and published in every ``LearnerStatus``. A counter added here is in all three."""
+    model_config = ConfigDict(extra="forbid")
+    transitions_applied: int = Field(0, ge=0)
+    applied_per_actor: dict[str, int] = Field(default_factory=dict)
+    gaps: int = Field(0, ge=0)
+    duplicates: int = Field(0, ge=0)
+    episodes_dropped: int = Field(0, ge=0)
+    rejected: dict[str, int] = Field(default_factory=dict)   # refused messages by reason
+
+
+class LearnerStatus(Message, LearnerCounters):
     kind: Literal["learner_status"] = "learner_status"
     algo: str = Field(max_length=40)
     version: int = Field(ge=0)
     n_states: int = Field(ge=0)
-    transitions_applied: int = Field(ge=0)
     updates_per_s: float = Field(ge=0)
-    applied_per_actor: dict[str, int]
-    gaps: int = Field(ge=0)
-    duplicates: int = Field(ge=0)
-    rejected: dict[str, int]
-    episodes_dropped: int = Field(0, ge=0)
     wall_time: float
 
 
@@ -235,11 +274,11 @@ KINDS = {cls.model_fields["kind"].default: cls for cls in
 
 
 def decode_counted(payload: bytes, expected: type[Message], run_id: str, rejected) -> Message | None:
-    """``decode``, or None after counting the rejection by reason in ``rejected`` (a Counter)."""
+    """``decode``, or None after counting the rejection by reason in ``rejected`` (a dict)."""
     try:
         return decode(payload, expected, run_id=run_id)
     except ProtocolError as exc:
-        rejected[exc.reason] += 1
+        rejected[exc.reason] = rejected.get(exc.reason, 0) + 1
         return None
 
 
@@ -259,32 +298,27 @@ def decode(payload: bytes, expected: type[Message] | None = None, run_id: str | 
         raise ProtocolError("not_a_map", type(raw).__name__)
     if raw.get("schema") != SCHEMA_VERSION:
         raise ProtocolError("schema_version", f"schema {raw.get('schema')!r}, this build reads {SCHEMA_VERSION}")
-    cls = KINDS.get(raw.get("kind"))
+    kind = raw.get("kind")
+    cls = KINDS.get(kind) if isinstance(kind, str) else None
     if cls is None or (expected is not None and cls is not expected):
-        raise ProtocolError("wrong_kind", f"kind {raw.get('kind')!r}")
+        raise ProtocolError("wrong_kind", f"kind {str(kind)[:40]!r}")
     if run_id is not None and raw.get("run_id") != run_id:
-        raise ProtocolError("wrong_run", f"run {raw.get('run_id')!r}")
+        raise ProtocolError("wrong_run", f"run {str(raw.get('run_id'))[:80]!r}")
     try:
         return cls.model_validate(raw)
     except ValidationError as exc:
         first = exc.errors()[0]
         detail = f"{'.'.join(map(str, first['loc']))}: {first['msg']}"
         raise ProtocolError(_reason(first), detail[:300]) from None
+    except (TypeError, OverflowError, ValueError) as exc:   # a check that met a type it did not expect
+        raise ProtocolError("type", f"{type(exc).__name__}: {str(exc)[:200]}") from None
 
 
 def _reason(error: dict) -> str:
-    """One word for a failed field check: non_finite, out_of_range, shape, type or invalid."""
-    msg = error["msg"]
-    if "NaN or infinite" in msg or error["type"] == "finite_number":
-        return "non_finite"
-    if "out of range" in msg or "refers to" in msg or error["type"].startswith(("greater", "less")) \
-            or "must be >= 0" in msg or "exceed" in msg:
-        return "out_of_range"
-    if "must be a map" in msg:
-        return "type"
-    if "shape" in msg or "holds 1.." in msg or "bytes, shape" in msg or "first_id + rows" in msg:
-        return "shape"
-    if error["type"] in ("missing", "extra_forbidden", "literal_error") or error["type"].endswith(("_type", "_parsing")) \
-            or "must be" in msg or "must hold" in msg or "is not allowed" in msg:
-        return "type"
-    return "invalid"
+    """The reason of a failed field check: raised by name, or pydantic's own error type mapped."""
+    kind = error["type"]
+    if kind in REASONS:
+        return kind
+    if kind in _PYDANTIC_REASONS:
+        return _PYDANTIC_REASONS[kind]
+    return "type" if kind.endswith(("_type", "_parsing")) else "invalid"

@@ -1,4 +1,6 @@
-"""Zenoh sessions: the flags every service shares, and an inbox fed by subscriber callbacks.
+"""Zenoh sessions: the flags every service shares, and the inbox that subscriber and queryable
+callbacks feed and a service's loop dispatches from (callbacks only queue: no zenoh call runs
+inside one).
 
 Flags as in zenoh-python's examples: ``-m/--mode``, ``-e/--connect``, ``-l/--listen``,
 ``-c/--config``, ``--no-multicast-scouting``, plus ``--run-id``. Defaults keep everything on
@@ -14,7 +16,9 @@ import json
 import queue
 import re
 import threading
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Callable
 
 from protocol import keys
 from services.errors import UsageError
@@ -55,7 +59,15 @@ def check_endpoint(endpoint: str) -> str:
     return endpoint
 
 
-def session_config(args: argparse.Namespace, role: str | None = None):
+def session_args(argv: list[str]) -> argparse.Namespace:
+    """The shared flags parsed from ``argv``, as a service would parse them (``train`` uses it
+    for its own client session)."""
+    parser = argparse.ArgumentParser(add_help=False)
+    add_session_arguments(parser)
+    return parser.parse_args(argv)
+
+
+def session_config(args: argparse.Namespace):
     """A zenoh.Config from the shared flags (and the -c file, if any)."""
     import zenoh
 
@@ -101,7 +113,7 @@ def open_session(args: argparse.Namespace, role: str):
     """Open a zenoh session from the flags, with one clear sentence when it cannot."""
     import zenoh
 
-    conf = session_config(args, role)
+    conf = session_config(args)
     try:
         return zenoh.open(conf)
     except Exception as exc:  # noqa: BLE001
@@ -115,8 +127,19 @@ def open_session(args: argparse.Namespace, role: str):
                          "is the router running (acch-servo router), and is the port free?") from None
 
 
+@dataclass(frozen=True)
+class Item:
+    """One thing a callback received: a sample (``kind`` "put" or "delete", with its payload)
+    or a query (``kind`` "query", with the query to answer)."""
+    tag: str
+    kind: str
+    key: str
+    payload: bytes = b""
+    query: Any = None
+
+
 class Inbox:
-    """Subscriber callbacks put (tag, payload bytes) here; the service's loop takes them.
+    """Subscriber and queryable callbacks put ``Item``s here; the service's loop dispatches them.
 
     Bounded: when the loop falls behind, the callback blocks, zenoh's receive path stops
     and reliable publishers with congestion control BLOCK wait; nothing is dropped.
@@ -126,18 +149,42 @@ class Inbox:
         self.queue: queue.Queue = queue.Queue(maxsize=maxsize)
         self.closed = threading.Event()
 
+    def _put(self, item: Item) -> None:
+        if not self.closed.is_set():
+            self.queue.put(item)
+
     def callback(self, tag: str):
+        """For ``declare_subscriber`` (samples, liveliness changes included)."""
         def on_sample(sample) -> None:
-            if self.closed.is_set():
-                return
-            self.queue.put((tag, sample.payload.to_bytes(), str(sample.key_expr), sample.kind))
+            kind = "delete" if str(sample.kind).endswith("DELETE") else "put"
+            self._put(Item(tag, kind, str(sample.key_expr), sample.payload.to_bytes()))
         return on_sample
 
-    def get(self, timeout: float):
+    def query_callback(self, tag: str):
+        """For ``declare_queryable``: the loop answers (``item.query.reply``) and drops the query."""
+        def on_query(query) -> None:
+            self._put(Item(tag, "query", str(query.key_expr), query=query))
+        return on_query
+
+    def get(self, timeout: float) -> Item | None:
         try:
             return self.queue.get(timeout=timeout)
         except queue.Empty:
             return None
+
+    def dispatch(self, handlers: dict[str, Callable[[Item], None]], timeout: float = 0.0,
+                 limit: int | None = None) -> int:
+        """Hand every waiting item to the handler of its tag (waiting up to ``timeout`` for the
+        first); returns how many were handled, at most ``limit``."""
+        handled = 0
+        item = self.get(timeout)
+        while item is not None:
+            handlers[item.tag](item)
+            handled += 1
+            if limit is not None and handled >= limit:
+                break
+            item = self.get(0)
+        return handled
 
     def close(self) -> None:
         self.closed.set()

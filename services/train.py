@@ -18,20 +18,25 @@ import time
 from pathlib import Path
 
 from protocol import keys
-from protocol.messages import EpisodeSummary, LearnerStatus, MonitorStatus, ProtocolError, decode
+from protocol.messages import EpisodeSummary, LearnerStatus, MonitorStatus, decode_counted
 from services import processes
+from services.config import add_field_flag
 from services.errors import UsageError
 from services.learner import checkpoint
+from services.learner.core import LearnerSettings
 from services.processes import port_open
-from services.session import DEFAULT_ROUTER, Inbox, check_endpoint, open_session
+from services.session import DEFAULT_ROUTER, Inbox, Item, check_endpoint, open_session, session_args
+from services.sim_actor.task import default_step_cost
 
 DEFAULT_EPISODES = 5000   # about 7.5 minutes with 2 actors on 2 cores (README, reproduction table)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--actors", type=int, default=2, help="simulation actor processes (default 2)")
-    parser.add_argument("--algo", choices=["dyna", "q", "mc"], default="dyna",
-                        help="dyna (default): Q-learning plus planning on a learned model; q, mc: the paper's baselines")
+    add_field_flag(parser, LearnerSettings, "algo")
+    parser.add_argument("--step-cost", type=float, default=None,
+                        help="the task's cost per step, subtracted from every reward the actors "
+                             "publish (default 0.03 for dyna, 0 for q and mc: the paper's rewards)")
     budget = parser.add_mutually_exclusive_group()
     budget.add_argument("--episodes", type=int, default=None, help=f"total episodes over all actors (default {DEFAULT_EPISODES})")
     budget.add_argument("--minutes", type=float, default=None, help="wall-clock budget")
@@ -39,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run-id", default=None, help="default: train-<date>-<time>")
     parser.add_argument("-l", "--listen", metavar="ENDPOINT", default=DEFAULT_ROUTER,
                         help=f"the router's endpoint (default {DEFAULT_ROUTER})")
-    parser.add_argument("--seed", type=int, default=0)
+    add_field_flag(parser, LearnerSettings, "seed", help="seed of the learner and the actors")
     parser.add_argument("--no-stop-on-convergence", action="store_true",
                         help="run the whole budget even after the monitor declares convergence")
     parser.add_argument("--learner-arg", action="append", default=[], metavar="ARG",
@@ -96,8 +101,8 @@ def _split(total: int, parts: int) -> list[int]:
 
 
 class Progress:
-    def __init__(self, total_episodes: int | None, minutes: float | None):
-        self.total, self.minutes = total_episodes, minutes
+    def __init__(self, total_episodes: int | None):
+        self.total = total_episodes
         self.tty = sys.stdout.isatty()
         self.last = 0.0
         self.started = time.time()
@@ -125,8 +130,11 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--actors must be >= 1, got {args.actors}")
     if args.episodes is not None and args.episodes < 1:
         raise UsageError(f"--episodes must be >= 1, got {args.episodes}")
-    if args.minutes is not None and not args.minutes > 0:
+    if args.minutes is not None and not (math.isfinite(args.minutes) and args.minutes > 0):
         raise UsageError(f"--minutes must be > 0, got {args.minutes}")
+    step_cost = default_step_cost(args.algo) if args.step_cost is None else args.step_cost
+    if not (math.isfinite(step_cost) and 0 <= step_cost <= 1):
+        raise UsageError(f"--step-cost must lie in 0..1, got {step_cost}")
     endpoint = check_endpoint(args.listen)
     if not endpoint.startswith("tcp/"):
         raise UsageError("train's router endpoint must be tcp/HOST:PORT")
@@ -151,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
     if any(s == 0 for s in (shares if episodes is not None else [])):
         raise UsageError(f"--episodes {episodes} gives some of the {args.actors} actors no episode")
     (out / "train.json").write_text(json.dumps({
-        "run_id": run_id, "actors": args.actors, "algo": args.algo, "episodes": episodes,
+        "run_id": run_id, "actors": args.actors, "algo": args.algo, "step_cost": step_cost, "episodes": episodes,
         "minutes": args.minutes, "seed": args.seed, "router": endpoint,
         "learner_args": args.learner_arg, "actor_args": args.actor_arg, "started": time.time()}, indent=2))
     print(f"train: run {run_id}, {args.actors} actors, algo {args.algo}, "
@@ -159,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
           f"out {out}", flush=True)
 
     services = Services(out)
-    progress = Progress(episodes, args.minutes)
+    progress = Progress(episodes)
     interrupted = False
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
@@ -170,8 +178,8 @@ def run(args: argparse.Namespace) -> int:
         services.start("monitor", ["monitor", "--out", str(out), *session_flags])
         actor_names = []
         for k in range(args.actors):
-            argv = ["actor", "--actor-index", str(k), "--actors", str(args.actors),
-                    "--seed", str(args.seed), *session_flags, *args.actor_arg]
+            argv = ["actor", "--actor-index", str(k), "--actors", str(args.actors), "--seed", str(args.seed),
+                    "--step-cost", str(step_cost), *session_flags, *args.actor_arg]
             if shares[k] is not None:
                 argv += ["--episodes", str(shares[k])]
             services.start(f"actor-{k}", argv)
@@ -198,41 +206,35 @@ def run(args: argparse.Namespace) -> int:
 
 def _supervise(args, endpoint, run_id, services: Services, actor_names, progress: "Progress"):
     """Show progress until the budget or convergence; then wait for the learner to catch up."""
-    from types import SimpleNamespace
-
-    session_args = SimpleNamespace(mode="client", connect=[endpoint], listen=None, config=None,
-                                   no_multicast_scouting=False, multicast_scouting=False,
-                                   run_id=run_id, default_mode="client")
     inbox = Inbox()
-    status: MonitorStatus | None = None
-    learner: LearnerStatus | None = None
+    latest: dict[str, MonitorStatus | LearnerStatus | None] = {"monitor": None, "learner": None}
     sent: dict[str, int] = {}
-    with open_session(session_args, "train") as session:
+    rejected: dict[str, int] = {}
+
+    def on_episode(item: Item) -> None:
+        summary = decode_counted(item.payload, EpisodeSummary, run_id, rejected)
+        if summary is not None:
+            sent[summary.actor_id] = max(sent.get(summary.actor_id, 0), summary.transitions_sent)
+
+    def latest_of(kind, cls):
+        def on_status(item: Item) -> None:
+            message = decode_counted(item.payload, cls, run_id, rejected)
+            if message is not None:
+                latest[kind] = message
+        return on_status
+
+    handlers = {"monitor": latest_of("monitor", MonitorStatus), "learner": latest_of("learner", LearnerStatus),
+                "episode": on_episode}
+    with open_session(session_args(["-e", endpoint, "--run-id", run_id]), "train") as session:
         subs = [session.declare_subscriber(keys.monitor_status(run_id), inbox.callback("monitor")),
                 session.declare_subscriber(keys.learner_status(run_id), inbox.callback("learner")),
                 session.declare_subscriber(keys.all_episodes(run_id), inbox.callback("episode"))]
         try:
             deadline = time.time() + args.minutes * 60 if args.minutes else math.inf
             reason = "budget"
-
-            def take(timeout):
-                nonlocal status, learner
-                item = inbox.get(timeout)
-                while item is not None:
-                    try:
-                        if item[0] == "monitor":
-                            status = decode(item[1], MonitorStatus, run_id=run_id)
-                        elif item[0] == "learner":
-                            learner = decode(item[1], LearnerStatus, run_id=run_id)
-                        else:
-                            summary = decode(item[1], EpisodeSummary, run_id=run_id)
-                            sent[summary.actor_id] = max(sent.get(summary.actor_id, 0), summary.transitions_sent)
-                    except ProtocolError:
-                        pass
-                    item = inbox.get(0)
-
             while True:
-                take(0.2)
+                inbox.dispatch(handlers, 0.2)
+                status = latest["monitor"]
                 progress.show(status)
                 if services.procs["learner"].poll() is not None:
                     raise UsageError(f"the learner exited (code {services.procs['learner'].returncode}); "
@@ -253,8 +255,8 @@ def _supervise(args, endpoint, run_id, services: Services, actor_names, progress
             # every transition an actor reported sending must be applied before the checkpoint
             wait_until = time.time() + 10.0
             while time.time() < wait_until:
-                take(0.2)
-                applied = learner.applied_per_actor if learner else {}
+                inbox.dispatch(handlers, 0.2)
+                applied = latest["learner"].applied_per_actor if latest["learner"] else {}
                 if all(applied.get(a, 0) >= n for a, n in sent.items()):
                     break
             print(f"{chr(10) if progress.tty else ''}train: stopping ({reason})", flush=True)
@@ -262,4 +264,4 @@ def _supervise(args, endpoint, run_id, services: Services, actor_names, progress
             inbox.close()
             for sub in subs:
                 sub.undeclare()
-    return status
+    return latest["monitor"]

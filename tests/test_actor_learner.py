@@ -113,7 +113,7 @@ def test_same_stream_in_process_and_through_zenoh(tmp_path, endpoint):
             learner.send_signal(signal.SIGTERM)
             learner.wait(30)
     arrays, meta = checkpoint.load(out / "checkpoint.msgpack")
-    np.testing.assert_array_equal(arrays["q"], local.q.astype(np.float32))
+    np.testing.assert_array_equal(arrays["q"], local.q)
     np.testing.assert_array_equal(arrays["codebook"], local.codebook.acchs)
 
 
@@ -154,9 +154,9 @@ def test_learner_counts_gaps_duplicates_and_bad_batches():
     learner = TabularLearner(LearnerSettings())
     stream = [decode(p) for p in recorded_stream(3)]
     learner.apply(stream[0])
-    assert learner.apply(stream[0]) == 0 and learner.duplicates == len(stream[0])
+    assert learner.apply(stream[0]) == 0 and learner.counters.duplicates == len(stream[0])
     learner.apply(stream[2])
-    assert learner.gaps == len(stream[1])
+    assert learner.counters.gaps == len(stream[1])
     bad = stream[1].model_copy(update={"state": np.full(len(stream[1]), 999, np.int32),
                                        "first_seq": 10_000})
     with pytest.raises(ProtocolError) as info:
@@ -187,15 +187,16 @@ def test_monte_carlo_is_every_visit_from_complete_episodes():
     s = np.zeros((1, 2100), np.float32)
     s[0, 10] = 1
     rows = dict(run_id="r", actor_id="x", incarnation="", episode_id=np.zeros(3, np.int64),
-                step=np.arange(3, dtype=np.int32), state=np.array([-1, 0, 0], np.int32),
+                step=np.arange(3, dtype=np.int32), state=np.array([-1, -1, -1], np.int32),
                 action=np.array([1, 1, 1], np.int8), reward=np.array([0, 0, 1], np.float32),
-                next_state=np.array([0, 0, 0], np.int32), truncated=np.zeros(3, bool),
+                next_state=np.array([-1, -1, -1], np.int32), truncated=np.zeros(3, bool),
                 policy_version=np.zeros(3, np.int64), new_acchs=s)
     learner.apply(TransitionBatch(first_seq=0, terminated=np.array([False, False, False]),
                                   **{**rows, "reward": np.zeros(3, np.float32)}))
     assert learner.q[0, 1] == 0.0          # the episode has not ended yet
     learner.apply(TransitionBatch(first_seq=3, terminated=np.array([False, False, True]),
                                   **{**rows, "state": np.array([0, 0, 0], np.int32),
+                                     "next_state": np.array([0, 0, 0], np.int32),
                                      "new_acchs": np.zeros((0, 2100), np.float32)}))
     # six visits of (s, 1), one reward at the end: every visit's return, averaged
     returns = [0.5 ** (5 - t) for t in range(6)]
@@ -206,7 +207,7 @@ def test_monte_carlo_is_every_visit_from_complete_episodes():
 def test_dyna_planning_solves_the_learned_model():
     """Two states: from 0, action 2 reaches 1 (then 1's action 2 ends with +1), action 0 ends
     with -1 half the time and stays otherwise. Planning must give the model's exact values."""
-    learner = TabularLearner(LearnerSettings(algo="dyna", gamma=0.9, step_cost=0.0, q_init_scale=0.0,
+    learner = TabularLearner(LearnerSettings(algo="dyna", gamma=0.9, q_init_scale=0.0,
                                              plan_sweeps=500, plan_tol=1e-12))
     a, b = np.zeros(2100, np.float32), np.zeros(2100, np.float32)
     a[10], b[20] = 1, 1
@@ -228,15 +229,24 @@ def test_dyna_planning_solves_the_learned_model():
 
 
 def test_step_cost_defaults_keep_the_papers_rewards_for_the_baselines():
-    assert LearnerSettings(algo="dyna").reward_offset == -0.03
-    assert LearnerSettings(algo="q").reward_offset == 0.0
-    assert LearnerSettings(algo="mc").reward_offset == 0.0
-    assert LearnerSettings(algo="q", step_cost=0.1).reward_offset == -0.1
+    from services.sim_actor.task import DEFAULT_STEP_COST, PAPER_REWARDS, Rewards, default_step_cost
+    assert default_step_cost("dyna") == DEFAULT_STEP_COST == Rewards().step_cost == 0.03
+    assert default_step_cost("q") == default_step_cost("mc") == PAPER_REWARDS.step_cost == 0.0
+
+
+def test_the_learner_learns_from_the_rewards_as_sent():
+    """No offset of its own: a reward of r in the batch is the r of the update."""
+    learner = TabularLearner(LearnerSettings(algo="q", alpha=1.0, q_init_scale=0.0))
+    batch = decode(recorded_stream(1)[0])
+    learner.apply(batch)
+    last = len(batch) - 1      # terminal row: Q(s, a) = r exactly with alpha 1
+    s, a = learner.codebook.classify(batch.new_acchs[-batch.state[last] - 1])[0], batch.action[last]
+    assert learner.q[s, a] == pytest.approx(float(batch.reward[last]))
 
 
 def test_codebook_budget_bounds_states_and_replicas_follow_it():
-    from services.learner.codebook import Codebook
-    from services.sim_actor.actor import Replica
+    from services.acch import Codebook
+    from services.sim_actor.replica import Replica
 
     rng = np.random.default_rng(0)
     rows = rng.dirichlet(np.ones(2100) * 0.05, 12).astype(np.float32)
@@ -248,7 +258,7 @@ def test_codebook_budget_bounds_states_and_replicas_follow_it():
     replica.on_codebook(encode(CodebookUpdate(run_id="r", first_id=0, acchs=book.acchs, total=5,
                                               metric=book.metric, threshold=1e-6, budget=5)))
     assert replica.codebook.budget == 5 and replica.codebook.threshold == 1e-6
-    assert [replica.state_id(r)[0] for r in rows] == [book.lookup(r) for r in rows]
+    assert [replica.state_id(r)[0] for r in rows] == [book.classify(r)[0] for r in rows]
 
 
 def test_eval_writes_report_and_figures(short_run, tmp_path):
@@ -415,7 +425,10 @@ def test_each_service_runs_as_a_module(module):
     (["actor", "-e", "nonsense"], "is not a zenoh locator"),
     (["actor", "--run-id", "a/b"], "run id 'a/b'"),
     (["actor", "-c", "missing.json5"], "does not exist"),
-    (["monitor", "--window", "0"], "--window must be >= 1"),
+    (["monitor", "--window", "0"], "--window: Input should be greater than or equal to 1"),
+    (["learner", "--out", "x", "--inherit-q", "maybe"], "must be on or off"),
+    (["learner", "--out", "x", "--state-metric", "l2"], "--state-metric: invalid choice"),
+    (["train", "--step-cost", "2"], "--step-cost must lie in 0..1"),
 ])
 def test_bad_flags_are_one_sentence(argv, message, tmp_path):
     """Every flag is checked at start-up: one sentence, exit status 2, no traceback."""
@@ -423,3 +436,83 @@ def test_bad_flags_are_one_sentence(argv, message, tmp_path):
                           text=True, timeout=120)
     assert proc.returncode == 2, proc.stderr
     assert message in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_state_dict_round_trip_continues_exactly():
+    """A learner restored from state_dict() applies the rest of a stream as the original does."""
+    stream = [decode(p) for p in recorded_stream(6)]
+    for algo in ("dyna", "q", "mc"):
+        original = TabularLearner(LearnerSettings(algo=algo, seed=1))
+        for batch in stream[:3]:
+            original.apply(batch)
+        arrays, meta = original.state_dict()
+        restored = TabularLearner(LearnerSettings(algo=algo, seed=1))
+        restored.load_state_dict(arrays, {**meta, "version": 0})
+        assert restored.counters == original.counters and restored.palette == original.palette
+        original.rng = np.random.default_rng([1, 0])          # the restored one reseeds so
+        for batch in stream[3:]:
+            original.apply(batch)
+            restored.apply(batch)
+        np.testing.assert_array_equal(restored.q, original.q)
+        np.testing.assert_array_equal(restored.codebook.acchs, original.codebook.acchs)
+        assert restored.counters == original.counters
+        with pytest.raises(ValueError, match="--algo"):
+            TabularLearner(LearnerSettings(algo="q" if algo != "q" else "mc")).load_state_dict(arrays, meta)
+
+
+def test_learner_refuses_batches_of_another_palette_or_step_cost_and_changes_nothing():
+    learner = TabularLearner(LearnerSettings(algo="q"))
+    stream = [decode(p) for p in recorded_stream(3)]
+    learner.apply(stream[0].model_copy(update={"palette": "aaaa", "step_cost": 0.03}))
+    before = (learner.q.copy(), learner.codebook.size, learner.counters.model_copy(deep=True))
+    for update, reason in (({"palette": "bbbb", "step_cost": 0.03}, "palette_mismatch"),
+                           ({"palette": "aaaa", "step_cost": 0.0}, "task_mismatch")):
+        with pytest.raises(ProtocolError) as info:
+            learner.apply(stream[1].model_copy(update=update))
+        assert info.value.reason == reason
+    np.testing.assert_array_equal(learner.q, before[0])
+    assert learner.codebook.size == before[1] and learner.counters == before[2]
+    assert learner.state_dict()[1]["palette"] == "aaaa" and learner.state_dict()[1]["step_cost"] == 0.03
+
+
+def test_a_refused_batch_adds_no_state():
+    """Ids in [size, size + new rows) are refused before a new ACCH joins the codebook."""
+    learner = TabularLearner(LearnerSettings(algo="q"))
+    batch = decode(recorded_stream(1)[0])
+    n_new = batch.new_acchs.shape[0]
+    bad = batch.model_copy(update={"next_state": np.full(len(batch), n_new - 1, np.int32)})
+    with pytest.raises(ProtocolError) as info:
+        learner.apply(bad)
+    assert info.value.reason == "state_out_of_range"
+    assert learner.codebook.size == 0 and learner.counters.transitions_applied == 0
+
+
+def test_rejection_reasons_are_raised_by_name():
+    """Every way decode refuses names one of REASONS, whatever the error's wording."""
+    from protocol.messages import REASONS
+    good = msgpack.unpackb(recorded_stream(1)[0])
+    cases = {"non_finite": {"reward": {**good["reward"], "data": np.full(len(good["reward"]["data"]) // 4, np.nan,
+                                                                       np.float32).tobytes()}},
+             "out_of_range": {"first_seq": -1},
+             "type": {"episode_id": {"dtype": [1], "shape": [1], "data": b""}},
+             "shape": {"step": {**good["step"], "shape": [1]}}}
+    for reason, change in cases.items():
+        with pytest.raises(ProtocolError) as info:
+            decode(msgpack.packb({**good, **change}, use_bin_type=True))
+        assert info.value.reason == reason and reason in REASONS
+    with pytest.raises(ProtocolError) as info:
+        decode(msgpack.packb({**good, "kind": {"a": 1}}, use_bin_type=True))
+    assert info.value.reason == "wrong_kind"
+
+
+def test_eval_refuses_a_checkpoint_of_another_palette(tmp_path):
+    rng = np.random.default_rng(0)
+    acchs = rng.dirichlet(np.ones(2100), 2).astype(np.float32)
+    path = tmp_path / "checkpoint.msgpack"
+    checkpoint.save(path, {"codebook": acchs, "q": np.zeros((2, 5), np.float32), "visits": np.zeros((2, 5), np.int64)},
+                    {"settings": LearnerSettings().model_dump(), "version": 1, "palette": "0123456789abcdef"})
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "eval", "--checkpoint", str(path),
+                           "--out", str(tmp_path / "o"), "--rolls", "0:10:5"], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 2 and "palette 0123456789abcdef" in proc.stderr and "Traceback" not in proc.stderr
+    assert proc.stderr.count("\n") == 1

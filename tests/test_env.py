@@ -71,24 +71,45 @@ def test_noise_free_ik_reaches_every_grid_pose():
     assert worst_pos <= 1e-3, f"worst position error {worst_pos} m"
 
 
+def test_registered_env_has_the_training_rewards_and_noise():
+    """gymnasium.make gives what training uses: the step cost in every reward, 0.5 deg of noise."""
+    from services.sim_actor.task import DEFAULT_JOINT_NOISE_DEG, DEFAULT_STEP_COST, PAPER_REWARDS
+    env = gym.make("AcchServo-v0")
+    try:
+        base = env.unwrapped
+        assert base.rewards.step_cost == DEFAULT_STEP_COST == 0.03
+        assert base.joint_noise_deg == DEFAULT_JOINT_NOISE_DEG == 0.5
+        env.reset(seed=0, options={"object_roll_deg": 10.0})
+        _, reward, terminated, truncated, _ = env.step(0)
+        assert not (terminated or truncated) and reward == pytest.approx(-0.03)
+    finally:
+        env.close()
+    paper = AcchServoEnv(rewards=PAPER_REWARDS)
+    try:
+        paper.reset(seed=0, options={"object_roll_deg": 10.0})
+        assert paper.step(0)[1] == 0.0
+    finally:
+        paper.close()
+
+
 @pytest.mark.parametrize("object_roll", [0, 45, 135, 270, 355])
 def test_oracle_reaches_goal(env, object_roll):
     reward, info = run_episode(env, object_roll,
                                lambda i: oracle_action(i["commanded_roll_deg"], object_roll))
-    assert info["outcome"] == "goal" and reward == 1.0
+    assert info["outcome"] == "goal" and reward == pytest.approx(1.0 - env.rewards.step_cost)
     assert info["roll_error_deg"] < 2.5
 
 
 def test_rising_straight_at_roll_90_crashes(env):
     reward, info = run_episode(env, 90.0, lambda i: 2)
-    assert info["outcome"] == "crash" and reward == -1.0
+    assert info["outcome"] == "crash" and reward == pytest.approx(-1.0 - env.rewards.step_cost)
     assert info["roll_error_deg"] == pytest.approx(90.0, abs=0.01)
     assert info["roll_error_360_deg"] == pytest.approx(90.0, abs=0.01)
 
 
 def test_rising_straight_at_roll_180_is_a_goal_by_symmetry(env):
     reward, info = run_episode(env, 180.0, lambda i: 2)
-    assert info["outcome"] == "goal" and reward == 1.0
+    assert info["outcome"] == "goal" and reward == pytest.approx(1.0 - env.rewards.step_cost)
     assert info["roll_error_deg"] == pytest.approx(0.0, abs=0.01)
     assert info["roll_error_360_deg"] == pytest.approx(180.0, abs=0.01)
 

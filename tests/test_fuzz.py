@@ -193,7 +193,7 @@ def test_garbage_on_every_key_changes_nothing(tmp_path, endpoint):
         assert learner_rejected.get(reason, 0) > 0, (reason, learner_rejected)
     arrays, meta = checkpoint.load(out / "checkpoint.msgpack")
     assert np.isfinite(arrays["q"]).all()
-    np.testing.assert_array_equal(arrays["q"], local.q.astype(np.float32))
+    np.testing.assert_array_equal(arrays["q"], local.q)
     assert meta["counters"]["gaps"] == 0 and meta["counters"]["duplicates"] == 0
     print(f"\nfuzz: {sum(sent.values())} malformed messages; learner rejected {dict(learner_rejected)}; "
           f"monitor rejected {sum(monitor_rejected.values())}; Q identical to the clean replay")

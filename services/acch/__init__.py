@@ -1,10 +1,12 @@
-"""ACCH appearance library: colour normalisation, palette, histogram, distances.
+"""ACCH appearance library: colour normalisation, palette, histogram, distances, and the
+codebook of states (stored ACCHs with their nearest-match search).
 
     from services.acch import Palette, acch
     palette = Palette.fit([rgb_image], n_colors=20)
     state = acch(palette.labels(rgb_image))       # float32, 2100 bins
 """
 
+from .codebook import DEFAULT_STATE_BUDGET, DEFAULT_STATE_METRIC, DEFAULT_STATE_THRESHOLD, Codebook
 from .colors import normalize_colors
 from .distance import METRICS, chi2, distance, intersection, l1, nearest, pairwise
 from .histogram import (DEFAULT_N_ANGLE_BINS, DEFAULT_N_COLORS, DEFAULT_RADIUS, acch,
@@ -14,6 +16,7 @@ from .palette import Palette, PaletteError
 from .rotation import harmonics, rotation_deg
 
 __all__ = [
+    "Codebook", "DEFAULT_STATE_BUDGET", "DEFAULT_STATE_METRIC", "DEFAULT_STATE_THRESHOLD",
     "DEFAULT_N_ANGLE_BINS", "DEFAULT_N_COLORS", "DEFAULT_RADIUS", "METRICS", "Palette",
     "PaletteError", "acch", "acch_length", "acch_reference", "chi2", "cross_color_part",
     "disk_mask", "distance", "harmonics",

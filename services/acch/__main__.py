@@ -73,3 +73,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"  {rank}. colours {i:2d}-{j:2d}  {per_pair[pair]:6.2%}  "
               f"angle {lo:5.1f}-{lo + 180 / n_bins:5.1f} deg  rgb {rgb_i} / {rgb_j}")
     return 0
+
+
+if __name__ == "__main__":   # python -m services.acch IMAGE: the same as acch-servo acch IMAGE
+    import sys
+
+    from services.cli import main
+    sys.exit(main(["acch", *sys.argv[1:]]))

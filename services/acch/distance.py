@@ -1,4 +1,4 @@
-"""Distances between ACCHs and a batched nearest-neighbour search.
+"""Distances between ACCHs, pairwise and nearest (the codebook of states has its own fast search).
 
 All three metrics take normalised histograms (each sums to 1):
 
@@ -33,24 +33,6 @@ def _pair_distance(a, b, metric_id):  # pragma: no cover - jitted
             d = a[i] - b[i]
             total += d * d / s
     return 0.5 * total
-
-
-@numba.njit(cache=True, nogil=True)
-def _nearest(queries, prototypes, metric_id):  # pragma: no cover - jitted
-    n = queries.shape[0]
-    index = np.empty(n, dtype=np.int64)
-    dist = np.empty(n, dtype=np.float64)
-    for i in range(n):
-        best = -1
-        best_d = np.inf
-        for k in range(prototypes.shape[0]):
-            d = _pair_distance(queries[i], prototypes[k], metric_id)
-            if d < best_d:
-                best_d = d
-                best = k
-        index[i] = best
-        dist[i] = best_d
-    return index, dist
 
 
 @numba.njit(cache=True, nogil=True)
@@ -120,4 +102,6 @@ def nearest(queries: np.ndarray, prototypes: np.ndarray,
     p = _as_batch("prototypes", prototypes, q.shape[1])
     if p.shape[0] == 0:
         raise ValueError("nearest needs at least one prototype ACCH")
-    return _nearest(q, p, metric_id)
+    d = _pairwise(q, p, metric_id)
+    index = d.argmin(axis=1)
+    return index.astype(np.int64), d[np.arange(d.shape[0]), index]

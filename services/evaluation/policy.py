@@ -1,4 +1,4 @@
-"""The greedy controller of a checkpoint: nearest stored ACCH, then argmax Q."""
+"""The greedy controller of a trained codebook and Q-table: nearest stored ACCH, then argmax Q."""
 
 from __future__ import annotations
 
@@ -6,25 +6,19 @@ from pathlib import Path
 
 import numpy as np
 
-from services.learner import checkpoint
-from services.learner.codebook import Codebook
+from services.learner import Trained, load_trained
 from services.sim_actor.actions import greedy_action, must_rise, turns_after
 
 
 class GreedyPolicy:
-    def __init__(self, acchs: np.ndarray, q: np.ndarray, settings: dict, meta: dict | None = None):
-        self.meta = meta or {}
-        self.q = np.asarray(q)
-        self.codebook = Codebook(acchs.shape[1], settings.get("state_metric", "cross_l1"),
-                                 settings.get("state_threshold", 0.12), acchs,
-                                 budget=max(len(acchs), settings.get("state_budget", 1)))
+    def __init__(self, trained: Trained):
+        self.trained = trained
+        self.codebook, self.q, self.meta = trained.codebook, np.asarray(trained.q), trained.meta
 
     @classmethod
     def load(cls, path: Path) -> "GreedyPolicy":
-        arrays, meta = checkpoint.load(path)
-        if len(arrays["codebook"]) == 0:
-            raise checkpoint.CheckpointError(f"checkpoint {path} has no states yet; train longer")
-        return cls(arrays["codebook"], arrays["q"], meta.get("settings", {}), meta)
+        """From a checkpoint; ``services.learner.CheckpointError`` when it cannot be used."""
+        return cls(load_trained(path))
 
     def state(self, acch: np.ndarray) -> int:
         """The closest stored ACCH, however far (the paper's rule for acting)."""

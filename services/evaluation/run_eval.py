@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from services.errors import UsageError
+from services.sim_actor.task import DEFAULT_JOINT_NOISE_DEG
 
 _worker = {}
 
@@ -45,7 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="folder for eval.json and the figures")
     parser.add_argument("--rolls", default="0:360:1", help="object rolls START:STOP:STEP in deg (default 0:360:1)")
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
-    parser.add_argument("--noise-deg", type=float, default=0.5, help="joint noise sigma (default 0.5)")
+    parser.add_argument("--noise-deg", type=float, default=DEFAULT_JOINT_NOISE_DEG,
+                        help=f"joint noise sigma (default {DEFAULT_JOINT_NOISE_DEG})")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-figures", action="store_true", help="write eval.json only")
 
@@ -91,8 +93,18 @@ def summarise(results: list[dict]) -> dict:
     }
 
 
+def check_palette(policy, env) -> None:
+    """Refuse a controller whose states were labelled with another palette than ``env``'s."""
+    recorded = policy.trained.palette
+    if recorded is not None and recorded != env.palette.digest:
+        raise UsageError(f"the checkpoint's states were labelled with palette {recorded}, this machine's "
+                         f"scene labels with {env.palette.digest} ({env.palette_path}): the ACCHs would not "
+                         "match; evaluate with the scene and palette it was trained on")
+
+
 def run(args: argparse.Namespace) -> int:
-    from services.learner.checkpoint import CheckpointError
+    from services.learner import CheckpointError
+    from services.sim_actor.env import AcchServoEnv
 
     from .policy import GreedyPolicy
 
@@ -105,6 +117,9 @@ def run(args: argparse.Namespace) -> int:
         policy = GreedyPolicy.load(args.checkpoint)   # fail here, not in every worker
     except CheckpointError as exc:
         raise UsageError(str(exc)) from None
+    env = AcchServoEnv(joint_noise_deg=args.noise_deg)
+    check_palette(policy, env)
+    env.close()
     try:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -124,10 +139,11 @@ def run(args: argparse.Namespace) -> int:
         print(file=sys.stderr)
     report = {**summarise(results),
               "config": {"rolls": args.rolls, "workers": args.workers, "noise_deg": args.noise_deg,
-                         "seed": args.seed, "max_steps": 100},
+                         "seed": args.seed, "max_steps": env.max_steps, "palette": env.palette.digest},
               "checkpoint": {"path": str(args.checkpoint), "version": policy.meta.get("version"),
                              "n_states": int(len(policy.q)), "settings": policy.meta.get("settings"),
-                             "counters": policy.meta.get("counters")},
+                             "counters": policy.meta.get("counters"), "palette": policy.trained.palette,
+                             "step_cost": policy.meta.get("step_cost")},
               "wall_time_s": time.time() - started,
               "per_roll": [{k: r[k] for k in ("object_roll_deg", "final_roll_deg", "error_deg",
                                               "error_360_deg", "outcome", "steps")} for r in results]}

@@ -4,20 +4,25 @@ stays beside it as ``checkpoint.prev.msgpack`` (a hard link moved into place bef
 file is renamed over the old), so a damaged file never leaves a run without a good one.
 
 File: msgpack map ``{"format": 1, "sha256": hex, "body": bytes}``; the body is a msgpack map
-with the codebook, Q-table and visit counts (arrays as in protocol/messages.py) and the
-version, counters, palette reference and settings.
+with the learner's ``state_dict`` (codebook, Q-table, visit counts, the model's counts; the
+settings, counters, palette digest and step cost), its version and config.
+
+``load_trained`` is how anything else (the evaluation, notebooks) reads a checkpoint: the
+codebook of states and the Q-table, ready to act on.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import msgpack
 import numpy as np
 
-from protocol.messages import decode_array, encode_array
+from protocol.messages import N_ACTIONS, decode_array, encode_array
+from services.acch import Codebook
 
 CHECKPOINT_FORMAT = 1
 CHECKPOINT_NAME = "checkpoint.msgpack"
@@ -74,3 +79,41 @@ def load(path: Path) -> tuple[dict[str, np.ndarray], dict]:
         raise
     except Exception as exc:  # noqa: BLE001 - a cut file fails in many ways
         raise CheckpointError(f"checkpoint {path} is cut short or not a checkpoint ({type(exc).__name__})") from None
+
+
+@dataclass
+class Trained:
+    """What a checkpoint holds for acting: the codebook of states, the Q-table, the record."""
+    codebook: Codebook
+    q: np.ndarray
+    meta: dict
+
+    @property
+    def settings(self) -> dict:
+        return self.meta.get("settings", {})
+
+    @property
+    def palette(self) -> str | None:
+        """The digest of the palette the actors labelled with (None: not recorded)."""
+        palette = self.meta.get("palette")
+        return palette if isinstance(palette, str) and palette else None
+
+
+def load_trained(path: Path) -> Trained:
+    """A checkpoint's codebook and Q-table; CheckpointError (one sentence) when it cannot be used."""
+    arrays, meta = load(path)
+    try:
+        acchs, q = arrays["codebook"], arrays["q"]
+        settings = meta.get("settings", {})
+        if acchs.ndim != 2 or q.shape != (acchs.shape[0], N_ACTIONS):
+            raise ValueError(f"codebook {acchs.shape} and Q {q.shape} do not fit together")
+        if len(acchs) == 0:
+            raise CheckpointError(f"checkpoint {path} has no states yet; train longer")
+        codebook = Codebook(acchs.shape[1], settings.get("state_metric", "cross_l1"),
+                            settings.get("state_threshold", 0.12), acchs,
+                            budget=max(len(acchs), settings.get("state_budget", 1)))
+    except CheckpointError:
+        raise
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"checkpoint {path} does not hold a codebook and Q-table ({exc})") from None
+    return Trained(codebook, np.asarray(q), meta)

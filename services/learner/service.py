@@ -9,81 +9,59 @@ atomically every ``--checkpoint-every`` seconds and on SIGTERM/SIGINT.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 import uuid
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from protocol import keys
-from protocol.messages import (CodebookUpdate, LearnerStatus, ProtocolError, QTableSnapshot,
+from protocol.messages import (N_ACTIONS, CodebookUpdate, LearnerStatus, ProtocolError, QTableSnapshot,
                                TransitionBatch, decode, encode)
+from services.config import add_field_flag, picked
 from services.errors import UsageError, from_validation
 from services.lifecycle import stop_on_signals
-from services.session import Inbox, add_session_arguments, open_session
+from services.session import Inbox, Item, add_session_arguments, open_session
 
 from . import checkpoint
-from .core import DYNA_STEP_COST, LearnerSettings, TabularLearner
+from .core import LearnerSettings, TabularLearner
 from .model import TransitionModel
+
+# the learning settings a user sets with flags (the rest keep their defaults)
+SETTINGS_FLAGS = ("algo", "alpha", "gamma", "seed", "q_init_scale", "inherit_q", "state_metric",
+                  "state_threshold", "state_budget")
 
 
 class LearnerConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    out: Path
-    resume: bool = False
-    broadcast_hz: float = Field(20.0, gt=0, le=1000)
-    status_hz: float = Field(2.0, gt=0, le=100)
-    checkpoint_every_s: float = Field(30.0, gt=0)
+    out: Path = Field(description="folder for checkpoints")
+    resume: bool = Field(False, description="continue from DIR/checkpoint.msgpack")
+    broadcast_hz: float = Field(20.0, gt=0, le=1000, description="Q-table broadcasts per second at most")
+    status_hz: float = Field(2.0, gt=0, le=100, description="status messages per second")
+    checkpoint_every_s: float = Field(30.0, gt=0, description="seconds between checkpoints (and one on "
+                                      "SIGTERM/SIGINT)")
     plan_hz: float = Field(5.0, gt=0, le=100, description="dyna: planning rounds per second at most")
     learning: LearnerSettings = LearnerSettings()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, required=True, help="folder for checkpoints")
-    parser.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.msgpack")
-    parser.add_argument("--algo", choices=["dyna", "q", "mc"], default="dyna",
-                        help="dyna: Q-learning plus planning on a learned model (default); "
-                             "q: Q-learning, mc: Monte Carlo (the paper's baselines)")
-    parser.add_argument("--alpha", type=float, default=LearnerSettings().alpha)
-    parser.add_argument("--gamma", type=float, default=LearnerSettings().gamma)
-    parser.add_argument("--step-cost", type=float, default=None,
-                        help=f"subtracted from every reward (default {DYNA_STEP_COST} for dyna, 0 for q and mc)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the Q initialisation")
-    parser.add_argument("--state-threshold", type=float, default=LearnerSettings().state_threshold,
-                        help="L1 distance beyond which an ACCH becomes a new state")
-    parser.add_argument("--state-budget", type=int, default=LearnerSettings().state_budget,
-                        help="most states; past it every ACCH is matched to its nearest state")
-    parser.add_argument("--broadcast-hz", type=float, default=20.0, help="Q-table broadcasts per second")
-    parser.add_argument("--checkpoint-every", type=float, default=30.0, metavar="S",
-                        help="seconds between checkpoints (and one on SIGTERM/SIGINT)")
+    parser.add_argument("--out", type=Path, required=True, help=LearnerConfig.model_fields["out"].description)
+    parser.add_argument("--resume", action="store_true", help=LearnerConfig.model_fields["resume"].description)
+    for name in SETTINGS_FLAGS:
+        add_field_flag(parser, LearnerSettings, name)
+    add_field_flag(parser, LearnerConfig, "broadcast_hz")
+    add_field_flag(parser, LearnerConfig, "checkpoint_every_s", "--checkpoint-every", metavar="S")
     add_session_arguments(parser)
 
 
 def config_from_args(args: argparse.Namespace) -> LearnerConfig:
     try:
-        return LearnerConfig(
-            out=args.out, resume=args.resume, broadcast_hz=args.broadcast_hz,
-            checkpoint_every_s=args.checkpoint_every,
-            learning=LearnerSettings(algo=args.algo, alpha=args.alpha, gamma=args.gamma,
-                                     step_cost=args.step_cost, seed=args.seed,
-                                     state_threshold=args.state_threshold,
-                                     state_budget=args.state_budget))
+        return LearnerConfig(out=args.out, resume=args.resume, broadcast_hz=args.broadcast_hz,
+                             checkpoint_every_s=args.checkpoint_every_s,
+                             learning=LearnerSettings(**picked(args, SETTINGS_FLAGS)))
     except ValidationError as exc:
         raise from_validation(exc, {"checkpoint_every_s": "--checkpoint-every"}) from None
-
-
-def palette_reference() -> dict:
-    """Which palette the actors label with (the evaluation loads the same one)."""
-    from services.sim_actor.palette_cache import cache_dir, palette_key
-    from services.sim_actor.physics import KatanaPhysics, scene_digest
-
-    physics = KatanaPhysics()
-    key = palette_key(20, physics)
-    return {"palette_key": key, "palette_file": str(cache_dir() / f"palette-{key}.npz"),
-            "scene_digest": scene_digest()}
 
 
 class LearnerService:
@@ -93,13 +71,11 @@ class LearnerService:
         self.learner = TabularLearner(config.learning)
         self.version = 0
         self.incarnation = uuid.uuid4().hex[:12]   # replicas adopt a new learner's table and codebook
-        self.rejected: Counter = Counter()
         self.broadcast_states = 0       # codebook rows already broadcast
         self.snapshot_bytes: bytes | None = None
         self.stop_requested = False
         self.resumed_from: dict | None = None
         self._rate_t, self._rate_n, self.updates_per_s = time.time(), 0, 0.0
-        self.palette = palette_reference()
         self.path = config.out / checkpoint.CHECKPOINT_NAME
         if config.resume:
             self._resume()
@@ -107,13 +83,11 @@ class LearnerService:
 
     def _warm_up(self) -> None:
         """Compile the JIT kernels before the first batch arrives, not while actors wait."""
-        from .codebook import Codebook
-
-        Codebook.compile_search(self.learner.codebook.n_bins, self.learner.codebook.metric)
+        self.learner.codebook.compile_search(self.learner.codebook.n_bins, self.learner.codebook.metric)
         model = TransitionModel()
         model.add(np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1), np.zeros(1, np.int64),
                   np.zeros(1, bool))
-        model.plan(np.zeros((1, 5)), np.zeros((1, 5), np.int64), 0.9, 1, 1.0)
+        model.plan(np.zeros((1, N_ACTIONS)), np.zeros((1, N_ACTIONS), np.int64), 0.9, 1, 1.0)
 
     # -- checkpoints ----------------------------------------------------------------------
     def _resume(self) -> None:
@@ -129,68 +103,39 @@ class LearnerService:
             except checkpoint.CheckpointError:
                 hint = "; no good earlier checkpoint is beside it"
             raise UsageError(f"cannot resume: {exc}{hint} (nothing was changed)") from None
-        if meta.get("settings", {}).get("algo") != self.config.learning.algo:
-            raise UsageError(f"cannot resume: checkpoint {self.path} was trained with --algo "
-                             f"{meta.get('settings', {}).get('algo')}, not {self.config.learning.algo}")
-        learner = self.learner
         try:
-            learner.codebook.extend(0, arrays["codebook"])
-            learner.load_tables(arrays["q"].astype(np.float64), arrays["visits"].astype(np.int64))
-            if learner.model is not None:
-                learner.model.load(arrays)
-        except (KeyError, ValueError) as exc:
+            self.learner.load_state_dict(arrays, meta)
+        except (KeyError, TypeError, ValueError) as exc:
             raise UsageError(f"cannot resume from {self.path}: it does not fit these settings ({exc})") from None
-        learner.rng = np.random.default_rng([self.config.learning.seed, int(meta["version"])])
-        counters = meta["counters"]
-        learner.transitions_applied = counters["transitions_applied"]
-        learner.applied_per_actor.update(counters["applied_per_actor"])
-        learner.gaps, learner.duplicates = counters["gaps"], counters["duplicates"]
-        learner.episodes_dropped = counters.get("episodes_dropped", 0)
-        learner.expected_seq = {a: (inc, seq) for a, (inc, seq) in meta["expected_seq"].items()}
-        self.rejected.update(counters["rejected"])
         self.version = int(meta["version"])
-        self.broadcast_states = 0
-        learner.changed = True      # broadcast the resumed table and codebook at once
-        self.resumed_from = {"version": self.version, "transitions_applied": learner.transitions_applied,
+        self.broadcast_states = 0       # broadcast the resumed table and codebook at once
+        self.resumed_from = {"version": self.version,
+                             "transitions_applied": self.learner.counters.transitions_applied,
                              "saved_at": meta["saved_at"]}
 
     def save_checkpoint(self) -> Path:
-        learner = self.learner
-        meta = {
-            "run_id": self.run_id, "version": self.version, "saved_at": time.time(),
-            "settings": self.config.learning.model_dump(),
-            "config": self.config.model_dump(mode="json"),
-            "counters": self.counters(),
-            "expected_seq": {a: list(v) for a, v in learner.expected_seq.items()},
-            "palette": self.palette,
-        }
+        arrays, meta = self.learner.state_dict()
+        meta.update({"run_id": self.run_id, "version": self.version, "saved_at": time.time(),
+                     "config": self.config.model_dump(mode="json")})
         self.config.out.mkdir(parents=True, exist_ok=True)
-        arrays = {"codebook": learner.codebook.acchs.copy(), "q": learner.q.astype(np.float32),
-                  "visits": learner.visits.copy()}
-        if learner.model is not None:
-            arrays.update(learner.model.arrays())
         return checkpoint.save(self.path, arrays, meta)
 
-    def counters(self) -> dict:
-        learner = self.learner
-        return {"transitions_applied": learner.transitions_applied,
-                "applied_per_actor": dict(learner.applied_per_actor),
-                "gaps": learner.gaps, "duplicates": learner.duplicates,
-                "episodes_dropped": learner.episodes_dropped,
-                "rejected": dict(self.rejected)}
-
     # -- messages -------------------------------------------------------------------------
-    def handle_transitions(self, payload: bytes) -> None:
+    def handle_transitions(self, item: Item) -> None:
+        learner = self.learner
         try:
-            batch = decode(payload, TransitionBatch, run_id=self.run_id)
-            gaps = self.learner.gaps
-            applied = self.learner.apply(batch)
-            if self.learner.gaps > gaps:
-                print(f"learner: {self.learner.gaps - gaps} transitions of actor {batch.actor_id} never arrived "
-                      f"(sent while no learner ran, or lost); {self.learner.gaps} in all", flush=True)
+            batch = decode(item.payload, TransitionBatch, run_id=self.run_id)
+            first, gaps = learner.palette is None, learner.counters.gaps
+            applied = learner.apply(batch)
         except ProtocolError as exc:
-            self.rejected[exc.reason] += 1
+            learner.counters.rejected[exc.reason] = learner.counters.rejected.get(exc.reason, 0) + 1
             return
+        if first and learner.palette is not None:
+            print(f"learner: states are ACCHs labelled with palette {learner.palette or '(unnamed)'}, rewards "
+                  f"carry a step cost of {learner.step_cost:g} (from actor {batch.actor_id})", flush=True)
+        if learner.counters.gaps > gaps:
+            print(f"learner: {learner.counters.gaps - gaps} transitions of actor {batch.actor_id} never "
+                  f"arrived (sent while no learner ran, or lost); {learner.counters.gaps} in all", flush=True)
         self._rate_n += applied
 
     def qtable_message(self) -> QTableSnapshot:
@@ -211,12 +156,9 @@ class LearnerService:
         if now - self._rate_t >= 1.0:
             self.updates_per_s = self._rate_n / (now - self._rate_t)
             self._rate_t, self._rate_n = now, 0
-        c = self.counters()
         return LearnerStatus(run_id=self.run_id, algo=self.config.learning.algo, version=self.version,
-                             n_states=self.learner.n_states, transitions_applied=c["transitions_applied"],
-                             updates_per_s=self.updates_per_s, applied_per_actor=c["applied_per_actor"],
-                             gaps=c["gaps"], duplicates=c["duplicates"], rejected=c["rejected"],
-                             episodes_dropped=c["episodes_dropped"], wall_time=now)
+                             n_states=self.learner.n_states, updates_per_s=self.updates_per_s,
+                             wall_time=now, **self.learner.counters.model_dump())
 
     # -- the loop -------------------------------------------------------------------------
     def run(self, session) -> None:
@@ -230,8 +172,8 @@ class LearnerService:
         pub_codebook = session.declare_publisher(keys.codebook(run), **reliable)
         pub_status = session.declare_publisher(keys.learner_status(run))
         subscriber = session.declare_subscriber(keys.all_transitions(run), inbox.callback("transitions"))
-        q_queryable = session.declare_queryable(keys.qtable(run), self._query_callback(inbox, "q"))
-        cb_queryable = session.declare_queryable(keys.codebook(run), self._query_callback(inbox, "codebook"))
+        q_queryable = session.declare_queryable(keys.qtable(run), inbox.query_callback("query_q"))
+        cb_queryable = session.declare_queryable(keys.codebook(run), inbox.query_callback("query_codebook"))
         actors = session.liveliness().declare_subscriber(keys.alive_role(run, "actor"), inbox.callback("alive"))
         token = session.liveliness().declare_token(keys.alive(run, "learner", "0"))
         self.snapshot_bytes = encode(self.qtable_message())
@@ -276,33 +218,23 @@ class LearnerService:
                 except Exception:  # noqa: BLE001 - already undeclared
                     pass
 
-    def _query_callback(self, inbox: Inbox, tag: str):
-        def on_query(query) -> None:
-            inbox.queue.put((f"query_{tag}", query, None, None))
-        return on_query
-
     def _drain(self, inbox: Inbox, timeout: float, limit: int = 2000) -> int:
-        handled = 0
-        item = inbox.get(timeout)
-        while item is not None:
-            tag, payload = item[0], item[1]
-            if tag == "transitions":
-                self.handle_transitions(payload)
-            elif tag == "alive":
-                parsed = keys.parse_alive(item[2])
-                if parsed is not None and str(item[3]).endswith("DELETE"):
-                    self.learner.drop_actor_episode(parsed[1])   # a dead actor's MC episode never ends
-            elif tag == "query_q":
-                payload.reply(keys.qtable(self.run_id), self.snapshot_bytes)
-                payload.drop()
-            elif tag == "query_codebook":
-                payload.reply(keys.codebook(self.run_id), encode(self.codebook_message(0)))
-                payload.drop()
-            handled += 1
-            if handled >= limit:
-                break
-            item = inbox.get(0)
-        return handled
+        return inbox.dispatch({"transitions": self.handle_transitions, "alive": self._on_actor_alive,
+                               "query_q": self._answer_qtable, "query_codebook": self._answer_codebook},
+                              timeout, limit)
+
+    def _on_actor_alive(self, item: Item) -> None:
+        parsed = keys.parse_alive(item.key)
+        if parsed is not None and item.kind == "delete":
+            self.learner.drop_actor_episode(parsed[1])   # a dead actor's MC episode never ends
+
+    def _answer_qtable(self, item: Item) -> None:
+        item.query.reply(keys.qtable(self.run_id), self.snapshot_bytes)
+        item.query.drop()
+
+    def _answer_codebook(self, item: Item) -> None:
+        item.query.reply(keys.codebook(self.run_id), encode(self.codebook_message(0)))
+        item.query.drop()
 
     def _broadcast(self, pub_q, pub_codebook) -> None:
         if self.learner.n_states > self.broadcast_states:
@@ -334,12 +266,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"learner: run {args.run_id}, {config.learning.algo}, {where}; "
               f"keys {keys.all_transitions(args.run_id)} -> {keys.qtable(args.run_id)}", flush=True)
         service.run(session)
-    c = service.counters()
     print(f"learner: stopped at version {service.version}, {service.learner.n_states} states, "
-          f"{c['transitions_applied']} transitions applied, checkpoint {service.path}", flush=True)
+          f"{service.learner.counters.transitions_applied} transitions applied, checkpoint {service.path}",
+          flush=True)
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    from services.cli import main as cli_main
-    return cli_main(["learner", *(argv if argv is not None else sys.argv[1:])])

@@ -20,36 +20,42 @@ Carlo run stopped at 415 episodes and 18% success: its averaged updates are smal
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from collections import Counter, defaultdict, deque
+from collections import defaultdict, deque
 from pathlib import Path
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from protocol import keys
 from protocol.messages import (EpisodeSummary, LearnerStatus, MonitorStatus, QTableSnapshot,
                                decode_counted, encode)
-from services.errors import UsageError
+from services.config import add_field_flag, picked
+from services.errors import UsageError, from_validation
 from services.lifecycle import stop_on_signals
-from services.session import Inbox, add_session_arguments, open_session
+from services.session import Inbox, Item, add_session_arguments, open_session
+
+
+class MonitorConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    window: int = Field(50, ge=1, le=100_000, description="episodes per rolling window")
+    min_episodes: int = Field(1000, ge=0, description="no convergence before this many episodes")
+    dq_bound: float = Field(0.01, gt=0, description="max |dQ| bound of the convergence rule")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=None, help="append status.jsonl and episodes.jsonl here")
-    parser.add_argument("--window", type=int, default=50, help="episodes per rolling window (default 50)")
-    parser.add_argument("--min-episodes", type=int, default=1000, help="no convergence before this many episodes")
-    parser.add_argument("--dq-bound", type=float, default=0.01, help="max |dQ| bound of the convergence rule")
+    for name in MonitorConfig.model_fields:
+        add_field_flag(parser, MonitorConfig, name)
     add_session_arguments(parser)
 
 
 class Monitor:
     CONVERGENCE_WINDOWS, CONVERGENCE_WINDOW, DQ_SECONDS = 4, 100, 30.0
 
-    def __init__(self, run_id: str, window: int = 50, min_episodes: int = 1000, dq_bound: float = 0.01):
-        if window < 1 or min_episodes < 0 or not dq_bound > 0:
-            raise UsageError("--window must be >= 1, --min-episodes >= 0 and --dq-bound > 0")
-        self.run_id, self.window, self.min_episodes, self.dq_bound = run_id, window, min_episodes, dq_bound
+    def __init__(self, run_id: str, config: MonitorConfig = MonitorConfig()):
+        self.run_id, self.window = run_id, config.window
+        self.min_episodes, self.dq_bound = config.min_episodes, config.dq_bound
         self.episodes: list[EpisodeSummary] = []
         self.alive: set[str] = set()
         self.learner: LearnerStatus | None = None
@@ -58,8 +64,7 @@ class Monitor:
         self.learner_incarnation: str | None = None
         self.dq_history: deque = deque()   # (time, max |dQ|)
         self.per_actor_steps: dict[str, deque] = defaultdict(lambda: deque(maxlen=200))
-        self.rejected: Counter = Counter()
-        self.started = time.time()
+        self.rejected: dict[str, int] = {}
 
     def on_episode(self, payload: bytes) -> EpisodeSummary | None:
         summary = decode_counted(payload, EpisodeSummary, self.run_id, self.rejected)
@@ -88,12 +93,12 @@ class Monitor:
         if status is not None:
             self.learner = status
 
-    def on_alive(self, key: str, kind) -> None:
+    def on_alive(self, key: str, kind: str) -> None:
         parsed = keys.parse_alive(key)
         if parsed is None:
             return
         name = f"{parsed[0]}/{parsed[1]}"
-        if str(kind).endswith("PUT"):
+        if kind == "put":
             self.alive.add(name)
         else:
             self.alive.discard(name)
@@ -150,7 +155,11 @@ class Monitor:
 
 
 def run(args: argparse.Namespace) -> int:
-    monitor = Monitor(args.run_id, args.window, args.min_episodes, args.dq_bound)
+    try:
+        config = MonitorConfig(**picked(args, MonitorConfig.model_fields))
+    except ValidationError as exc:
+        raise from_validation(exc) from None
+    monitor = Monitor(args.run_id, config)
     stop = {"now": False}
     stop_on_signals(lambda: stop.update(now=True))
     status_file = episodes_file = None
@@ -174,23 +183,19 @@ def run(args: argparse.Namespace) -> int:
         ]
         publisher = session.declare_publisher(keys.monitor_status(run_id))
         print(f"monitor: run {run_id}, publishing {keys.monitor_status(run_id)}", flush=True)
+
+        def on_episode(item: Item) -> None:
+            summary = monitor.on_episode(item.payload)
+            if summary is not None and episodes_file:
+                episodes_file.write(summary.model_dump_json(by_alias=True) + "\n")
+
+        handlers = {"episode": on_episode, "qtable": lambda item: monitor.on_qtable(item.payload),
+                    "learner": lambda item: monitor.on_learner(item.payload),
+                    "alive": lambda item: monitor.on_alive(item.key, item.kind)}
         last = 0.0
         try:
             while not stop["now"]:
-                item = inbox.get(0.05)
-                while item is not None:
-                    tag, payload, key, kind = item
-                    if tag == "episode":
-                        summary = monitor.on_episode(payload)
-                        if summary is not None and episodes_file:
-                            episodes_file.write(summary.model_dump_json(by_alias=True) + "\n")
-                    elif tag == "qtable":
-                        monitor.on_qtable(payload)
-                    elif tag == "learner":
-                        monitor.on_learner(payload)
-                    elif tag == "alive":
-                        monitor.on_alive(key, kind)
-                    item = inbox.get(0)
+                inbox.dispatch(handlers, 0.05)
                 if time.time() - last >= 0.5:
                     status = monitor.status()
                     publisher.put(encode(status))
@@ -205,14 +210,9 @@ def run(args: argparse.Namespace) -> int:
                 if handle:
                     handle.close()
     if args.out is not None:
-        from services.evaluation.plots import learning_curve
+        from .plots import learning_curve
         figure = learning_curve(args.out, args.window)
         if figure is not None:
             print(f"monitor: wrote {figure}", flush=True)
     print(f"monitor: stopped after {len(monitor.episodes)} episodes", flush=True)
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    from services.cli import main as cli_main
-    return cli_main(["monitor", *(argv if argv is not None else sys.argv[1:])])

@@ -6,7 +6,6 @@ Listens on ``tcp/127.0.0.1:7447`` unless ``-l`` says otherwise; runs until SIGTE
 from __future__ import annotations
 
 import argparse
-import sys
 import threading
 
 from services.lifecycle import stop_on_signals
@@ -29,8 +28,3 @@ def run(args: argparse.Namespace) -> int:
             pass
     print("router: stopped", flush=True)
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    from services.cli import main as cli_main
-    return cli_main(["router", *(argv if argv is not None else sys.argv[1:])])

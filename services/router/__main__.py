@@ -1,5 +1,6 @@
+"""``python -m services.router``: the same as ``acch-servo router``."""
 import sys
 
-from services.router import main
+from services.cli import main
 
-sys.exit(main())
+sys.exit(main(["router", *sys.argv[1:]]))

@@ -1,5 +1,6 @@
-"""Simulation actor: MuJoCo scene and kinematics (physics.py), the AcchServo-v0 environment
-(env.py) and the Zenoh actor loop around it.
+"""Simulation actor: the Katana physics (``physics.py``: model, kinematics, joint noise,
+rendering), the visual-servoing task (``task.py``), the ``AcchServo-v0`` environment that puts
+them together (``env.py``) and the Zenoh actor loop around it (``actor.py``).
 
     import gymnasium as gym
     import services.sim_actor  # registers AcchServo-v0

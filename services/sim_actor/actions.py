@@ -15,8 +15,10 @@ import math
 
 import numpy as np
 
+from protocol.messages import N_ACTIONS
+
 ACTIONS_DEG = ((0.0, 5.0), (0.0, -5.0), (5.0, 0.0), (5.0, 5.0), (5.0, -5.0))
-N_ACTIONS = len(ACTIONS_DEG)
+assert len(ACTIONS_DEG) == N_ACTIONS, "the action table and the Q-table's width must agree"
 
 
 MAX_TURNS_IN_PLACE = 8

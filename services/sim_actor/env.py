@@ -1,16 +1,27 @@
-"""``AcchServo-v0``: the visual-servoing task of paper sections 3 and 6.1 as a Gymnasium env.
+"""``AcchServo-v0``: the visual-servoing task (``task.py``) on the Katana physics
+(``physics.py``) as a Gymnasium environment. What it returns is what is learned from: the
+actors publish its rewards, step cost included, and the learner adds nothing.
 
-Observation: the ACCH (float32, 2100 bins) of the gripper camera's 200x200 image. The arm's
-pose is (gripper elevation, gripper roll); each action changes it, inverse kinematics gives the
-joint angles, Gaussian noise is added to every joint, and the camera renders from where the
-noisy joints put it. The five actions: the table in ``actions.py``.
+## Observation Space
+The ACCH (``Box(0, 1, (2100,), float32)``, sums to 1) of the gripper camera's 200x200 image,
+over the camera's disk of view. The arm's pose is (gripper elevation, gripper roll); each
+action changes it, inverse kinematics gives the joint angles, the physics adds Gaussian noise
+to every joint (``joint_noise_deg``, 0.5 by default), and the camera renders from there.
 
-An episode starts at elevation 0, roll 0 (as in the paper's tests) with the pack at
+## Action Space
+``Discrete(5)``: the table in ``actions.py`` (turn +-5 deg in place; rise 5 deg, turning 0 or
++-5).
+
+## Rewards
++1 for the goal, -1 for a crash, 0 otherwise, minus ``rewards.step_cost`` on every step (0.03
+by default; ``task.PAPER_REWARDS`` has none). Judged from the images alone.
+
+## Episode End
+It starts at elevation 0, roll 0 (as in the paper's tests) with the pack at
 ``options["object_roll_deg"]`` (uniform in [0, 360) when not given). It terminates when the
 elevation reaches 90: **goal** when the final image is turned by at most ``goal_tolerance_deg``
 against the goal image (rendered noise-free at elevation 90, gripper roll = object roll), as
-read from the two images' ACCHs, else **crash**. The reward is judged from the images alone.
-Truncation after ``max_steps``.
+read from the two images' ACCHs, else **crash**. Truncation after ``max_steps`` (100).
 
 The half-turn symmetry: seen from above, gripper roll r and r + 180 give the same image turned
 by half a turn, whose ACCHs are identical, and a parallel gripper grasps the box equally well at
@@ -21,7 +32,6 @@ grasp error in [0, 90]; ``roll_error_360_deg`` is the paper's literal error in [
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
@@ -29,48 +39,11 @@ import numpy as np
 from services.acch import (DEFAULT_RADIUS, acch, acch_length, cross_color_part, disk_mask,
                            distance, rotation_deg)
 
-from .actions import ACTIONS_DEG, N_ACTIONS  # noqa: F401 (re-exported)
+from .actions import ACTIONS_DEG, N_ACTIONS
 from .palette_cache import scene_palette
 from .physics import DEFAULT_CAMERA_DISTANCE_M, KatanaPhysics
-
-GOAL_ELEVATION_DEG = 90.0
-
-# Defaults, with the reasons in docs/calibration.md and the README.
-DEFAULT_JOINT_NOISE_DEG = 0.5
-DEFAULT_MAX_STEPS = 100
-DEFAULT_GOAL_TOLERANCE_DEG = 2.5
-
-
-@dataclass(frozen=True)
-class GoalCheck:
-    """How the final image is compared with the goal image (docs/calibration.md).
-
-    A finer ACCH than the state's (36 angle bins of 5 deg, radius 12 px) over the camera's
-    disk. Goal: the rotation read from the two ACCHs' angular harmonics
-    (``services.acch.rotation_deg``) is at most ``tolerance_deg``, and the L1 distance of their
-    cross-colour parts is at most ``max_distance`` (the same view, not another face turned
-    into line). A tolerance of 2.5 deg, half a roll step, makes exactly one reachable gripper
-    roll a goal for almost every object roll: the nearest one.
-    """
-    radius: float = 12.0
-    n_angle_bins: int = 36
-    tolerance_deg: float = DEFAULT_GOAL_TOLERANCE_DEG
-    max_distance: float = 0.15
-
-
-def roll_error_deg(gripper_roll_deg: float, object_roll_deg: float, period: float = 180.0) -> float:
-    """Distance between two rolls modulo ``period`` (180: grasp error in [0, 90])."""
-    d = (gripper_roll_deg - object_roll_deg) % period
-    return float(min(d, period - d))
-
-
-@dataclass(frozen=True)
-class Rewards:
-    goal: float = 1.0
-    crash: float = -1.0
-    intermediate: float = 0.0
-    step_cost: float = 0.0  # subtracted from every step's reward
-
+from .task import (DEFAULT_GOAL_TOLERANCE_DEG, DEFAULT_JOINT_NOISE_DEG, DEFAULT_MAX_STEPS,  # noqa: F401
+                   GOAL_ELEVATION_DEG, GoalCheck, Rewards, roll_error_deg)
 
 class AcchServoEnv(gym.Env):
     """Gymnasium environment; see the module docstring for the task and the action table."""
@@ -129,14 +102,8 @@ class AcchServoEnv(gym.Env):
         return (rotation_deg(mine, goal, n, bins),
                 distance(cross_color_part(mine, n, bins), cross_color_part(goal, n, bins), "l1"))
 
-    def is_goal(self, rotation: float, dist: float) -> bool:
-        return abs(rotation) <= self.goal_check.tolerance_deg and dist <= self.goal_check.max_distance
-
-    def _move(self, noise: bool) -> np.ndarray:
-        joints = self.physics.inverse_kinematics(self.elevation_deg, self.roll_deg)
-        if noise and self.joint_noise_deg > 0:
-            joints = joints + self.np_random.normal(0.0, math.radians(self.joint_noise_deg), joints.shape)
-        self.physics.set_joints(joints)
+    def _move(self) -> np.ndarray:
+        self.physics.move_to(self.elevation_deg, self.roll_deg, self.joint_noise_deg, self.np_random)
         self._image = self.physics.render()
         return self.observe(self._image)
 
@@ -179,7 +146,7 @@ class AcchServoEnv(gym.Env):
         self.physics.set_object_roll(self.object_roll_deg)
         self._started = True
         self.elevation_deg, self.roll_deg, self.steps = 0.0, 0.0, 0
-        obs = self._move(noise=True)
+        obs = self._move()
         return obs, self._info(None, None)
 
     def step(self, action):
@@ -187,19 +154,19 @@ class AcchServoEnv(gym.Env):
             raise RuntimeError("call reset() before step()")
         if not (isinstance(action, (int, np.integer)) and 0 <= int(action) < N_ACTIONS):
             raise ValueError(f"action must be an integer in 0..{N_ACTIONS - 1} (see the action table "
-                             f"in services/sim_actor/env.py), got {action!r}")
+                             f"in services/sim_actor/actions.py), got {action!r}")
         d_elevation, d_roll = ACTIONS_DEG[int(action)]
         self.elevation_deg = min(GOAL_ELEVATION_DEG, self.elevation_deg + d_elevation)
         self.roll_deg = (self.roll_deg + d_roll) % 360.0
         self.steps += 1
-        obs = self._move(noise=True)
+        obs = self._move()
         terminated = self.elevation_deg >= GOAL_ELEVATION_DEG
         comparison = None
         outcome = None
         reward = self.rewards.intermediate
         if terminated:
             comparison = self.goal_comparison(self._image, self.object_roll_deg)
-            outcome = "goal" if self.is_goal(*comparison) else "crash"
+            outcome = "goal" if self.goal_check.is_goal(*comparison) else "crash"
             reward = self.rewards.goal if outcome == "goal" else self.rewards.crash
         truncated = not terminated and self.steps >= self.max_steps
         if truncated:

@@ -182,6 +182,16 @@ class KatanaPhysics:
         """The joint angles (rad) as they stand: pan, lift1..3, wrist_roll."""
         return self.data.qpos[self._joint_qpos].copy()
 
+    def move_to(self, gripper_elevation_deg: float, gripper_roll_deg: float, joint_noise_deg: float = 0.0,
+                rng: np.random.Generator | None = None) -> np.ndarray:
+        """Command a pose: its joint angles, each with Gaussian noise of sigma ``joint_noise_deg``
+        (drawn from ``rng``), applied; returns the joint angles set (rad)."""
+        joints = self.inverse_kinematics(gripper_elevation_deg, gripper_roll_deg)
+        if joint_noise_deg > 0:
+            joints = joints + rng.normal(0.0, math.radians(joint_noise_deg), joints.shape)
+        self.set_joints(joints)
+        return joints
+
     def set_joints(self, joints_rad: np.ndarray) -> None:
         self.data.qpos[self._joint_qpos] = joints_rad
         self._forward()

@@ -1,43 +1,21 @@
-"""The stored ACCHs: the paper's states ("the closest match is searched in amongst the stored
-ACCH's"). The learner owns the codebook and grows it online; actors keep replicas from its
-broadcasts. Ids are append-only, so an id means the same state everywhere forever.
+"""The codebook of states: stored ACCHs, the paper's "closest match amongst the stored ACCH's".
 
-Metrics. ``cross_l1``: the L1 distance between the ACCHs' cross-colour parts
-(``services.acch.cross_color_part``: pairs of different colours, renormalised). Same-colour
-pairs mostly measure areas, which the joint noise changes through the camera's distance; the
-cross-colour pairs carry the orientation. But not finely enough: over a grid of poses with
-joint noise, turning the gripper by 5 deg costs about as much L1 as the noise alone (0.11
-against 0.12 at elevation 85, 0.12 against 0.10 at elevation 0).
+The learner owns it and grows it online; actors keep replicas from its broadcasts; the
+evaluation loads it from a checkpoint. Ids are append-only, so an id means the same state
+everywhere for ever. A new ACCH farther than ``threshold`` from every stored one becomes a
+state, until ``budget`` states are stored; from then on every ACCH is matched to its nearest
+state, however far. The learner sends its metric, threshold and budget with every update, so
+replicas decide exactly as it does.
 
-``cross_l1_rot``: that L1 plus 0.08 per degree of the rotation read between the two
-ACCHs (``services.acch.rotation``: the pooled phase of each pair's first angular harmonic).
-The rotation reads about 3.8 deg for 5 deg with the state's 10 bins, and its noise stays
-within 1.5 deg (p95), so it separates what the L1 cannot. Threshold 0.4: the joint noise
-alone scores about 0.12 + 0.08 x 0.5; 5 deg of roll about 0.11 + 0.08 x 3.8 = 0.41. On a
-random walk of 5,551 views (``bench``-style, all object rolls), the states hold views whose
-relative roll spreads by 1.5 deg (median; 1.2 deg for those near the top) with 1,306 states,
-against 2.2 deg (3.1 near the top) with 2,868 states for ``cross_l1`` at 0.12. Fewer states
-for the same coverage matter: the budget below fills later. A new ACCH farther than the
-threshold from every stored one becomes a state.
-
-``cross_l1_rot_fine`` (default): the same at 0.12 per degree. At 0.08 a state near the top
-still spanned up to 5 deg of relative roll (one held elevation 85 at +1.2 and at +6.4 deg),
-across the 2.5-deg line between "rise now" and "rise and turn", so its rising Q-value averaged
-a goal and a crash. At 0.12, 2.5 deg of rotation plus the noise's L1 (about 0.12) passes the
-threshold. It costs states (about 4,450 after 2500 episodes instead of 3,450) and buys
-accuracy (README, reproduction table: runs t1 and t2 differ only in this).
-
-Budget: the joint noise keeps producing ACCHs a little beyond the threshold from every stored
-one, so without a limit the codebook grows for ever (``cross_l1`` at 0.12: 16,627 states after
-2000 episodes, still about 8 more per episode; the default: about 4,700 after 2500 episodes,
-0.8 more per episode). Once it holds ``budget`` states it stops growing and every ACCH is
-matched to its nearest stored one, however far: the paper's rule for acting. The learner sends
-its metric, threshold and budget with every codebook update, so replicas decide exactly as it does.
+Metrics (``METRICS``): the L1 distance between the ACCHs' cross-colour parts
+(``cross_color_part``), plus a weight per degree of the rotation read between them
+(``rotation.part_harmonics``): 0 (``cross_l1``), 0.08 (``cross_l1_rot``), 0.12
+(``cross_l1_rot_fine``, the default). Why these, with the measurements: docs/codebook.md.
 
 Search: L1 of non-negative vectors is ``|a| + |b| - 2 sum min(a, b)``, and the sum needs only
 the query's non-zero bins, so the stored features are kept bin-major and the kernel walks the
-query's few hundred non-zeros across all states at once. The rotation term is computed only
-for states whose L1 alone is below the best score found so far.
+query's non-zeros across all states at once; the rotation term is computed only for states
+whose L1 alone is below the best score found so far.
 """
 
 from __future__ import annotations
@@ -45,8 +23,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from services.acch import cross_color_part
-from services.acch.rotation import part_harmonics
+from .histogram import cross_color_part
+from .rotation import part_harmonics
 
 METRICS = {"cross_l1": 0.0, "cross_l1_rot": 0.08, "cross_l1_rot_fine": 0.12}   # -> rotation weight per deg
 DEFAULT_STATE_METRIC = "cross_l1_rot_fine"
@@ -148,10 +126,6 @@ class Codebook:
         full) or -1 for a new state; nearest is the closest stored one (-1 when empty)."""
         index, dist = self.match(acch)
         return (index if dist <= self.threshold or self.full else -1), index
-
-    def lookup(self, acch: np.ndarray) -> int:
-        """The id of the stored ACCH within the threshold (any distance once full), or -1 for a new state."""
-        return self.classify(acch)[0]
 
     def add(self, acch: np.ndarray) -> int:
         if self.size == self._acchs.shape[0]:
