@@ -4,16 +4,16 @@
 
 Prints one line: env steps/s of the in-process loop (the actor's own code with the learner
 called directly, one process) and of 1 and 2 actor processes through a router and a learner;
-the learner's ingest capacity (transitions/s from a synthetic publisher of pre-encoded
-batches); Q broadcast latency p50/p99 (creation stamp to arrival at a subscriber, during the
-1-actor run); policy lag
-p50 (learner version when an episode summary arrives minus the version it acted with).
+the learner's ingest capacity (transitions applied per second spent applying them, from the
+learner's own counters, for a synthetic publisher of pre-encoded batches); Q broadcast latency
+p50/p99 (creation stamp to arrival at a subscriber, during the 1-actor run); policy lag p50/p99
+(the learner's own measure during the 2-actor run: for each transition, its version when it
+applied it minus the version the actor acted with).
 """
 
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import tempfile
 import time
@@ -70,9 +70,14 @@ def zenoh_steps_per_s(n_actors: int, seconds: float, tmp: Path, lags: list, late
         def on_episode(sample):
             summary = decode(sample.payload.to_bytes(), EpisodeSummary)
             summaries.append((time.time(), summary))
-            lags.append(version[0] - summary.policy_version)
+
+        def on_status(sample):
+            lag = decode(sample.payload.to_bytes(), LearnerStatus).policy_lag
+            if lag:
+                lags[:] = [lag["p50"], lag["p99"]]
         subs = [session.declare_subscriber(keys.qtable(run), on_q),
-                session.declare_subscriber(keys.all_episodes(run), on_episode)]
+                session.declare_subscriber(keys.all_episodes(run), on_episode),
+                session.declare_subscriber(keys.learner_status(run), on_status)]
         actors = [processes.start(["actor", "--actor-index", k, "--actors", n_actors, *RANDOM, *flags],
                                   tmp / f"{run}-actor{k}.log") for k in range(n_actors)]
         try:
@@ -129,17 +134,17 @@ def learner_ingest(tmp: Path, n_batches: int = 1500, batch: int = 64) -> float:
                                         congestion_control=zenoh.CongestionControl.BLOCK)
         pub.put(payloads[0])
         processes.wait_for(lambda: status[0].transitions_applied >= n_states, 30, message="first batch")
-        t0 = time.perf_counter()
+        before = status[0]
         for payload in payloads[1:]:
             pub.put(payload)
         processes.wait_for(lambda: status[0].transitions_applied >= total, 120, interval=0.01,
                            message="all transitions applied")
-        elapsed = time.perf_counter() - t0
+        after = status[0]
         for sub in subs:
             sub.undeclare()
         session.close()
-    # the status is published twice a second: subtract its mean delay from the elapsed time
-    return (total - n_states) / max(elapsed - 0.25, 1e-3)
+    # the learner's own clock: seconds it spent applying these batches
+    return (after.transitions_applied - before.transitions_applied) / (after.apply_seconds - before.apply_seconds)
 
 
 def main() -> None:
@@ -149,7 +154,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         local = in_process_steps_per_s(args.seconds)
-        lags: list[int] = []
+        lags: list[float] = []
         latencies: list[float] = []
         one = zenoh_steps_per_s(1, args.seconds, tmp, [], latencies)
         two = zenoh_steps_per_s(2, args.seconds, tmp, lags, [])
@@ -158,7 +163,8 @@ def main() -> None:
     print(f"throughput: in-process {local:.0f} steps/s; zenoh 1 actor {one:.0f} steps/s "
           f"({one / local:.0%} of in-process), 2 actors {two:.0f} steps/s ({two / one:.2f}x one); "
           f"learner ingest {ingest:,.0f} transitions/s; Q broadcast latency p50 {np.percentile(lat, 50):.2f} ms "
-          f"p99 {np.percentile(lat, 99):.2f} ms; policy lag p50 {statistics.median(lags) if lags else float('nan'):.0f} versions")
+          f"p99 {np.percentile(lat, 99):.2f} ms; policy lag p50 {lags[0] if lags else float('nan'):.0f} "
+          f"p99 {lags[1] if lags else float('nan'):.0f} versions")
 
 
 if __name__ == "__main__":

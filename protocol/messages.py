@@ -26,10 +26,15 @@ from pydantic import (BaseModel, BeforeValidator, ConfigDict, Field, PlainSerial
                       ValidationError, model_validator)
 from pydantic_core import PydanticCustomError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 N_ACTIONS = 5
-MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+MAX_MESSAGE_BYTES = 4 * 1024 * 1024   # no message the system sends is larger; larger ones are refused
+CHUNK_BYTES = 2 * 1024 * 1024         # what a chunked codebook or Q-table message carries at most
 MAX_BATCH = 4096
+MAX_NEW_ACCHS = 200                   # new ACCHs a transition batch may carry (200 x 8400 B = 1.7 MB)
+MAX_STATES = 1_000_000                # the largest codebook the learner accepts
+MAX_PARTS = 4096
+MAX_INT = 2**62                       # counters and versions stay far inside int64 and msgpack
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 _DTYPES = {"<f4", "<f8", "<i1", "<i2", "<i4", "<i8", "<u1", "|u1", "|i1", "|b1", "<u4", "<u8"}
@@ -150,6 +155,8 @@ class TransitionBatch(Message):
                 raise reject("type", f"column {name} must hold integers")
         if self.new_acchs.ndim != 2 or self.new_acchs.dtype.kind != "f":
             raise reject("type", "new_acchs must be a 2-D float array")
+        if self.new_acchs.shape[0] > MAX_NEW_ACCHS:
+            raise reject("too_large", f"a batch carries at most {MAX_NEW_ACCHS} new ACCHs")
         _finite("reward", self.reward)
         _finite("new_acchs", self.new_acchs)
         if ((self.action < 0) | (self.action >= N_ACTIONS)).any():
@@ -184,45 +191,74 @@ class EpisodeSummary(Message):
     env_steps_per_s: float = Field(ge=0)
     wall_time: float
     rejected: dict[str, int] = Field(default_factory=dict)   # the actor's dropped messages by reason
+    received_bytes: int = Field(0, ge=0)   # Q-table and codebook bytes this actor received so far
 
 
 class QTableSnapshot(Message):
-    """The learner's table. ``q`` has shape (n_states, 5); ``version`` strictly increases within
-    one ``learner_incarnation`` (a learner resumed from a checkpoint continues its versions
-    under a new incarnation, and replicas adopt its table and codebook)."""
+    """The learner's Q-table at ``version``, or the change to it since ``base_version``.
+
+    ``rows`` are the row ids this message carries and ``q`` their values (len(rows) x 5,
+    float32: exactly the learner's table cast to float32). A full snapshot
+    (``base_version`` -1) carries every row 0..n_states-1; a delta carries the rows that
+    changed since ``base_version`` (always the previous version) and every row added since.
+    Either may come in ``parts`` messages (``part`` 0..parts-1, rows split between them) so no
+    message exceeds ``MAX_MESSAGE_BYTES``. ``version`` strictly increases within one
+    ``learner_incarnation`` (a learner resumed from a checkpoint continues its versions under a
+    new incarnation, and replicas adopt its table and codebook whole)."""
     kind: Literal["qtable"] = "qtable"
     learner_incarnation: str = Field("", max_length=64)
-    version: int = Field(ge=0)
-    n_states: int = Field(ge=0)
+    version: int = Field(ge=0, le=MAX_INT)
+    base_version: int = Field(-1, ge=-1, le=MAX_INT)
+    n_states: int = Field(ge=0, le=MAX_STATES)
+    part: int = Field(0, ge=0)
+    parts: int = Field(1, ge=1, le=MAX_PARTS)
+    rows: Array
     q: Array
     wall_time: float
 
+    @property
+    def full(self) -> bool:
+        return self.base_version < 0
+
     @model_validator(mode="after")
     def _check(self) -> "QTableSnapshot":
-        if self.q.shape != (self.n_states, N_ACTIONS) or self.q.dtype.kind != "f":
-            raise reject("shape", f"q must be a float array of shape ({self.n_states}, {N_ACTIONS}), got {self.q.shape}")
+        if self.rows.ndim != 1 or self.rows.dtype.kind not in "iu":
+            raise reject("type", "rows must be a 1-D integer array")
+        if self.q.shape != (self.rows.shape[0], N_ACTIONS) or self.q.dtype.kind != "f":
+            raise reject("shape", f"q must be a float array of shape ({self.rows.shape[0]}, {N_ACTIONS}), "
+                                  f"got {self.q.shape}")
         _finite("q", self.q)
+        if self.rows.size and (int(self.rows.min()) < 0 or int(self.rows.max()) >= self.n_states):
+            raise reject("out_of_range", f"rows must lie in 0..{self.n_states - 1}")
+        if self.part >= self.parts:
+            raise reject("out_of_range", "part must be below parts")
+        if not self.full and self.base_version >= self.version:
+            raise reject("out_of_range", "a delta's base_version must be below its version")
         return self
 
 
 class CodebookUpdate(Message):
-    """Stored ACCHs ``first_id``, ``first_id + 1``, ...: a delta, or the full set from 0."""
+    """Stored ACCHs ``first_id``, ``first_id + 1``, ...: a delta, or one chunk of the full set.
+
+    ``total`` is the codebook's size when the update was sent: a replica holding ``total``
+    states has all of them. A broadcast delta or a query's answer comes in chunks of at most
+    ``codebook_chunk_rows(n_bins)`` rows, so no message exceeds ``MAX_MESSAGE_BYTES``."""
     kind: Literal["codebook"] = "codebook"
     learner_incarnation: str = Field("", max_length=64)
-    first_id: int = Field(ge=0)
+    first_id: int = Field(ge=0, le=MAX_STATES)
     acchs: Array
-    total: int = Field(ge=0)   # the codebook's size after this update
+    total: int = Field(ge=0, le=MAX_STATES)   # the codebook's size when this was sent
     metric: str = Field(min_length=1, max_length=40)   # the learner's codebook rule,
     threshold: float = Field(gt=0)                     # which replicas follow
-    budget: int = Field(ge=1)
+    budget: int = Field(ge=1, le=MAX_STATES)
 
     @model_validator(mode="after")
     def _check(self) -> "CodebookUpdate":
         if self.acchs.ndim != 2 or self.acchs.dtype.kind != "f":
             raise reject("type", "acchs must be a 2-D float array")
         _finite("acchs", self.acchs)
-        if self.first_id + self.acchs.shape[0] != self.total:
-            raise reject("shape", "first_id + rows must equal total")
+        if self.first_id + self.acchs.shape[0] > self.total:
+            raise reject("shape", "first_id + rows must not exceed total")
         if self.total > self.budget:
             raise reject("out_of_range", "total must not exceed budget")
         return self
@@ -238,6 +274,7 @@ class LearnerCounters(BaseModel):
     duplicates: int = Field(0, ge=0)
     episodes_dropped: int = Field(0, ge=0)
     rejected: dict[str, int] = Field(default_factory=dict)   # refused messages by reason
+    apply_seconds: float = Field(0.0, ge=0)   # time spent applying batches (ingest = applied / this)
 
 
 class LearnerStatus(Message, LearnerCounters):
@@ -246,6 +283,9 @@ class LearnerStatus(Message, LearnerCounters):
     version: int = Field(ge=0)
     n_states: int = Field(ge=0)
     updates_per_s: float = Field(ge=0)
+    # for each transition applied lately: the learner's version when it applied it minus the
+    # version the actor acted with (Sample Factory's policy lag): p50, p99, max, mean, n
+    policy_lag: dict[str, float] = Field(default_factory=dict)
     wall_time: float
 
 
@@ -269,6 +309,16 @@ class MonitorStatus(Message):
     rejected: dict[str, int] = Field(default_factory=dict)   # the monitor's dropped messages by reason
 
 
+def codebook_chunk_rows(n_bins: int) -> int:
+    """ACCH rows per codebook message: ``CHUNK_BYTES`` of float32 rows (249 at 2100 bins)."""
+    return max(1, CHUNK_BYTES // (4 * max(1, int(n_bins))))
+
+
+def q_chunk_rows() -> int:
+    """Q-table rows per message: ``CHUNK_BYTES`` of row ids and float32 values."""
+    return CHUNK_BYTES // (8 + 4 * N_ACTIONS)
+
+
 KINDS = {cls.model_fields["kind"].default: cls for cls in
          (TransitionBatch, EpisodeSummary, QTableSnapshot, CodebookUpdate, LearnerStatus, MonitorStatus)}
 
@@ -283,7 +333,11 @@ def decode_counted(payload: bytes, expected: type[Message], run_id: str, rejecte
 
 
 def encode(message: Message) -> bytes:
-    return msgpack.packb(message.model_dump(by_alias=True), use_bin_type=True)
+    """Message -> bytes; refuses (ValueError) to make a payload larger than ``MAX_MESSAGE_BYTES``."""
+    payload = msgpack.packb(message.model_dump(by_alias=True), use_bin_type=True)
+    if len(payload) > MAX_MESSAGE_BYTES:
+        raise ValueError(f"a {message.kind} message of {len(payload)} bytes exceeds {MAX_MESSAGE_BYTES}")
+    return payload
 
 
 def decode(payload: bytes, expected: type[Message] | None = None, run_id: str | None = None) -> Message:

@@ -16,6 +16,7 @@ import json
 import queue
 import re
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -24,6 +25,7 @@ from protocol import keys
 from services.errors import UsageError
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+DROP_WAIT_US = 100
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/.+$")
 
 
@@ -106,6 +108,13 @@ def session_config(args: argparse.Namespace):
         conf.insert_json5("connect/timeout_ms", "15000")
         conf.insert_json5("connect/retry", '{"period_init_ms": 100, "period_max_ms": 1000, '
                                            '"period_increase_factor": 2}')
+    if args.config is None:
+        # latest-wins messages (Q-tables, codebooks) toward a congested link are dropped at once:
+        # zenoh's defaults wait 1 ms a message and 50 ms a fragmented one, and that wait stalls
+        # the sender (and, at a router, the link it forwards from) behind one slow subscriber
+        conf.insert_json5("transport/link/tx/queue/congestion_control/drop",
+                          json.dumps({"wait_before_drop": DROP_WAIT_US,
+                                      "max_wait_before_drop_fragments": DROP_WAIT_US}))
     return conf
 
 
@@ -127,6 +136,17 @@ def open_session(args: argparse.Namespace, role: str):
                          "is the router running (acch-servo router), and is the port free?") from None
 
 
+def query_payloads(session, key: str, timeout: float):
+    """Every reply's payload to ``session.get(key)``, none merged away: a snapshot answered in
+    chunks or parts comes as several replies on one key, which zenoh's default consolidation
+    would reduce to the last."""
+    import zenoh
+
+    for reply in session.get(key, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE):
+        if reply.ok is not None:
+            yield reply.ok.payload.to_bytes()
+
+
 @dataclass(frozen=True)
 class Item:
     """One thing a callback received: a sample (``kind`` "put" or "delete", with its payload)
@@ -141,23 +161,39 @@ class Item:
 class Inbox:
     """Subscriber and queryable callbacks put ``Item``s here; the service's loop dispatches them.
 
-    Bounded: when the loop falls behind, the callback blocks, zenoh's receive path stops
-    and reliable publishers with congestion control BLOCK wait; nothing is dropped.
+    Bounded in bytes (payload sizes, ``max_bytes``, 64 MiB by default). What a callback does
+    when the inbox is full depends on its tag: a *lossless* tag (transitions) waits, so zenoh's
+    receive path stops and reliable publishers with congestion control BLOCK wait, and nothing
+    is lost; a *latest-wins* tag (``callback(tag, drop_when_full=True)``: Q-tables, codebooks,
+    statuses) drops the sample and counts it in ``dropped``; its owner catches up by version.
     """
 
-    def __init__(self, maxsize: int = 20000):
-        self.queue: queue.Queue = queue.Queue(maxsize=maxsize)
+    def __init__(self, max_bytes: int = 64 * 1024 * 1024):
+        self.queue: queue.Queue = queue.Queue()
         self.closed = threading.Event()
+        self.max_bytes = int(max_bytes)
+        self.bytes = 0
+        self.dropped: dict[str, int] = {}
+        self._room = threading.Condition()
 
-    def _put(self, item: Item) -> None:
-        if not self.closed.is_set():
-            self.queue.put(item)
+    def _put(self, item: Item, drop_when_full: bool = False) -> None:
+        size = len(item.payload)
+        with self._room:
+            while not self.closed.is_set() and self.bytes and self.bytes + size > self.max_bytes:
+                if drop_when_full:
+                    self.dropped[item.tag] = self.dropped.get(item.tag, 0) + 1
+                    return
+                self._room.wait(0.1)
+            if self.closed.is_set():
+                return
+            self.bytes += size
+        self.queue.put(item)
 
-    def callback(self, tag: str):
+    def callback(self, tag: str, drop_when_full: bool = False):
         """For ``declare_subscriber`` (samples, liveliness changes included)."""
         def on_sample(sample) -> None:
             kind = "delete" if str(sample.kind).endswith("DELETE") else "put"
-            self._put(Item(tag, kind, str(sample.key_expr), sample.payload.to_bytes()))
+            self._put(Item(tag, kind, str(sample.key_expr), sample.payload.to_bytes()), drop_when_full)
         return on_sample
 
     def query_callback(self, tag: str):
@@ -168,28 +204,31 @@ class Inbox:
 
     def get(self, timeout: float) -> Item | None:
         try:
-            return self.queue.get(timeout=timeout)
+            item = self.queue.get(timeout=timeout)
         except queue.Empty:
             return None
+        if item.payload:
+            with self._room:
+                self.bytes -= len(item.payload)
+                self._room.notify_all()
+        return item
 
     def dispatch(self, handlers: dict[str, Callable[[Item], None]], timeout: float = 0.0,
-                 limit: int | None = None) -> int:
+                 budget_s: float | None = None) -> int:
         """Hand every waiting item to the handler of its tag (waiting up to ``timeout`` for the
-        first); returns how many were handled, at most ``limit``."""
+        first), for at most ``budget_s`` seconds; returns how many were handled."""
         handled = 0
+        until = None if budget_s is None else time.monotonic() + budget_s
         item = self.get(timeout)
         while item is not None:
             handlers[item.tag](item)
             handled += 1
-            if limit is not None and handled >= limit:
+            if until is not None and time.monotonic() >= until:
                 break
             item = self.get(0)
         return handled
 
     def close(self) -> None:
         self.closed.set()
-        while True:  # unblock a callback waiting on a full queue
-            try:
-                self.queue.get_nowait()
-            except queue.Empty:
-                return
+        with self._room:      # unblock a callback waiting for room
+            self._room.notify_all()

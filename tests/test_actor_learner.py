@@ -128,7 +128,8 @@ def test_plain_zenoh_session_decodes_qtable_with_msgpack_alone(tmp_path, endpoin
                                             if r.ok is not None], 20, message="snapshot reply")
                 msg = msgpack.unpackb(replies[0].ok.payload.to_bytes())
                 q = np.frombuffer(msg["q"]["data"], dtype=msg["q"]["dtype"]).reshape(msg["q"]["shape"])
-                assert msg["schema"] == 1 and msg["run_id"] == "t-plain" and q.shape == (msg["n_states"], 5)
+                assert msg["schema"] == 2 and msg["run_id"] == "t-plain" and q.shape == (msg["n_states"], 5)
+                assert msg["base_version"] == -1 and msg["parts"] == 1
                 # and the broadcast, once transitions arrive
                 received = []
                 sub = session.declare_subscriber("acchservo/t-plain/qtable",
@@ -144,7 +145,9 @@ def test_plain_zenoh_session_decodes_qtable_with_msgpack_alone(tmp_path, endpoin
                 wait_for(lambda: received, 20, message="a Q broadcast")
                 msg = msgpack.unpackb(received[-1])
                 q = np.frombuffer(msg["q"]["data"], dtype=msg["q"]["dtype"]).reshape(msg["q"]["shape"])
-                assert msg["version"] >= 1 and q.shape[0] == msg["n_states"] > 0 and np.isfinite(q).all()
+                rows = np.frombuffer(msg["rows"]["data"], dtype=msg["rows"]["dtype"])
+                assert msg["version"] >= 1 and msg["n_states"] > 0 and np.isfinite(q).all()
+                assert q.shape == (len(rows), 5) and msg["base_version"] == msg["version"] - 1   # a delta
                 sub.undeclare()
             finally:
                 session.close()
@@ -257,6 +260,7 @@ def test_codebook_budget_bounds_states_and_replicas_follow_it():
     replica = Replica("r", 2100)
     replica.on_codebook(encode(CodebookUpdate(run_id="r", first_id=0, acchs=book.acchs, total=5,
                                               metric=book.metric, threshold=1e-6, budget=5)))
+    assert not replica.needs_codebook
     assert replica.codebook.budget == 5 and replica.codebook.threshold == 1e-6
     assert [replica.state_id(r)[0] for r in rows] == [book.classify(r)[0] for r in rows]
 

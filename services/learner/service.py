@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import time
 import uuid
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from protocol import keys
 from protocol.messages import (N_ACTIONS, CodebookUpdate, LearnerStatus, ProtocolError, QTableSnapshot,
-                               TransitionBatch, decode, encode)
+                               TransitionBatch, codebook_chunk_rows, decode, encode, q_chunk_rows)
+from protocol.qtable import table_messages
 from services.config import add_field_flag, picked
 from services.errors import UsageError, from_validation
 from services.lifecycle import stop_on_signals
@@ -27,6 +29,9 @@ from services.session import Inbox, Item, add_session_arguments, open_session
 from . import checkpoint
 from .core import LearnerSettings, TabularLearner
 from .model import TransitionModel
+
+LAG_WINDOW = 20_000   # transitions over which the policy lag is measured
+REPEAT_S = 1.0        # while nothing changes, the latest delta is sent again this often
 
 # the learning settings a user sets with flags (the rest keep their defaults)
 SETTINGS_FLAGS = ("algo", "alpha", "gamma", "seed", "q_init_scale", "inherit_q", "state_metric",
@@ -72,7 +77,9 @@ class LearnerService:
         self.version = 0
         self.incarnation = uuid.uuid4().hex[:12]   # replicas adopt a new learner's table and codebook
         self.broadcast_states = 0       # codebook rows already broadcast
-        self.snapshot_bytes: bytes | None = None
+        self.broadcast_q = np.zeros((0, N_ACTIONS), np.float32)   # the table at self.version, as sent
+        self.lags: deque = deque(maxlen=LAG_WINDOW)   # policy lag of the transitions applied lately
+        self.latest_delta: list[bytes] = []    # repeated while nothing changes, so no replica stays behind
         self.stop_requested = False
         self.resumed_from: dict | None = None
         self._rate_t, self._rate_n, self.updates_per_s = time.time(), 0, 0.0
@@ -109,6 +116,7 @@ class LearnerService:
             raise UsageError(f"cannot resume from {self.path}: it does not fit these settings ({exc})") from None
         self.version = int(meta["version"])
         self.broadcast_states = 0       # broadcast the resumed table and codebook at once
+        self.broadcast_q = self.learner.q.astype(np.float32)
         self.resumed_from = {"version": self.version,
                              "transitions_applied": self.learner.counters.transitions_applied,
                              "saved_at": meta["saved_at"]}
@@ -126,7 +134,9 @@ class LearnerService:
         try:
             batch = decode(item.payload, TransitionBatch, run_id=self.run_id)
             first, gaps = learner.palette is None, learner.counters.gaps
+            started = time.perf_counter()
             applied = learner.apply(batch)
+            learner.counters.apply_seconds += time.perf_counter() - started
         except ProtocolError as exc:
             learner.counters.rejected[exc.reason] = learner.counters.rejected.get(exc.reason, 0) + 1
             return
@@ -137,28 +147,37 @@ class LearnerService:
             print(f"learner: {learner.counters.gaps - gaps} transitions of actor {batch.actor_id} never "
                   f"arrived (sent while no learner ran, or lost); {learner.counters.gaps} in all", flush=True)
         self._rate_n += applied
+        if applied:
+            self.lags.extend((self.version - batch.policy_version[-applied:]).tolist())
 
-    def qtable_message(self) -> QTableSnapshot:
-        return QTableSnapshot(run_id=self.run_id, learner_incarnation=self.incarnation, version=self.version,
-                              n_states=self.learner.n_states,
-                              q=self.learner.q.astype(np.float32), wall_time=time.time())
+    def qtable_messages(self, rows: np.ndarray | None = None, base_version: int = -1) -> list[QTableSnapshot]:
+        """The table as broadcast at ``self.version``: all of it, or ``rows`` as a delta."""
+        table = self.broadcast_q
+        rows = np.arange(table.shape[0]) if rows is None else rows
+        return table_messages(self.run_id, self.incarnation, self.version, table, rows, base_version,
+                              time.time(), q_chunk_rows())
 
-    def codebook_message(self, first_id: int = 0) -> CodebookUpdate:
-        acchs = self.learner.codebook.acchs
+    def codebook_messages(self, first_id: int = 0) -> list[CodebookUpdate]:
+        """Codebook rows from ``first_id`` on, in chunks that fit a message."""
         codebook = self.learner.codebook
-        return CodebookUpdate(run_id=self.run_id, learner_incarnation=self.incarnation, first_id=first_id,
-                              acchs=acchs[first_id:].copy(),
-                              total=len(acchs), metric=codebook.metric, threshold=codebook.threshold,
-                              budget=codebook.budget)
+        acchs, step = codebook.acchs, codebook_chunk_rows(codebook.n_bins)
+        return [CodebookUpdate(run_id=self.run_id, learner_incarnation=self.incarnation, first_id=start,
+                               acchs=acchs[start:start + step].copy(), total=len(acchs), metric=codebook.metric,
+                               threshold=codebook.threshold, budget=codebook.budget)
+                for start in range(first_id, max(first_id + 1, len(acchs)), step)]
 
     def status_message(self) -> LearnerStatus:
         now = time.time()
         if now - self._rate_t >= 1.0:
             self.updates_per_s = self._rate_n / (now - self._rate_t)
             self._rate_t, self._rate_n = now, 0
+        lag = np.array(self.lags) if self.lags else None
+        policy_lag = {} if lag is None else {
+            "p50": float(np.percentile(lag, 50)), "p99": float(np.percentile(lag, 99)),
+            "max": float(lag.max()), "mean": float(lag.mean()), "n": float(lag.size)}
         return LearnerStatus(run_id=self.run_id, algo=self.config.learning.algo, version=self.version,
                              n_states=self.learner.n_states, updates_per_s=self.updates_per_s,
-                             wall_time=now, **self.learner.counters.model_dump())
+                             policy_lag=policy_lag, wall_time=now, **self.learner.counters.model_dump())
 
     # -- the loop -------------------------------------------------------------------------
     def run(self, session) -> None:
@@ -166,17 +185,18 @@ class LearnerService:
 
         run = self.run_id
         inbox = Inbox()
-        reliable = dict(congestion_control=zenoh.CongestionControl.BLOCK,
-                        reliability=zenoh.Reliability.RELIABLE)
-        pub_q = session.declare_publisher(keys.qtable(run), **reliable)
-        pub_codebook = session.declare_publisher(keys.codebook(run), **reliable)
+        # latest wins: a slow subscriber loses broadcasts (and catches up by version through the
+        # queryables) instead of slowing the learner, and through it every actor
+        latest_wins = dict(congestion_control=zenoh.CongestionControl.DROP,
+                           reliability=zenoh.Reliability.RELIABLE)
+        pub_q = session.declare_publisher(keys.qtable(run), **latest_wins)
+        pub_codebook = session.declare_publisher(keys.codebook(run), **latest_wins)
         pub_status = session.declare_publisher(keys.learner_status(run))
         subscriber = session.declare_subscriber(keys.all_transitions(run), inbox.callback("transitions"))
         q_queryable = session.declare_queryable(keys.qtable(run), inbox.query_callback("query_q"))
         cb_queryable = session.declare_queryable(keys.codebook(run), inbox.query_callback("query_codebook"))
         actors = session.liveliness().declare_subscriber(keys.alive_role(run, "actor"), inbox.callback("alive"))
         token = session.liveliness().declare_token(keys.alive(run, "learner", "0"))
-        self.snapshot_bytes = encode(self.qtable_message())
         period = 1.0 / self.config.broadcast_hz
         last_broadcast = last_status = last_plan = time.time()
         last_checkpoint = time.time()
@@ -189,6 +209,10 @@ class LearnerService:
                     last_plan = now
                 if self.learner.changed and now - last_broadcast >= period:
                     self._broadcast(pub_q, pub_codebook)
+                    last_broadcast = now
+                elif now - last_broadcast >= REPEAT_S:     # idle: the latest delta again
+                    for payload in self.latest_delta:
+                        pub_q.put(payload)
                     last_broadcast = now
                 if now - last_status >= 1.0 / self.config.status_hz:
                     pub_status.put(encode(self.status_message()))
@@ -218,10 +242,11 @@ class LearnerService:
                 except Exception:  # noqa: BLE001 - already undeclared
                     pass
 
-    def _drain(self, inbox: Inbox, timeout: float, limit: int = 2000) -> int:
+    def _drain(self, inbox: Inbox, timeout: float) -> int:
+        """Handle what has arrived, for at most one broadcast period (then broadcast and plan)."""
         return inbox.dispatch({"transitions": self.handle_transitions, "alive": self._on_actor_alive,
                                "query_q": self._answer_qtable, "query_codebook": self._answer_codebook},
-                              timeout, limit)
+                              timeout, 1.0 / self.config.broadcast_hz)
 
     def _on_actor_alive(self, item: Item) -> None:
         parsed = keys.parse_alive(item.key)
@@ -229,21 +254,32 @@ class LearnerService:
             self.learner.drop_actor_episode(parsed[1])   # a dead actor's MC episode never ends
 
     def _answer_qtable(self, item: Item) -> None:
-        item.query.reply(keys.qtable(self.run_id), self.snapshot_bytes)
+        for message in self.qtable_messages():      # the table as broadcast at this version
+            item.query.reply(keys.qtable(self.run_id), encode(message))
         item.query.drop()
 
     def _answer_codebook(self, item: Item) -> None:
-        item.query.reply(keys.codebook(self.run_id), encode(self.codebook_message(0)))
+        for message in self.codebook_messages(0):
+            item.query.reply(keys.codebook(self.run_id), encode(message))
         item.query.drop()
 
     def _broadcast(self, pub_q, pub_codebook) -> None:
+        """Codebook rows added since the last broadcast, then the Q rows that changed."""
         if self.learner.n_states > self.broadcast_states:
-            pub_codebook.put(encode(self.codebook_message(self.broadcast_states)))
+            for message in self.codebook_messages(self.broadcast_states):
+                pub_codebook.put(encode(message))
             self.broadcast_states = self.learner.n_states
+        table, previous = self.learner.q.astype(np.float32), self.broadcast_q
+        n_old = previous.shape[0]
+        changed = (table[:n_old].view(np.uint32) != previous.view(np.uint32)).any(axis=1)   # bit for bit
+        rows = np.concatenate([np.flatnonzero(changed), np.arange(n_old, table.shape[0])])
+        base = self.version
         self.version += 1
         self.learner.changed = False
-        self.snapshot_bytes = encode(self.qtable_message())
-        pub_q.put(self.snapshot_bytes)
+        self.broadcast_q = table
+        self.latest_delta = [encode(message) for message in self.qtable_messages(rows, base)]
+        for payload in self.latest_delta:
+            pub_q.put(payload)
 
 
 def run(args: argparse.Namespace) -> int:

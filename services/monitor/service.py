@@ -6,9 +6,11 @@ publishes a ``MonitorStatus`` on ``acchservo/<run>/monitor/status`` twice a seco
 ``DIR/episodes.jsonl``.
 
 Windows: success rate and mean final roll error over the last ``--window`` episodes (all
-actors). Policy lag: learner version minus the version an episode's last action used, over the
-same window (min / mean / max). Max |dQ|: the largest change of any Q value between two
-consecutive broadcasts (states present in both).
+actors). Policy lag: the learner's own measure, relayed (for each transition it applied lately,
+its version then minus the version the actor acted with; p50, p99, max, mean). Max |dQ|: the
+largest change of any Q value between two consecutive versions of its replica of the table
+(states present in both). Per actor: env steps, episodes and Q-table/codebook bytes received,
+per second.
 
 Convergence rule: after at least ``--min-episodes`` episodes (1000), converged when the max
 |dQ| of every broadcast in the last 30 s is below ``--dq-bound`` (0.01), and over the last 4
@@ -30,10 +32,11 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from protocol import keys
 from protocol.messages import (EpisodeSummary, LearnerStatus, MonitorStatus, QTableSnapshot,
                                decode_counted, encode)
+from protocol.qtable import QTableReplica
 from services.config import add_field_flag, picked
 from services.errors import UsageError, from_validation
 from services.lifecycle import stop_on_signals
-from services.session import Inbox, Item, add_session_arguments, open_session
+from services.session import Inbox, Item, add_session_arguments, open_session, query_payloads
 
 
 class MonitorConfig(BaseModel):
@@ -59,11 +62,9 @@ class Monitor:
         self.episodes: list[EpisodeSummary] = []
         self.alive: set[str] = set()
         self.learner: LearnerStatus | None = None
-        self.q: np.ndarray | None = None
-        self.q_version = 0
-        self.learner_incarnation: str | None = None
+        self.table = QTableReplica()
         self.dq_history: deque = deque()   # (time, max |dQ|)
-        self.per_actor_steps: dict[str, deque] = defaultdict(lambda: deque(maxlen=200))
+        self.per_actor_steps: dict[str, deque] = defaultdict(lambda: deque(maxlen=200))   # (t, steps, bytes)
         self.rejected: dict[str, int] = {}
 
     def on_episode(self, payload: bytes) -> EpisodeSummary | None:
@@ -71,22 +72,18 @@ class Monitor:
         if summary is None:
             return None
         self.episodes.append(summary)
-        self.per_actor_steps[summary.actor_id].append((time.time(), summary.steps))
+        self.per_actor_steps[summary.actor_id].append((time.time(), summary.steps, summary.received_bytes))
         return summary
 
     def on_qtable(self, payload: bytes) -> None:
         snapshot = decode_counted(payload, QTableSnapshot, self.run_id, self.rejected)
         if snapshot is None:
             return
-        if snapshot.learner_incarnation != self.learner_incarnation:   # a (resumed) learner: start over
-            self.learner_incarnation, self.q, self.q_version = snapshot.learner_incarnation, None, 0
-        if snapshot.version <= self.q_version:
-            return
-        if self.q is not None and len(self.q):
-            n = min(len(self.q), len(snapshot.q))
-            dq = float(np.abs(snapshot.q[:n] - self.q[:n]).max()) if n else 0.0
+        before, incarnation = self.table.q, self.table.incarnation
+        if self.table.offer(snapshot) and incarnation == self.table.incarnation and len(before):
+            n = min(len(before), len(self.table.q))
+            dq = float(np.abs(self.table.q[:n] - before[:n]).max()) if n else 0.0
             self.dq_history.append((time.time(), dq))
-        self.q, self.q_version = np.array(snapshot.q), snapshot.version
 
     def on_learner(self, payload: bytes) -> None:
         status = decode_counted(payload, LearnerStatus, self.run_id, self.rejected)
@@ -122,18 +119,19 @@ class Monitor:
         while self.dq_history and now - self.dq_history[0][0] > 2 * self.DQ_SECONDS:
             self.dq_history.popleft()
         recent = self.episodes[-self.window:]
-        learner_version = self.learner.version if self.learner else self.q_version
-        lags = [max(0, learner_version - e.policy_version) for e in recent]
+        learner_version = self.learner.version if self.learner else self.table.version
         per_actor = {}
         total_steps_per_s = 0.0
         for actor, hist in self.per_actor_steps.items():
-            span = [(t, s) for t, s in hist if now - t <= 30.0]
-            steps_per_s = eps_per_s = 0.0
+            span = [h for h in hist if now - h[0] <= 30.0]
+            steps_per_s = eps_per_s = bytes_per_s = 0.0
             if len(span) >= 2 and span[-1][0] > span[0][0]:
                 dt = span[-1][0] - span[0][0]
-                steps_per_s = sum(s for _, s in span[1:]) / dt
+                steps_per_s = sum(h[1] for h in span[1:]) / dt
                 eps_per_s = (len(span) - 1) / dt
+                bytes_per_s = max(0, span[-1][2] - span[0][2]) / dt
             per_actor[actor] = {"env_steps_per_s": steps_per_s, "episodes_per_s": eps_per_s,
+                                "received_bytes_per_s": bytes_per_s,
                                 "episodes": float(sum(1 for e in self.episodes if e.actor_id == actor))}
             total_steps_per_s += steps_per_s
         return MonitorStatus(
@@ -147,8 +145,7 @@ class Monitor:
             episodes_per_s=sum(a["episodes_per_s"] for a in per_actor.values()),
             actors_alive=sorted(n.split("/", 1)[1] for n in self.alive if n.startswith("actor/")),
             per_actor=per_actor,
-            policy_lag={"min": float(min(lags)), "mean": float(np.mean(lags)), "max": float(max(lags))}
-            if lags else {},
+            policy_lag=dict(self.learner.policy_lag) if self.learner else {},
             converged=self.converged(),
             transitions_applied=self.learner.transitions_applied if self.learner else 0,
             wall_time=now, rejected=dict(self.rejected))
@@ -175,8 +172,8 @@ def run(args: argparse.Namespace) -> int:
     with open_session(args, "monitor") as session:
         entities = [
             session.declare_subscriber(keys.all_episodes(run_id), inbox.callback("episode")),
-            session.declare_subscriber(keys.qtable(run_id), inbox.callback("qtable")),
-            session.declare_subscriber(keys.learner_status(run_id), inbox.callback("learner")),
+            session.declare_subscriber(keys.qtable(run_id), inbox.callback("qtable", drop_when_full=True)),
+            session.declare_subscriber(keys.learner_status(run_id), inbox.callback("learner", drop_when_full=True)),
             session.liveliness().declare_subscriber(keys.all_alive(run_id), inbox.callback("alive"),
                                                     history=True),
             session.liveliness().declare_token(keys.alive(run_id, "monitor", "0")),
@@ -189,6 +186,10 @@ def run(args: argparse.Namespace) -> int:
             if summary is not None and episodes_file:
                 episodes_file.write(summary.model_dump_json(by_alias=True) + "\n")
 
+        def catch_up() -> None:
+            for payload in query_payloads(session, keys.qtable(run_id), 2.0):
+                monitor.on_qtable(payload)
+
         handlers = {"episode": on_episode, "qtable": lambda item: monitor.on_qtable(item.payload),
                     "learner": lambda item: monitor.on_learner(item.payload),
                     "alive": lambda item: monitor.on_alive(item.key, item.kind)}
@@ -197,6 +198,8 @@ def run(args: argparse.Namespace) -> int:
             while not stop["now"]:
                 inbox.dispatch(handlers, 0.05)
                 if time.time() - last >= 0.5:
+                    if monitor.table.behind:
+                        catch_up()      # a broadcast was lost (or a new learner): its full table
                     status = monitor.status()
                     publisher.put(encode(status))
                     if status_file:

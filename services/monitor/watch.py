@@ -37,7 +37,7 @@ def render(status: MonitorStatus) -> str:
         f"{'-' if status.max_abs_dq is None else f'{status.max_abs_dq:.4f}'}   transitions applied "
         f"{status.transitions_applied}",
         f"env steps/s {status.env_steps_per_s:.0f}   episodes/s {status.episodes_per_s:.2f}   policy lag "
-        + (f"min {lag['min']:.0f} mean {lag['mean']:.1f} max {lag['max']:.0f}" if lag else "-"),
+        + (f"p50 {lag['p50']:.0f} p99 {lag['p99']:.0f} max {lag['max']:.0f} versions" if lag else "-"),
         f"actors alive: {', '.join(status.actors_alive) or 'none'}",
     ]
     for actor, figures in sorted(status.per_actor.items()):

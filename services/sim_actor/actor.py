@@ -24,7 +24,7 @@ from protocol import keys
 from protocol.messages import N_ACTIONS, EpisodeSummary, encode
 from services.acch import Codebook
 from services.lifecycle import stop_on_signals
-from services.session import Inbox, open_session
+from services.session import Inbox, open_session, query_payloads
 
 from .actions import greedy_action, must_rise, turns_after
 from .batches import BatchBuilder
@@ -34,6 +34,7 @@ from .shard import Shard
 from .task import Rewards
 
 LEARNING_WAIT_S = 30.0   # the longest an actor waits for a table that learned from anything
+FETCH_INTERVAL_S = 0.5   # the most often an actor that is out of step asks for the full snapshots
 
 
 class Actor:
@@ -110,7 +111,7 @@ class Actor:
             outcome=info["outcome"], steps=steps, episode_return=total,
             policy_version=replica.version, epsilon=epsilon, transitions_sent=self.transitions_sent,
             env_steps_per_s=steps / elapsed if elapsed > 0 else 0.0, wall_time=time.time(),
-            rejected=dict(self.replica.rejected))
+            rejected=dict(self.replica.rejected), received_bytes=self.replica.received_bytes)
 
     def run(self, session) -> None:
         import zenoh
@@ -121,23 +122,31 @@ class Actor:
                         reliability=zenoh.Reliability.RELIABLE)
         pub_transitions = session.declare_publisher(keys.transitions(run, cfg.actor_id), **reliable)
         pub_episodes = session.declare_publisher(keys.episodes(run, cfg.actor_id), **reliable)
-        subs = [session.declare_subscriber(keys.codebook(run), inbox.callback("codebook")),
-                session.declare_subscriber(keys.qtable(run), inbox.callback("qtable"))]
+        subs = [session.declare_subscriber(keys.codebook(run), inbox.callback("codebook", drop_when_full=True)),
+                session.declare_subscriber(keys.qtable(run), inbox.callback("qtable", drop_when_full=True))]
         token = session.liveliness().declare_token(keys.alive(run, "actor", cfg.actor_id))
         self.publish = pub_transitions.put
         handlers = {"codebook": lambda item: replica.on_codebook(item.payload),
                     "qtable": lambda item: replica.on_qtable(item.payload)}
 
+        last_fetch = [0.0]
+
         def poll(timeout: float = 0.0) -> None:
             inbox.dispatch(handlers, timeout)
-            if replica.needs_codebook:
-                replica.needs_codebook = False
-                self._fetch_snapshots(session)
+            if not replica.in_step and time.monotonic() - last_fetch[0] >= FETCH_INTERVAL_S:
+                last_fetch[0] = time.monotonic()
+                self._fetch_snapshots(session)   # a gap, a late join or a new learner
 
         try:
             if not self._wait_for_learner(session):
                 return
-            self._fetch_snapshots(session)
+            started = time.perf_counter()
+            if self._fetch_snapshots(session):
+                print(f"actor {cfg.actor_id}: in step with the learner: {replica.codebook.size} states, "
+                      f"Q version {replica.version}, in {time.perf_counter() - started:.2f} s", flush=True)
+            else:
+                print(f"actor {cfg.actor_id}: not in step with the learner after asking "
+                      f"({replica.codebook.size} of {replica.codebook_total} states); going on", flush=True)
             joined = (replica.learner_incarnation, replica.version)
             episode_id = 0
             while not self.stop_requested and (cfg.episodes is None or episode_id < cfg.episodes):
@@ -194,13 +203,18 @@ class Actor:
                       flush=True)
                 return
 
-    def _fetch_snapshots(self, session) -> None:
-        """Late joiner: ask the learner's queryables for the full codebook and Q-table."""
-        for key, handler in ((keys.codebook(self.run_id), self.replica.on_codebook),
-                             (keys.qtable(self.run_id), self.replica.on_qtable)):
-            for reply in session.get(key, timeout=self.config.snapshot_timeout_s):
-                if reply.ok is not None:
-                    handler(reply.ok.payload.to_bytes())
+    def _fetch_snapshots(self, session, attempts: int = 3) -> bool:
+        """Late joiner, or behind: ask the learner's queryables for the full codebook (in chunks),
+        then the full Q-table (in parts); True when the replica is in step with the learner."""
+        replica = self.replica
+        for key, handler, missing in ((keys.codebook(self.run_id), replica.on_codebook, lambda: replica.needs_codebook),
+                                      (keys.qtable(self.run_id), replica.on_qtable, lambda: replica.needs_qtable)):
+            for _ in range(attempts):
+                for payload in query_payloads(session, key, self.config.snapshot_timeout_s):
+                    handler(payload)
+                if not missing() or self.stop_requested:
+                    break
+        return replica.in_step
 
 
 def run(args: argparse.Namespace) -> int:

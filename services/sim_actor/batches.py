@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from protocol.messages import TransitionBatch
+from protocol.messages import MAX_NEW_ACCHS, TransitionBatch
 
 FLUSH_SECONDS = 0.05
 
@@ -37,7 +37,9 @@ class BatchBuilder:
         self.rows.append((episode_id, step, state, action, reward, next_state, terminated, truncated, version))
 
     def due(self, batch_size: int) -> bool:
-        return bool(self.rows) and (len(self.rows) >= batch_size
+        """Time to publish: enough rows, 50 ms since the first, or as many new ACCHs as a batch
+        may carry less the two that one more step can bring."""
+        return bool(self.rows) and (len(self.rows) >= batch_size or len(self.new_acchs) >= MAX_NEW_ACCHS - 2
                                     or time.monotonic() - self.first_time >= FLUSH_SECONDS)
 
     def take(self) -> TransitionBatch | None:
