@@ -80,6 +80,14 @@ def alive_role(run_id: str, role: str) -> str:
     return f"{run_prefix(run_id)}/alive/{role}/*"
 
 
+def parse_transitions(key: str) -> str | None:
+    """The actor id a transitions key names, or None if it is not one."""
+    parts = str(key).split("/")
+    if len(parts) == 4 and parts[0] == ROOT and parts[2] == "transitions" and _CHUNK.match(parts[3]):
+        return parts[3]
+    return None
+
+
 def parse_alive(key: str) -> tuple[str, str] | None:
     """(role, id) of a liveliness key, or None if it is not one."""
     parts = str(key).split("/")

@@ -35,6 +35,20 @@ MAX_NEW_ACCHS = 200                   # new ACCHs a transition batch may carry (
 MAX_STATES = 1_000_000                # the largest codebook the learner accepts
 MAX_PARTS = 4096
 MAX_INT = 2**62                       # counters and versions stay far inside int64 and msgpack
+MAX_ACTORS = 4096                     # actor ids a learner keeps apart (and lists in its status)
+MAX_REWARD = 1000.0                   # |reward|: the task's are within 2
+MAX_STEP = 1_000_000                  # steps in one episode
+HISTOGRAM_TOLERANCE = 1e-3            # an ACCH row sums to 1 within this
+MAX_SEQ_JUMP = 100_000_000            # sequence numbers ahead of the expected one (4 days at 300/s)
+
+# bounded field types: every field of every message has a type, a range and a size
+Count = Annotated[int, Field(ge=0, le=MAX_INT)]
+Real = Annotated[float, Field(ge=-1e12, le=1e12)]
+Stamp = Annotated[float, Field(ge=0, le=1e11)]                 # seconds since the epoch
+Word = Annotated[str, Field(min_length=1, max_length=40, pattern=r"^[A-Za-z0-9_.-]+$")]
+Name = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$")]  # run, actor and learner ids
+Reasons = Annotated[dict[Word, Count], Field(max_length=64)]
+Figures = Annotated[dict[Word, Real], Field(max_length=32)]
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 _DTYPES = {"<f4", "<f8", "<i1", "<i2", "<i4", "<i8", "<u1", "|u1", "|i1", "|b1", "<u4", "<u8"}
@@ -42,8 +56,8 @@ _DTYPES = {"<f4", "<f8", "<i1", "<i2", "<i4", "<i8", "<u1", "|u1", "|i1", "|b1",
 
 # Why a message is refused: the words the rejection counters use.
 REASONS = ("too_large", "msgpack", "not_a_map", "schema_version", "wrong_kind", "wrong_run", "type",
-           "shape", "non_finite", "out_of_range", "invalid", "bins", "state_out_of_range",
-           "palette_mismatch", "task_mismatch")
+           "shape", "non_finite", "out_of_range", "invalid", "not_a_histogram", "bins", "state_out_of_range",
+           "palette_mismatch", "task_mismatch", "wrong_actor", "seq_jump", "too_many_actors", "not_the_learner")
 
 # pydantic's own error types -> reasons
 _PYDANTIC_REASONS = {"finite_number": "non_finite", "missing": "type", "extra_forbidden": "type",
@@ -104,7 +118,7 @@ class Message(BaseModel):
     model_config = ConfigDict(arbitrary_types_allowed=True, populate_by_name=True, frozen=False,
                               extra="forbid", allow_inf_nan=False)
     schema_version: Literal[SCHEMA_VERSION] = Field(SCHEMA_VERSION, alias="schema")
-    run_id: str
+    run_id: Name
 
 
 def _finite(name: str, array: np.ndarray) -> None:
@@ -112,6 +126,18 @@ def _finite(name: str, array: np.ndarray) -> None:
     if array.dtype.kind == "f" and array.size and not (np.isfinite(array).all()
                                                        and np.abs(array).max() <= FLOAT32_MAX):
         raise reject("non_finite", f"{name} holds NaN, infinite or beyond-float32 values")
+
+
+def _histograms(name: str, rows: np.ndarray) -> None:
+    """ACCH rows: non-negative, each summing to 1."""
+    if rows.size and (float(rows.min()) < 0.0 or
+                      float(np.abs(rows.sum(axis=1, dtype=np.float64) - 1.0).max()) > HISTOGRAM_TOLERANCE):
+        raise reject("not_a_histogram", f"{name} rows must be non-negative and sum to 1")
+
+
+def _within(name: str, array: np.ndarray, low: int, high: int) -> None:
+    if array.size and (int(array.min()) < low or int(array.max()) > high):
+        raise reject("out_of_range", f"{name} must lie in {low}..{high}")
 
 
 class TransitionBatch(Message):
@@ -126,9 +152,9 @@ class TransitionBatch(Message):
     kind: Literal["transitions"] = "transitions"
     actor_id: str = Field(pattern=CHUNK_PATTERN)
     incarnation: str = Field("", pattern=r"^[A-Za-z0-9_.-]{0,64}$")   # changes when an actor with this id restarts
-    palette: str = Field("", max_length=64)    # digest of the palette the actor labels pixels with
+    palette: str = Field("", pattern=r"^[0-9a-f]{0,64}$")   # digest of the palette the actor labels with
     step_cost: float = Field(0.0, ge=0, le=1)  # the task's cost per step, already in ``reward``
-    first_seq: int = Field(ge=0)
+    first_seq: int = Field(ge=0, le=MAX_INT - MAX_BATCH)
     episode_id: Array
     step: Array
     state: Array
@@ -158,16 +184,20 @@ class TransitionBatch(Message):
         if self.new_acchs.shape[0] > MAX_NEW_ACCHS:
             raise reject("too_large", f"a batch carries at most {MAX_NEW_ACCHS} new ACCHs")
         _finite("reward", self.reward)
+        if self.reward.size and float(np.abs(self.reward).max()) > MAX_REWARD:
+            raise reject("out_of_range", f"rewards must lie within +-{MAX_REWARD:g}")
         _finite("new_acchs", self.new_acchs)
-        if ((self.action < 0) | (self.action >= N_ACTIONS)).any():
-            raise reject("out_of_range", f"action out of range 0..{N_ACTIONS - 1}")
+        _histograms("new_acchs", self.new_acchs)
+        _within("action", self.action, 0, N_ACTIONS - 1)
         m = self.new_acchs.shape[0]
         for name in ("state", "next_state"):
-            ids = getattr(self, name)
-            if (ids < -m).any():
-                raise reject("out_of_range", f"{name} refers to new ACCH rows that the batch does not hold")
-        if (self.step < 0).any() or (self.episode_id < 0).any() or (self.policy_version < 0).any():
-            raise reject("out_of_range", "episode ids, steps and policy versions must be >= 0")
+            _within(name, getattr(self, name), -m, MAX_STATES - 1)   # -(k + 1): row k of new_acchs
+        _within("step", self.step, 0, MAX_STEP)
+        _within("episode_id", self.episode_id, 0, MAX_INT)
+        _within("policy_version", self.policy_version, 0, MAX_INT)
+        for name in ("terminated", "truncated"):
+            if getattr(self, name).dtype.kind not in "biu" or not np.isin(getattr(self, name), (0, 1)).all():
+                raise reject("type", f"column {name} must hold booleans")
         return self
 
     def __len__(self) -> int:
@@ -176,22 +206,22 @@ class TransitionBatch(Message):
 
 class EpisodeSummary(Message):
     kind: Literal["episode"] = "episode"
-    actor_id: str
-    episode_id: int = Field(ge=0)
-    object_roll_deg: float
-    final_roll_deg: float
+    actor_id: Name
+    episode_id: Count
+    object_roll_deg: float = Field(ge=0, le=360)
+    final_roll_deg: float = Field(ge=0, le=360)
     roll_error_deg: float = Field(ge=0, le=90)
     roll_error_360_deg: float = Field(ge=0, le=180)
     outcome: Literal["goal", "crash", "timeout"]
-    steps: int = Field(ge=0)
-    episode_return: float
-    policy_version: int = Field(ge=0)
+    steps: int = Field(ge=0, le=MAX_STEP)
+    episode_return: float = Field(ge=-MAX_REWARD * MAX_STEP, le=MAX_REWARD * MAX_STEP)
+    policy_version: Count
     epsilon: float = Field(ge=0, le=1)
-    transitions_sent: int = Field(ge=0)   # this actor's total so far, this episode included
-    env_steps_per_s: float = Field(ge=0)
-    wall_time: float
-    rejected: dict[str, int] = Field(default_factory=dict)   # the actor's dropped messages by reason
-    received_bytes: int = Field(0, ge=0)   # Q-table and codebook bytes this actor received so far
+    transitions_sent: Count   # this actor's total so far, this episode included
+    env_steps_per_s: float = Field(ge=0, le=1e7)
+    wall_time: Stamp
+    rejected: Reasons = Field(default_factory=dict)   # the actor's dropped messages by reason
+    received_bytes: Count = 0   # Q-table and codebook bytes this actor received so far
 
 
 class QTableSnapshot(Message):
@@ -206,7 +236,7 @@ class QTableSnapshot(Message):
     ``learner_incarnation`` (a learner resumed from a checkpoint continues its versions under a
     new incarnation, and replicas adopt its table and codebook whole)."""
     kind: Literal["qtable"] = "qtable"
-    learner_incarnation: str = Field("", max_length=64)
+    learner_incarnation: str = Field("", pattern=r"^[A-Za-z0-9_.-]{0,64}$")
     version: int = Field(ge=0, le=MAX_INT)
     base_version: int = Field(-1, ge=-1, le=MAX_INT)
     n_states: int = Field(ge=0, le=MAX_STATES)
@@ -214,7 +244,7 @@ class QTableSnapshot(Message):
     parts: int = Field(1, ge=1, le=MAX_PARTS)
     rows: Array
     q: Array
-    wall_time: float
+    wall_time: Stamp
 
     @property
     def full(self) -> bool:
@@ -244,12 +274,12 @@ class CodebookUpdate(Message):
     states has all of them. A broadcast delta or a query's answer comes in chunks of at most
     ``codebook_chunk_rows(n_bins)`` rows, so no message exceeds ``MAX_MESSAGE_BYTES``."""
     kind: Literal["codebook"] = "codebook"
-    learner_incarnation: str = Field("", max_length=64)
+    learner_incarnation: str = Field("", pattern=r"^[A-Za-z0-9_.-]{0,64}$")
     first_id: int = Field(ge=0, le=MAX_STATES)
     acchs: Array
     total: int = Field(ge=0, le=MAX_STATES)   # the codebook's size when this was sent
-    metric: str = Field(min_length=1, max_length=40)   # the learner's codebook rule,
-    threshold: float = Field(gt=0)                     # which replicas follow
+    metric: Word                                       # the learner's codebook rule,
+    threshold: float = Field(gt=0, le=100)             # which replicas follow
     budget: int = Field(ge=1, le=MAX_STATES)
 
     @model_validator(mode="after")
@@ -257,6 +287,7 @@ class CodebookUpdate(Message):
         if self.acchs.ndim != 2 or self.acchs.dtype.kind != "f":
             raise reject("type", "acchs must be a 2-D float array")
         _finite("acchs", self.acchs)
+        _histograms("acchs", self.acchs)
         if self.first_id + self.acchs.shape[0] > self.total:
             raise reject("shape", "first_id + rows must not exceed total")
         if self.total > self.budget:
@@ -268,45 +299,47 @@ class LearnerCounters(BaseModel):
     """What the learner counts: kept by ``TabularLearner``, written into its checkpoints, read
     back on resume and published in every ``LearnerStatus``. A counter added here is in all three."""
     model_config = ConfigDict(extra="forbid")
-    transitions_applied: int = Field(0, ge=0)
-    applied_per_actor: dict[str, int] = Field(default_factory=dict)
-    gaps: int = Field(0, ge=0)
-    duplicates: int = Field(0, ge=0)
-    episodes_dropped: int = Field(0, ge=0)
-    rejected: dict[str, int] = Field(default_factory=dict)   # refused messages by reason
-    apply_seconds: float = Field(0.0, ge=0)   # time spent applying batches (ingest = applied / this)
+    transitions_applied: Count = 0
+    applied_per_actor: Annotated[dict[Name, Count], Field(max_length=MAX_ACTORS)] = Field(default_factory=dict)
+    gaps: Count = 0
+    duplicates: Count = 0
+    episodes_dropped: Count = 0
+    rejected: Reasons = Field(default_factory=dict)   # refused messages by reason
+    apply_seconds: float = Field(0.0, ge=0, le=1e12)   # time spent applying batches (ingest = applied / this)
 
 
 class LearnerStatus(Message, LearnerCounters):
     kind: Literal["learner_status"] = "learner_status"
-    algo: str = Field(max_length=40)
-    version: int = Field(ge=0)
-    n_states: int = Field(ge=0)
-    updates_per_s: float = Field(ge=0)
+    algo: Word
+    version: Count
+    n_states: int = Field(ge=0, le=MAX_STATES)
+    updates_per_s: float = Field(ge=0, le=1e12)
     # for each transition applied lately: the learner's version when it applied it minus the
     # version the actor acted with (Sample Factory's policy lag): p50, p99, max, mean, n
-    policy_lag: dict[str, float] = Field(default_factory=dict)
-    wall_time: float
+    policy_lag: Figures = Field(default_factory=dict)
+    error: str | None = Field(None, max_length=400)   # the learner's last words, when it must stop
+    wall_time: Stamp
 
 
 class MonitorStatus(Message):
     kind: Literal["monitor_status"] = "monitor_status"
-    episodes: int
-    success_rate: float | None
-    mean_roll_error_deg: float | None
-    window: int
-    n_states: int
-    q_version: int
-    max_abs_dq: float | None
-    env_steps_per_s: float
-    episodes_per_s: float
-    actors_alive: list[str]
-    per_actor: dict[str, dict[str, float]]
-    policy_lag: dict[str, float]
+    episodes: Count
+    success_rate: float | None = Field(ge=0, le=1)
+    mean_roll_error_deg: float | None = Field(ge=0, le=90)
+    window: Count
+    n_states: int = Field(ge=0, le=MAX_STATES)
+    q_version: Count
+    max_abs_dq: float | None = Field(ge=0, le=1e12)
+    env_steps_per_s: float = Field(ge=0, le=1e12)
+    episodes_per_s: float = Field(ge=0, le=1e12)
+    actors_alive: Annotated[list[Name], Field(max_length=MAX_ACTORS)]
+    per_actor: Annotated[dict[Name, Figures], Field(max_length=MAX_ACTORS)]
+    policy_lag: Figures
     converged: bool
-    transitions_applied: int
-    wall_time: float
-    rejected: dict[str, int] = Field(default_factory=dict)   # the monitor's dropped messages by reason
+    transitions_applied: Count
+    wall_time: Stamp
+    rejected: Reasons = Field(default_factory=dict)   # the monitor's dropped messages by reason
+    errors: Annotated[dict[Name, str], Field(max_length=16)] = Field(default_factory=dict)   # services that stopped on an error
 
 
 def codebook_chunk_rows(n_bins: int) -> int:

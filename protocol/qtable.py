@@ -5,16 +5,22 @@ holds, at every version it reports, exactly the learner's table at that version 
 for bit): a full snapshot is adopted once all its parts are in; a delta once all its parts are
 in and the replica is at its ``base_version``. A delta that does not follow on (a lost message,
 a late joiner) sets ``behind``: the owner then asks the learner's queryable for a full snapshot.
-A new learner incarnation is adopted only from a full snapshot.
+A new learner incarnation is adopted only from a full snapshot. Versions advance by sane
+steps: a full snapshot of the same incarnation more than ``MAX_VERSIONS_PER_S`` a second ahead
+of the last version taken is refused (``offer`` returns None), as is a delta that does not
+advance by exactly one.
 """
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 
 from .messages import N_ACTIONS, QTableSnapshot
 
-MAX_PENDING = 64   # versions of parts or deltas waiting to be usable
+MAX_PENDING = 64           # versions of parts or deltas waiting to be usable
+MAX_VERSIONS_PER_S = 1000  # the learner broadcasts at most this often (its --broadcast-hz limit)
 
 
 class QTableReplica:
@@ -24,9 +30,20 @@ class QTableReplica:
         self.incarnation: str | None = None
         self.behind = False
         self._parts: dict[tuple[str, int, int], dict[int, QTableSnapshot]] = {}
+        self._taken_at = time.monotonic()
 
-    def offer(self, message: QTableSnapshot) -> bool:
-        """Take one message; True when the table moved to a newer version."""
+    def sane(self, message: QTableSnapshot) -> bool:
+        """Does the version advance as a learner's can?"""
+        if not message.full:
+            return message.base_version == message.version - 1
+        if message.learner_incarnation != self.incarnation:
+            return True
+        return message.version - self.version <= MAX_VERSIONS_PER_S * (time.monotonic() - self._taken_at + 1.0)
+
+    def offer(self, message: QTableSnapshot) -> bool | None:
+        """Take one message; True when the table moved to a newer version, None when refused."""
+        if not self.sane(message):
+            return None
         if message.learner_incarnation != self.incarnation and not message.full:
             self.behind = True      # another learner's delta: its full table first
             return False
@@ -76,6 +93,7 @@ class QTableReplica:
             table[part.rows] = part.q
         self.q, self.version, self.incarnation = table, version, incarnation
         self.behind = False
+        self._taken_at = time.monotonic()
         for stale in [k for k in self._parts if k[0] != incarnation or k[1] <= version]:
             del self._parts[stale]
 

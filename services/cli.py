@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
-from services.errors import UsageError
+
+from services.errors import ServiceError, UsageError, one_sentence
 
 # subcommand -> (module with add_arguments/run, one-line help)
 SUBCOMMANDS = {
@@ -44,9 +46,18 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as exc:
         print(f"acch-servo {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except ServiceError as exc:
+        print(f"acch-servo {args.command}: stopped: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"acch-servo {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # noqa: BLE001 - a bug: one sentence (ACCH_SERVO_DEBUG=1 for the traceback)
+        if os.environ.get("ACCH_SERVO_DEBUG") == "1":
+            raise
+        print(f"acch-servo {args.command}: unexpected error {one_sentence(exc)} "
+              "(a bug: run again with ACCH_SERVO_DEBUG=1 for the traceback)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -1,10 +1,21 @@
-"""Errors the command line turns into one sentence and exit status 2 (no traceback)."""
+"""Errors the command line turns into one sentence (no traceback): exit status 2 for bad input
+(``UsageError``), 1 for a service that had to stop (``ServiceError``, or anything unexpected)."""
 
 from __future__ import annotations
 
 
 class UsageError(Exception):
     """Bad input from the user: a flag, a file, a value. The message says what to do."""
+
+
+class ServiceError(Exception):
+    """A running service met an error it cannot handle; it has saved what it could."""
+
+
+def one_sentence(exc: BaseException, limit: int = 300) -> str:
+    """An exception as one line: its type and first line, cut at ``limit`` characters."""
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    return f"{type(exc).__name__}{': ' + text if text else ''}"[:limit]
 
 
 def from_validation(exc, flags: dict[str, str] | None = None) -> UsageError:

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from protocol import keys
-from services.errors import UsageError
+from services.errors import UsageError, one_sentence
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 DROP_WAIT_US = 100
@@ -118,11 +118,17 @@ def session_config(args: argparse.Namespace):
     return conf
 
 
-def open_session(args: argparse.Namespace, role: str):
-    """Open a zenoh session from the flags, with one clear sentence when it cannot."""
+def open_session(args: argparse.Namespace, role: str, extra: dict[str, str] | None = None):
+    """Open a zenoh session from the flags (and ``extra`` config paths, JSON5 text), with one
+    clear sentence when it cannot."""
     import zenoh
 
     conf = session_config(args)
+    for path, value in (extra or {}).items():
+        try:
+            conf.insert_json5(path, value)
+        except Exception as exc:  # noqa: BLE001 - zenoh reports one error type per cause
+            raise UsageError(f"the {path} configuration could not be read: {one_sentence(exc)}") from None
     try:
         return zenoh.open(conf)
     except Exception as exc:  # noqa: BLE001

@@ -21,7 +21,7 @@ from protocol import keys
 from protocol.messages import EpisodeSummary, LearnerStatus, MonitorStatus, decode_counted
 from services import processes
 from services.config import add_field_flag
-from services.errors import UsageError
+from services.errors import ServiceError, UsageError
 from services.learner import checkpoint
 from services.learner.core import LearnerSettings
 from services.processes import port_open
@@ -237,8 +237,10 @@ def _supervise(args, endpoint, run_id, services: Services, actor_names, progress
                 status = latest["monitor"]
                 progress.show(status)
                 if services.procs["learner"].poll() is not None:
-                    raise UsageError(f"the learner exited (code {services.procs['learner'].returncode}); "
-                                     f"see {services.logs / 'learner.log'}")
+                    inbox.dispatch(handlers, 0.5)       # its last status says why, when it could
+                    said = latest["learner"].error if latest["learner"] else None
+                    raise ServiceError(f"the learner exited (code {services.procs['learner'].returncode})"
+                                       f"{': ' + said if said else ''}; see {services.logs / 'learner.log'}")
                 if all(services.procs[n].poll() is not None for n in actor_names):
                     break
                 if time.time() >= deadline:

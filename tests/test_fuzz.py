@@ -94,7 +94,7 @@ def mutants(kind: str, t: dict, n: int, rng: np.random.Generator):
             yield good[: int(rng.integers(1, len(good) - 1))]
             continue
         if damage == 2:
-            m = {**t, "schema": [2, 0, None][i % 3]}
+            m = {**t, "schema": [3, 0, None][i % 3]}
         elif damage == 3:
             m = {**t, "kind": ["nope", "transitions" if kind != "transitions" else "qtable", 7][i % 3]}
         elif damage == 4:
@@ -189,7 +189,7 @@ def test_garbage_on_every_key_changes_nothing(tmp_path, endpoint):
     assert sum(learner_rejected.values()) == sent["transitions"], learner_rejected
     assert sum(monitor_rejected.values()) == to_monitor, monitor_rejected
     for reason in ("msgpack", "schema_version", "wrong_kind", "type", "shape", "non_finite", "out_of_range",
-                   "state_out_of_range", "wrong_run", "too_large"):
+                   "wrong_run", "too_large"):
         assert learner_rejected.get(reason, 0) > 0, (reason, learner_rejected)
     arrays, meta = checkpoint.load(out / "checkpoint.msgpack")
     assert np.isfinite(arrays["q"]).all()

@@ -28,7 +28,8 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from protocol.messages import N_ACTIONS, LearnerCounters, ProtocolError, TransitionBatch
+from protocol.messages import (MAX_ACTORS, MAX_SEQ_JUMP, N_ACTIONS, LearnerCounters, ProtocolError,
+                               TransitionBatch)
 from services.acch import DEFAULT_STATE_BUDGET, DEFAULT_STATE_METRIC, DEFAULT_STATE_THRESHOLD, Codebook
 from services.acch.codebook import METRICS
 
@@ -152,7 +153,12 @@ class TabularLearner:
             raise ProtocolError("task_mismatch", f"rewards with step cost {batch.step_cost}, "
                                 f"this learner's have {self.step_cost}")
         known = self.expected_seq.get(batch.actor_id)
+        if known is None and len(self.expected_seq) >= MAX_ACTORS:
+            raise ProtocolError("too_many_actors", f"this learner keeps {MAX_ACTORS} actors apart already")
         expected = known[1] if known is not None and known[0] == batch.incarnation else 0
+        if batch.first_seq - expected > MAX_SEQ_JUMP:
+            raise ProtocolError("seq_jump", f"sequence number {batch.first_seq} is {batch.first_seq - expected} "
+                                f"past the expected {expected}")
         skip = min(len(batch), max(0, expected - batch.first_seq))
         for refs in (batch.state[skip:], batch.next_state[skip:]):
             if refs.size and int(refs.max()) >= self.codebook.size:

@@ -22,7 +22,7 @@ from protocol.messages import (N_ACTIONS, CodebookUpdate, LearnerStatus, Protoco
                                TransitionBatch, codebook_chunk_rows, decode, encode, q_chunk_rows)
 from protocol.qtable import table_messages
 from services.config import add_field_flag, picked
-from services.errors import UsageError, from_validation
+from services.errors import ServiceError, UsageError, from_validation, one_sentence
 from services.lifecycle import stop_on_signals
 from services.session import Inbox, Item, add_session_arguments, open_session
 
@@ -133,6 +133,8 @@ class LearnerService:
         learner = self.learner
         try:
             batch = decode(item.payload, TransitionBatch, run_id=self.run_id)
+            if batch.actor_id != keys.parse_transitions(item.key):
+                raise ProtocolError("wrong_actor", f"actor {batch.actor_id} on {item.key}")
             first, gaps = learner.palette is None, learner.counters.gaps
             started = time.perf_counter()
             applied = learner.apply(batch)
@@ -166,7 +168,7 @@ class LearnerService:
                                threshold=codebook.threshold, budget=codebook.budget)
                 for start in range(first_id, max(first_id + 1, len(acchs)), step)]
 
-    def status_message(self) -> LearnerStatus:
+    def status_message(self, error: str | None = None) -> LearnerStatus:
         now = time.time()
         if now - self._rate_t >= 1.0:
             self.updates_per_s = self._rate_n / (now - self._rate_t)
@@ -177,7 +179,8 @@ class LearnerService:
             "max": float(lag.max()), "mean": float(lag.mean()), "n": float(lag.size)}
         return LearnerStatus(run_id=self.run_id, algo=self.config.learning.algo, version=self.version,
                              n_states=self.learner.n_states, updates_per_s=self.updates_per_s,
-                             policy_lag=policy_lag, wall_time=now, **self.learner.counters.model_dump())
+                             policy_lag=policy_lag, error=error, wall_time=now,
+                             **self.learner.counters.model_dump())
 
     # -- the loop -------------------------------------------------------------------------
     def run(self, session) -> None:
@@ -196,44 +199,12 @@ class LearnerService:
         q_queryable = session.declare_queryable(keys.qtable(run), inbox.query_callback("query_q"))
         cb_queryable = session.declare_queryable(keys.codebook(run), inbox.query_callback("query_codebook"))
         actors = session.liveliness().declare_subscriber(keys.alive_role(run, "actor"), inbox.callback("alive"))
-        token = session.liveliness().declare_token(keys.alive(run, "learner", "0"))
-        period = 1.0 / self.config.broadcast_hz
-        last_broadcast = last_status = last_plan = time.time()
-        last_checkpoint = time.time()
+        # the token names this learner's incarnation: replicas take tables and codebooks from it only
+        token = session.liveliness().declare_token(keys.alive(run, "learner", self.incarnation))
         try:
-            while not self.stop_requested:
-                self._drain(inbox, timeout=0.005)
-                now = time.time()
-                if self.learner.changed and now - last_plan >= 1.0 / self.config.plan_hz:
-                    self.learner.plan()
-                    last_plan = now
-                if self.learner.changed and now - last_broadcast >= period:
-                    self._broadcast(pub_q, pub_codebook)
-                    last_broadcast = now
-                elif now - last_broadcast >= REPEAT_S:     # idle: the latest delta again
-                    for payload in self.latest_delta:
-                        pub_q.put(payload)
-                    last_broadcast = now
-                if now - last_status >= 1.0 / self.config.status_hz:
-                    pub_status.put(encode(self.status_message()))
-                    last_status = now
-                if now - last_checkpoint >= self.config.checkpoint_every_s:
-                    self.save_checkpoint()
-                    last_checkpoint = now
-            # stopping: take what is on its way (until 0.3 s of quiet, at most 1 s: actors that
-            # keep sending must not hold the stop off), then stop listening, drain, save
-            quiet_since = stop_at = time.time()
-            while time.time() - quiet_since < 0.3 and time.time() - stop_at < 1.0:
-                if self._drain(inbox, timeout=0.05):
-                    quiet_since = time.time()
-            subscriber.undeclare()
-            while self._drain(inbox, timeout=0.0):
-                pass
-            if self.learner.changed:
-                self.learner.plan()
-                self._broadcast(pub_q, pub_codebook)
-            pub_status.put(encode(self.status_message()))
-            self.save_checkpoint()
+            self._loop(inbox, subscriber, pub_q, pub_codebook, pub_status)
+        except Exception as exc:  # noqa: BLE001 - whatever it is: say so, save, stop
+            self._stop_on_error(exc, pub_status)
         finally:
             inbox.close()
             for entity in (subscriber, actors, q_queryable, cb_queryable, token):
@@ -241,6 +212,58 @@ class LearnerService:
                     entity.undeclare()
                 except Exception:  # noqa: BLE001 - already undeclared
                     pass
+
+    def _loop(self, inbox, subscriber, pub_q, pub_codebook, pub_status) -> None:
+        period = 1.0 / self.config.broadcast_hz
+        last_broadcast = last_status = last_plan = time.time()
+        last_checkpoint = time.time()
+        while not self.stop_requested:
+            self._drain(inbox, timeout=0.005)
+            now = time.time()
+            if self.learner.changed and now - last_plan >= 1.0 / self.config.plan_hz:
+                self.learner.plan()
+                last_plan = now
+            if self.learner.changed and now - last_broadcast >= period:
+                self._broadcast(pub_q, pub_codebook)
+                last_broadcast = now
+            elif now - last_broadcast >= REPEAT_S:     # idle: the latest delta again
+                for payload in self.latest_delta:
+                    pub_q.put(payload)
+                last_broadcast = now
+            if now - last_status >= 1.0 / self.config.status_hz:
+                pub_status.put(encode(self.status_message()))
+                last_status = now
+            if now - last_checkpoint >= self.config.checkpoint_every_s:
+                self.save_checkpoint()
+                last_checkpoint = now
+        # stopping: take what is on its way (until 0.3 s of quiet, at most 1 s: actors that
+        # keep sending must not hold the stop off), then stop listening, drain, save
+        quiet_since = stop_at = time.time()
+        while time.time() - quiet_since < 0.3 and time.time() - stop_at < 1.0:
+            if self._drain(inbox, timeout=0.05):
+                quiet_since = time.time()
+        subscriber.undeclare()
+        while self._drain(inbox, timeout=0.0):
+            pass
+        if self.learner.changed:
+            self.learner.plan()
+            self._broadcast(pub_q, pub_codebook)
+        pub_status.put(encode(self.status_message()))
+        self.save_checkpoint()
+
+    def _stop_on_error(self, exc: Exception, pub_status) -> None:
+        """An error the loop cannot handle: one sentence, the checkpoint, a non-zero exit."""
+        sentence = one_sentence(exc)
+        print(f"learner: stopping on an error it cannot handle: {sentence}", flush=True)
+        try:
+            pub_status.put(encode(self.status_message(error=sentence)))
+        except Exception:  # noqa: BLE001 - the status is a courtesy
+            pass
+        try:
+            saved = f"checkpoint {self.save_checkpoint()} written"
+        except Exception as save_exc:  # noqa: BLE001
+            saved = f"the checkpoint could not be written ({one_sentence(save_exc)})"
+        raise ServiceError(f"the learner stopped on {sentence}; {saved}") from None
 
     def _drain(self, inbox: Inbox, timeout: float) -> int:
         """Handle what has arrived, for at most one broadcast period (then broadcast and plan)."""

@@ -66,6 +66,7 @@ class Monitor:
         self.dq_history: deque = deque()   # (time, max |dQ|)
         self.per_actor_steps: dict[str, deque] = defaultdict(lambda: deque(maxlen=200))   # (t, steps, bytes)
         self.rejected: dict[str, int] = {}
+        self.errors: dict[str, str] = {}   # service -> the error it stopped on
 
     def on_episode(self, payload: bytes) -> EpisodeSummary | None:
         summary = decode_counted(payload, EpisodeSummary, self.run_id, self.rejected)
@@ -79,8 +80,16 @@ class Monitor:
         snapshot = decode_counted(payload, QTableSnapshot, self.run_id, self.rejected)
         if snapshot is None:
             return
+        live = {name.split("/", 1)[1] for name in self.alive if name.startswith("learner/")}
+        if snapshot.learner_incarnation not in live or (self.table.incarnation in live
+                                                        and snapshot.learner_incarnation != self.table.incarnation):
+            self.rejected["not_the_learner"] = self.rejected.get("not_the_learner", 0) + 1
+            return
         before, incarnation = self.table.q, self.table.incarnation
-        if self.table.offer(snapshot) and incarnation == self.table.incarnation and len(before):
+        moved = self.table.offer(snapshot)
+        if moved is None:
+            self.rejected["out_of_range"] = self.rejected.get("out_of_range", 0) + 1
+        elif moved and incarnation == self.table.incarnation and len(before):
             n = min(len(before), len(self.table.q))
             dq = float(np.abs(self.table.q[:n] - before[:n]).max()) if n else 0.0
             self.dq_history.append((time.time(), dq))
@@ -89,6 +98,8 @@ class Monitor:
         status = decode_counted(payload, LearnerStatus, self.run_id, self.rejected)
         if status is not None:
             self.learner = status
+            if status.error:
+                self.errors["learner"] = status.error
 
     def on_alive(self, key: str, kind: str) -> None:
         parsed = keys.parse_alive(key)
@@ -148,7 +159,7 @@ class Monitor:
             policy_lag=dict(self.learner.policy_lag) if self.learner else {},
             converged=self.converged(),
             transitions_applied=self.learner.transitions_applied if self.learner else 0,
-            wall_time=now, rejected=dict(self.rejected))
+            wall_time=now, rejected=dict(self.rejected), errors=dict(self.errors))
 
 
 def run(args: argparse.Namespace) -> int:

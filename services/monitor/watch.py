@@ -39,6 +39,7 @@ def render(status: MonitorStatus) -> str:
         f"env steps/s {status.env_steps_per_s:.0f}   episodes/s {status.episodes_per_s:.2f}   policy lag "
         + (f"p50 {lag['p50']:.0f} p99 {lag['p99']:.0f} max {lag['max']:.0f} versions" if lag else "-"),
         f"actors alive: {', '.join(status.actors_alive) or 'none'}",
+        *(f"STOPPED {service}: {sentence}" for service, sentence in status.errors.items()),
     ]
     for actor, figures in sorted(status.per_actor.items()):
         lines.append(f"  actor {actor}: {figures['episodes']:.0f} episodes, "

@@ -122,12 +122,16 @@ class Actor:
                         reliability=zenoh.Reliability.RELIABLE)
         pub_transitions = session.declare_publisher(keys.transitions(run, cfg.actor_id), **reliable)
         pub_episodes = session.declare_publisher(keys.episodes(run, cfg.actor_id), **reliable)
+        replica.live_learners = set()   # from now on, updates from a live learner only
         subs = [session.declare_subscriber(keys.codebook(run), inbox.callback("codebook", drop_when_full=True)),
-                session.declare_subscriber(keys.qtable(run), inbox.callback("qtable", drop_when_full=True))]
+                session.declare_subscriber(keys.qtable(run), inbox.callback("qtable", drop_when_full=True)),
+                session.liveliness().declare_subscriber(keys.alive_role(run, "learner"),
+                                                        inbox.callback("learner_alive"), history=True)]
         token = session.liveliness().declare_token(keys.alive(run, "actor", cfg.actor_id))
         self.publish = pub_transitions.put
         handlers = {"codebook": lambda item: replica.on_codebook(item.payload),
-                    "qtable": lambda item: replica.on_qtable(item.payload)}
+                    "qtable": lambda item: replica.on_qtable(item.payload),
+                    "learner_alive": lambda item: replica.on_learner_alive(item.key, item.kind)}
 
         last_fetch = [0.0]
 
@@ -179,12 +183,22 @@ class Actor:
                   f"{len(self.shard.rolls())} object rolls", flush=True)
         return changed
 
+    def _live_learners(self, session) -> set[str]:
+        """The incarnations of the run's live learners (their liveliness tokens)."""
+        found = set()
+        for reply in session.liveliness().get(keys.alive_role(self.run_id, "learner"), timeout=1.0):
+            parsed = keys.parse_alive(reply.ok.key_expr) if reply.ok is not None else None
+            if parsed is not None:
+                found.add(parsed[1])
+        return found
+
     def _wait_for_learner(self, session) -> bool:
         """Publish nothing until a learner is there to apply it (its liveliness token)."""
-        selector = keys.alive_role(self.run_id, "learner")
         waited = time.time()
         while not self.stop_requested:
-            if any(r.ok is not None for r in session.liveliness().get(selector, timeout=1.0)):
+            live = self._live_learners(session)
+            if live:
+                self.replica.live_learners |= live
                 return True
             if time.time() - waited > 5.0:
                 print(f"actor {self.config.actor_id}: waiting for a learner on run {self.run_id}", flush=True)
@@ -207,6 +221,7 @@ class Actor:
         """Late joiner, or behind: ask the learner's queryables for the full codebook (in chunks),
         then the full Q-table (in parts); True when the replica is in step with the learner."""
         replica = self.replica
+        replica.live_learners |= self._live_learners(session)
         for key, handler, missing in ((keys.codebook(self.run_id), replica.on_codebook, lambda: replica.needs_codebook),
                                       (keys.qtable(self.run_id), replica.on_qtable, lambda: replica.needs_qtable)):
             for _ in range(attempts):

@@ -8,12 +8,17 @@ Codebook updates come in chunks, in order or not: a chunk that does not follow o
 ``protocol.qtable.QTableReplica``: bit-equal to the learner's at every version it holds. A new
 learner incarnation (a restart, perhaps from an older checkpoint) is adopted whole, from its
 first chunk on; chunks of any other incarnation are never mixed in.
+
+Only the learner it follows: with ``live_learners`` (a set, kept by the actor from the learners'
+liveliness tokens, which name their incarnations) the replica takes updates only from a live
+learner, and, while the one it follows is alive, from no other.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from protocol import keys
 from protocol.messages import CodebookUpdate, QTableSnapshot, decode_counted
 from protocol.qtable import QTableReplica
 from services.acch import DEFAULT_STATE_METRIC, Codebook
@@ -31,6 +36,7 @@ class Replica:
         self._pending: dict[int, np.ndarray] = {}     # first_id -> rows that do not follow on yet
         self.rejected: dict[str, int] = {}
         self.received_bytes = 0
+        self.live_learners: set[str] | None = None   # None: trust every sender (in-process use)
 
     @property
     def q(self) -> np.ndarray:
@@ -57,6 +63,20 @@ class Replica:
     def _count(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
 
+    def from_our_learner(self, incarnation: str) -> bool:
+        """Is ``incarnation`` the learner this replica follows (or may follow)?"""
+        if self.live_learners is None:
+            return True
+        if incarnation not in self.live_learners:
+            return False
+        return self.learner_incarnation in (None, incarnation) or self.learner_incarnation not in self.live_learners
+
+    def on_learner_alive(self, key: str, kind: str) -> None:
+        """A learner's liveliness token came or went."""
+        parsed = keys.parse_alive(key)
+        if parsed is not None and parsed[0] == "learner" and self.live_learners is not None:
+            (self.live_learners.add if kind == "put" else self.live_learners.discard)(parsed[1])
+
     def _pending_fills_gap(self) -> bool:
         return bool(self._pending) and min(self._pending) <= self.codebook.size
 
@@ -64,6 +84,9 @@ class Replica:
         self.received_bytes += len(payload)
         update = decode_counted(payload, CodebookUpdate, self.run_id, self.rejected)
         if update is None:
+            return
+        if not self.from_our_learner(update.learner_incarnation):
+            self._count("not_the_learner")
             return
         if update.acchs.shape[0] and update.acchs.shape[1] != self.codebook.n_bins:
             self._count("bins")
@@ -90,8 +113,12 @@ class Replica:
     def on_qtable(self, payload: bytes) -> None:
         self.received_bytes += len(payload)
         snapshot = decode_counted(payload, QTableSnapshot, self.run_id, self.rejected)
-        if snapshot is not None:
-            self.table.offer(snapshot)
+        if snapshot is None:
+            return
+        if not self.from_our_learner(snapshot.learner_incarnation):
+            self._count("not_the_learner")
+        elif self.table.offer(snapshot) is None:
+            self._count("out_of_range")      # a version no learner could have reached yet
 
     def state_id(self, acch: np.ndarray) -> tuple[int, int]:
         """(state, nearest): the state id or -1 for a new state, and the nearest stored state."""
