@@ -14,8 +14,11 @@ the Q version its replica holds, and counts the Q-table and codebook bytes it re
 One line per N: offered and applied transitions/s (applied = offered when the learner keeps
 up; the line checks that every transition sent was applied in the end), policy lag p50/p99
 (the learner's: its version when applying minus the version acted with), Q broadcast latency
-p50/p99 (the learner's stamp to an actor's arrival), bytes/s to each actor, the router's and
-the learner's CPU (cores), and, when applied < offered, which process was the bottleneck.
+p50/p99 (the learner's stamp to an actor's arrival; p99 also without the first 2 s, when all
+actors start at once and the codebook grows in a burst), bytes/s to each actor, the router's and
+the learner's and all actors' CPU (cores) and how busy the machine was, and, where a target
+(applied = offered, lag p50 <= 2, settled p99 latency <= 50 ms) is missed, which process was the
+bottleneck.
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ from services import processes  # noqa: E402
 
 RECORDING = Path("runs/scale/recording.npz")
 FLUSH_S = 0.05
+SETTLE_S = 2.0   # latency is quoted also without the first seconds, when every actor starts at once
 PRELOAD = 0.8
 
 
@@ -112,13 +116,14 @@ def synthetic_actor(endpoint: str, run: str, actor_id: str, offset: int, rate: f
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
     conf.insert_json5("scouting/multicast/enabled", "false")
-    version, received, latencies = [0], [0], []
+    version, received, latencies, going = [0], [0], [], [0.0]
 
     def on_q(sample):
         payload = sample.payload.to_bytes()
         received[0] += len(payload)
         message = decode(payload, QTableSnapshot)
-        latencies.append(time.time() - message.wall_time)
+        if going[0]:
+            latencies.append((time.time() - going[0], time.time() - message.wall_time))
         version[0] = max(version[0], message.version)
 
     def on_codebook(sample):
@@ -132,6 +137,7 @@ def synthetic_actor(endpoint: str, run: str, actor_id: str, offset: int, rate: f
                                         reliability=zenoh.Reliability.RELIABLE)
         print("ready", flush=True)
         sys.stdin.readline()                    # "go"
+        going[0], received[0] = time.time(), 0
         seq, row, sent = 0, offset % n_rows, 0
         start = time.perf_counter()
         next_flush = start
@@ -165,12 +171,18 @@ def synthetic_actor(endpoint: str, run: str, actor_id: str, offset: int, rate: f
         for sub in subs:
             sub.undeclare()
         pub.undeclare()
-    lat = np.array(latencies) * 1e3 if latencies else np.zeros(1)
     print(json.dumps({"sent": sent, "elapsed": elapsed, "bytes": received[0],
-                      "latencies_ms": lat.tolist()}), flush=True)
+                      "latencies_ms": [[t, 1e3 * lag] for t, lag in latencies]}), flush=True)
 
 
 # -- the bench --------------------------------------------------------------------------------
+def machine_busy() -> tuple[float, float]:
+    """(busy, total) CPU seconds of the whole machine so far, from /proc/stat."""
+    fields = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    idle = fields[3] + fields[4]
+    return (sum(fields) - idle) / os.sysconf("SC_CLK_TCK"), sum(fields) / os.sysconf("SC_CLK_TCK")
+
+
 def cpu_seconds(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
@@ -198,13 +210,15 @@ def measure(n_actors: int, rate: float, seconds: float, tmp: Path) -> dict:
             for proc in actors:
                 assert proc.stdout.readline().strip() == "ready"
             before = statuses[-1]
-            cpu0 = (cpu_seconds(router.pid), cpu_seconds(learner.pid), time.perf_counter())
+            cpu0 = (cpu_seconds(router.pid), cpu_seconds(learner.pid), time.perf_counter(),
+                    sum(cpu_seconds(p.pid) for p in actors), machine_busy())
             for proc in actors:
                 proc.stdin.write("go\n")
                 proc.stdin.flush()
             go = time.time()
             reports = [json.loads(proc.stdout.readline()) for proc in actors]
-            cpu1 = (cpu_seconds(router.pid), cpu_seconds(learner.pid), time.perf_counter())
+            cpu1 = (cpu_seconds(router.pid), cpu_seconds(learner.pid), time.perf_counter(),
+                    sum(cpu_seconds(p.pid) for p in actors), machine_busy())
             window = [st for st in statuses if go + 1.0 <= st.wall_time <= go + seconds]
             sent = sum(r["sent"] for r in reports)
             processes.wait_for(lambda: statuses[-1].transitions_applied - before.transitions_applied >= sent,
@@ -216,7 +230,8 @@ def measure(n_actors: int, rate: float, seconds: float, tmp: Path) -> dict:
             sub.undeclare()
             session.close()
     wall = cpu1[2] - cpu0[2]
-    lat = np.concatenate([np.array(r["latencies_ms"]) for r in reports])
+    samples = np.concatenate([np.array(r["latencies_ms"]).reshape(-1, 2) for r in reports])
+    lat, settled = samples[:, 1], samples[samples[:, 0] >= SETTLE_S, 1]
     offered = sent / np.mean([r["elapsed"] for r in reports])
     # the learner's rate inside the window, from its own statuses (stamped when sent)
     applied_during = ((window[-1].transitions_applied - window[0].transitions_applied)
@@ -226,11 +241,23 @@ def measure(n_actors: int, rate: float, seconds: float, tmp: Path) -> dict:
               "rejected": sum(after.rejected.values()) - sum(before.rejected.values()),
               "lag_p50": after.policy_lag.get("p50", float("nan")), "lag_p99": after.policy_lag.get("p99", float("nan")),
               "latency_p50": float(np.percentile(lat, 50)), "latency_p99": float(np.percentile(lat, 99)),
+              "settled_p99": float(np.percentile(settled, 99)) if len(settled) else float("nan"),
               "bytes_per_actor": float(np.mean([r["bytes"] / r["elapsed"] for r in reports])),
-              "router_cpu": (cpu1[0] - cpu0[0]) / wall, "learner_cpu": (cpu1[1] - cpu0[1]) / wall}
-    result["bottleneck"] = "" if applied_during >= 0.95 * offered else (
-        "the learner" if result["learner_cpu"] > 0.85 else "the router" if result["router_cpu"] > 0.85
-        else "the machine (2 cores shared by every process)")
+              "router_cpu": (cpu1[0] - cpu0[0]) / wall, "learner_cpu": (cpu1[1] - cpu0[1]) / wall,
+              "actors_cpu": (cpu1[3] - cpu0[3]) / wall,
+              "machine_busy": (cpu1[4][0] - cpu0[4][0]) / max(1e-9, cpu1[4][1] - cpu0[4][1])}
+    short = []
+    if applied_during < 0.95 * offered:
+        short.append("applied < offered")
+    if result["settled_p99"] > 50:
+        short.append("Q latency p99 > 50 ms")
+    if result["lag_p50"] > 2:
+        short.append("policy lag p50 > 2")
+    result["bottleneck"] = "" if not short else f"{', '.join(short)}: " + (
+        "the learner (a core of its own)" if result["learner_cpu"] > 0.85 else
+        "the router (a core of its own)" if result["router_cpu"] > 0.85 else
+        f"the machine, {result['machine_busy']:.0%} busy: the actors' own processes take "
+        f"{result['actors_cpu']:.2f} of its 2 cores")
     return result
 
 
@@ -255,9 +282,11 @@ def main() -> None:
                   f"applied {r['applied']:7,.0f}/s{'' if r['all_applied'] else ' (NOT all applied)'}"
                   f"{'' if not r['rejected'] else ', ' + str(r['rejected']) + ' rejected'}; "
                   f"policy lag p50 {r['lag_p50']:.0f} p99 {r['lag_p99']:.0f} versions; "
-                  f"Q latency p50 {r['latency_p50']:.1f} p99 {r['latency_p99']:.1f} ms; "
+                  f"Q latency p50 {r['latency_p50']:.1f} p99 {r['latency_p99']:.1f} ms "
+                  f"(p99 {r['settled_p99']:.1f} after the first {SETTLE_S:g} s); "
                   f"{r['bytes_per_actor'] / 1e3:,.1f} kB/s to each actor; CPU router {r['router_cpu']:.2f} "
-                  f"learner {r['learner_cpu']:.2f} cores"
+                  f"learner {r['learner_cpu']:.2f} actors {r['actors_cpu']:.2f} cores, machine "
+                  f"{r['machine_busy']:.0%} busy"
                   + (f"; bottleneck: {r['bottleneck']}" if r["bottleneck"] else ""), flush=True)
 
 

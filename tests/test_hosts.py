@@ -16,7 +16,7 @@ import pytest
 
 from conftest import ROOT, wait_for
 from services.learner import checkpoint
-from test_isolation import _client_config, _make_certificates
+from test_isolation import _client_config, tls_setup
 
 HOST_A, HOST_B = "192.0.2.1", "192.0.2.2"
 
@@ -85,12 +85,6 @@ def in_namespace(ns, argv, log_path):
                 proc.wait()
 
 
-def _router_config(certs, endpoint):
-    return (f'{{ mode: "router", listen: {{ endpoints: ["{endpoint}"] }}, scouting: {{ multicast: {{ enabled: false }} }},'
-            f' transport: {{ link: {{ tls: {{ listen_private_key: "{certs}/key.pem", listen_certificate: "{certs}/cert.pem" }} }},'
-            f' auth: {{ usrpwd: {{ user: "router", password: "router-secret", dictionary_file: "{certs}/users.txt" }} }} }} }}')
-
-
 INTRUDER = """
 import sys, zenoh
 try:
@@ -106,14 +100,8 @@ session.close()
 @pytest.mark.timeout(600)
 def test_router_and_learner_on_one_host_actors_on_another(tmp_path):
     _skip_or_fail()
-    certs = tmp_path / "certs"
-    certs.mkdir()
-    _make_certificates(certs, ips=(HOST_A,))
-    (certs / "users.txt").write_text("learner:learner-secret\nactor:actor-secret\nmonitor:monitor-secret\n")
     endpoint = f"tls/{HOST_A}:7447"
-    (tmp_path / "router.json5").write_text(_router_config(certs, endpoint))
-    for user in ("learner", "actor", "monitor"):
-        (tmp_path / f"{user}.json5").write_text(_client_config(certs, endpoint, user, f"{user}-secret"))
+    certs = tls_setup(tmp_path, endpoint, ("learner", "actor", "monitor"), ips=(HOST_A,))
     (tmp_path / "no-credentials.json5").write_text(_client_config(certs, endpoint))
     run, out, episodes = "t-hosts", tmp_path / "learner", 12
     with two_hosts() as (host_a, host_b):

@@ -77,6 +77,22 @@ def _make_certificates(folder, ips=("127.0.0.1",)):
         "-out", "cert.pem", "-days", "2", "-extfile", "san.cnf")
 
 
+def tls_setup(folder, endpoint, users, ips=("127.0.0.1",)):
+    """Certificates, users.txt (``user:user-secret`` for each of ``users``), router.json5 and a
+    client config ``<user>.json5`` for each user, in ``folder``; returns the certificates' folder."""
+    certs = folder / "certs"
+    certs.mkdir()
+    _make_certificates(certs, ips)
+    (certs / "users.txt").write_text("".join(f"{user}:{user}-secret\n" for user in users))
+    (folder / "router.json5").write_text(
+        f'{{ mode: "router", listen: {{ endpoints: ["{endpoint}"] }}, scouting: {{ multicast: {{ enabled: false }} }},'
+        f' transport: {{ link: {{ tls: {{ listen_private_key: "{certs}/key.pem", listen_certificate: "{certs}/cert.pem" }} }},'
+        f' auth: {{ usrpwd: {{ user: "router", password: "router-secret", dictionary_file: "{certs}/users.txt" }} }} }} }}')
+    for user in users:
+        (folder / f"{user}.json5").write_text(_client_config(certs, endpoint, user, f"{user}-secret"))
+    return certs
+
+
 def _client_config(folder, endpoint, user=None, password=None):
     auth = f', auth: {{ usrpwd: {{ user: "{user}", password: "{password}" }} }}' if user else ""
     return (f'{{ mode: "client", connect: {{ endpoints: ["{endpoint}"], timeout_ms: 3000 }},'
@@ -87,18 +103,9 @@ def _client_config(folder, endpoint, user=None, password=None):
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed (.ci/run installs it)")
 def test_tls_with_passwords_keeps_intruders_out(tmp_path):
     import zenoh
-    certs = tmp_path / "certs"
-    certs.mkdir()
-    _make_certificates(certs)
     port = free_port()
     endpoint = f"tls/127.0.0.1:{port}"
-    (certs / "users.txt").write_text("learner:learner-secret\nactor:actor-secret\n")
-    (tmp_path / "router.json5").write_text(
-        f'{{ mode: "router", listen: {{ endpoints: ["{endpoint}"] }}, scouting: {{ multicast: {{ enabled: false }} }},'
-        f' transport: {{ link: {{ tls: {{ listen_private_key: "{certs}/key.pem", listen_certificate: "{certs}/cert.pem" }} }},'
-        f' auth: {{ usrpwd: {{ user: "router", password: "router-secret", dictionary_file: "{certs}/users.txt" }} }} }} }}')
-    (tmp_path / "learner.json5").write_text(_client_config(certs, endpoint, "learner", "learner-secret"))
-    (tmp_path / "actor.json5").write_text(_client_config(certs, endpoint, "actor", "actor-secret"))
+    certs = tls_setup(tmp_path, endpoint, ("learner", "actor"))
     run, out = "t-tls", tmp_path / "l"
     intruders = {"no credentials": _client_config(certs, endpoint),
                  "wrong password": _client_config(certs, endpoint, "actor", "guess"),
@@ -161,18 +168,9 @@ def test_access_control_keeps_an_authenticated_actor_from_speaking_for_the_learn
     and learner token reach nobody, while its episode summaries do; the real actor acts on the
     learner's tables only."""
     import zenoh
-    certs = tmp_path / "certs"
-    certs.mkdir()
-    _make_certificates(certs)
     port = free_port()
     endpoint = f"tls/127.0.0.1:{port}"
-    (certs / "users.txt").write_text("learner:l-secret\nactor:a-secret\nmonitor:m-secret\n")
-    (tmp_path / "router.json5").write_text(
-        f'{{ mode: "router", listen: {{ endpoints: ["{endpoint}"] }}, scouting: {{ multicast: {{ enabled: false }} }},'
-        f' transport: {{ link: {{ tls: {{ listen_private_key: "{certs}/key.pem", listen_certificate: "{certs}/cert.pem" }} }},'
-        f' auth: {{ usrpwd: {{ user: "router", password: "r-secret", dictionary_file: "{certs}/users.txt" }} }} }} }}')
-    for user, password in (("learner", "l-secret"), ("actor", "a-secret"), ("monitor", "m-secret")):
-        (tmp_path / f"{user}.json5").write_text(_client_config(certs, endpoint, user, password))
+    tls_setup(tmp_path, endpoint, ("learner", "actor", "monitor"))
     run = "t-acl"
     with service("router", "-c", tmp_path / "router.json5", "--access-control", ACL,
                  log_path=tmp_path / "router.log") as rt:

@@ -79,7 +79,7 @@ class LearnerService:
         self.broadcast_states = 0       # codebook rows already broadcast
         self.broadcast_q = np.zeros((0, N_ACTIONS), np.float32)   # the table at self.version, as sent
         self.lags: deque = deque(maxlen=LAG_WINDOW)   # policy lag of the transitions applied lately
-        self.latest_delta: list[bytes] = []    # repeated while nothing changes, so no replica stays behind
+        self.latest_delta: list[QTableSnapshot] = []   # repeated while idle, so no replica stays behind
         self.stop_requested = False
         self.resumed_from: dict | None = None
         self._rate_t, self._rate_n, self.updates_per_s = time.time(), 0, 0.0
@@ -193,7 +193,7 @@ class LearnerService:
         latest_wins = dict(congestion_control=zenoh.CongestionControl.DROP,
                            reliability=zenoh.Reliability.RELIABLE)
         pub_q = session.declare_publisher(keys.qtable(run), **latest_wins)
-        pub_codebook = session.declare_publisher(keys.codebook(run), **latest_wins)
+        pub_codebook = session.declare_publisher(keys.codebook(run), priority=zenoh.Priority.DATA_LOW, **latest_wins)
         pub_status = session.declare_publisher(keys.learner_status(run))
         subscriber = session.declare_subscriber(keys.all_transitions(run), inbox.callback("transitions"))
         q_queryable = session.declare_queryable(keys.qtable(run), inbox.query_callback("query_q"))
@@ -227,8 +227,7 @@ class LearnerService:
                 self._broadcast(pub_q, pub_codebook)
                 last_broadcast = now
             elif now - last_broadcast >= REPEAT_S:     # idle: the latest delta again
-                for payload in self.latest_delta:
-                    pub_q.put(payload)
+                self._publish_latest_delta(pub_q)
                 last_broadcast = now
             if now - last_status >= 1.0 / self.config.status_hz:
                 pub_status.put(encode(self.status_message()))
@@ -287,11 +286,9 @@ class LearnerService:
         item.query.drop()
 
     def _broadcast(self, pub_q, pub_codebook) -> None:
-        """Codebook rows added since the last broadcast, then the Q rows that changed."""
-        if self.learner.n_states > self.broadcast_states:
-            for message in self.codebook_messages(self.broadcast_states):
-                pub_codebook.put(encode(message))
-            self.broadcast_states = self.learner.n_states
+        """The Q rows that changed, then the codebook rows added since the last broadcast (at a
+        lower priority: a burst of new states, megabytes to every actor, must not hold the
+        table back; an actor uses Q-values only of states its codebook holds)."""
         table, previous = self.learner.q.astype(np.float32), self.broadcast_q
         n_old = previous.shape[0]
         changed = (table[:n_old].view(np.uint32) != previous.view(np.uint32)).any(axis=1)   # bit for bit
@@ -300,9 +297,19 @@ class LearnerService:
         self.version += 1
         self.learner.changed = False
         self.broadcast_q = table
-        self.latest_delta = [encode(message) for message in self.qtable_messages(rows, base)]
-        for payload in self.latest_delta:
-            pub_q.put(payload)
+        self.latest_delta = self.qtable_messages(rows, base)
+        self._publish_latest_delta(pub_q)
+        if self.learner.n_states > self.broadcast_states:
+            for message in self.codebook_messages(self.broadcast_states):
+                pub_codebook.put(encode(message))
+            self.broadcast_states = self.learner.n_states
+
+    def _publish_latest_delta(self, pub_q) -> None:
+        """The latest delta, stamped now (``wall_time`` says when a message was sent)."""
+        stamp = time.time()
+        for message in self.latest_delta:
+            message.wall_time = stamp
+            pub_q.put(encode(message))
 
 
 def run(args: argparse.Namespace) -> int:
