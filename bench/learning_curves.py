@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def run_one(job: tuple[str, int, int, int, int]) -> dict:
     algo, seed, total_steps, every, n_rolls, extra, out = job
-    from in_process import connect
+    from services.in_process import connect
     from services.evaluation.policy import GreedyPolicy, rollout
     from services.learner.core import LearnerSettings, TabularLearner
     from services.sim_actor.actor import Actor

@@ -51,7 +51,7 @@ PRELOAD = 0.8
 def record(steps: int, path: Path) -> None:
     """A real run in process: the actor's loop (MuJoCo renders), the default learner; each
     transition with the learner's state ids, and the codebook with each state's first row."""
-    from in_process import connect
+    from services.in_process import connect
     from services.learner.core import LearnerSettings, TabularLearner
     from services.sim_actor.actor import Actor
     from services.sim_actor.config import ActorConfig

@@ -29,7 +29,7 @@ from protocol.messages import (EpisodeSummary, LearnerStatus, QTableSnapshot, Tr
                                decode, encode)
 from services import processes  # noqa: E402
 
-from in_process import connect  # noqa: E402
+from services.in_process import connect  # noqa: E402
 
 RANDOM = ["--epsilon-start", "1", "--epsilon-end", "1"]
 

@@ -8,13 +8,16 @@ any msgpack reader can decode it without this package:
     msg = msgpack.unpackb(payload)
     q = np.frombuffer(msg["q"]["data"], dtype=msg["q"]["dtype"]).reshape(msg["q"]["shape"])
 
-``decode`` raises one typed error, ``ProtocolError``, for anything malformed; its ``reason``
+The small statuses (``JSON_KINDS``) are JSON instead, for any client to read; ``encoding_of``
+names each message's format and kind as its zenoh encoding (``application/msgpack;acchservo.
+qtable.v2``). ``decode`` raises one typed error, ``ProtocolError``, for anything malformed; its ``reason``
 is one of ``REASONS``, a short word that services count rejections by. Every check raises its
 reason by name (``reject``); pydantic's own field checks map to one through ``_PYDANTIC_REASONS``.
 """
 
 from __future__ import annotations
 
+import json
 import math
 from typing import Annotated, Any, Literal
 
@@ -365,9 +368,22 @@ def decode_counted(payload: bytes, expected: type[Message], run_id: str, rejecte
         return None
 
 
+# The small status messages travel as JSON, so any zenoh client (z_sub.py) can read them; the
+# rest as msgpack. Every put names its format and kind as a zenoh encoding (``encoding_of``).
+JSON_KINDS = frozenset({"episode", "learner_status", "monitor_status"})
+
+
+def encoding_of(kind: str) -> str:
+    """The zenoh encoding a message of ``kind`` is sent with: MIME type, then the kind as schema."""
+    return f"{'application/json' if kind in JSON_KINDS else 'application/msgpack'};acchservo.{kind}.v{SCHEMA_VERSION}"
+
+
 def encode(message: Message) -> bytes:
     """Message -> bytes; refuses (ValueError) to make a payload larger than ``MAX_MESSAGE_BYTES``."""
-    payload = msgpack.packb(message.model_dump(by_alias=True), use_bin_type=True)
+    if message.kind in JSON_KINDS:
+        payload = message.model_dump_json(by_alias=True).encode()
+    else:
+        payload = msgpack.packb(message.model_dump(by_alias=True), use_bin_type=True)
     if len(payload) > MAX_MESSAGE_BYTES:
         raise ValueError(f"a {message.kind} message of {len(payload)} bytes exceeds {MAX_MESSAGE_BYTES}")
     return payload
@@ -378,8 +394,11 @@ def decode(payload: bytes, expected: type[Message] | None = None, run_id: str | 
     if len(payload) > MAX_MESSAGE_BYTES:
         raise ProtocolError("too_large", f"{len(payload)} bytes")
     try:
-        raw = msgpack.unpackb(payload, raw=False, strict_map_key=True)
-    except Exception as exc:  # noqa: BLE001 - msgpack raises several types
+        if payload[:1] == b"{":      # a JSON status (a msgpack map never starts with "{")
+            raw = json.loads(payload)
+        else:
+            raw = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as exc:  # noqa: BLE001 - msgpack and json raise several types
         raise ProtocolError("msgpack", str(exc)[:200]) from None
     if not isinstance(raw, dict):
         raise ProtocolError("not_a_map", type(raw).__name__)

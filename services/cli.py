@@ -21,6 +21,8 @@ SUBCOMMANDS = {
     "train": ("services.train", "train: router, learner, N actors and the monitor on this machine"),
     "eval": ("services.evaluation.run_eval", "evaluate a checkpoint's greedy controller over object rolls"),
     "watch": ("services.monitor.watch", "show the live status of a running system"),
+    "sub": ("services.topics.sub", "print every sample on a key expression, one JSON line each"),
+    "get": ("services.topics.get", "query a key expression (the Q-table, the codebook), one JSON line a reply"),
 }
 
 

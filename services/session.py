@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from protocol import keys
+from protocol.messages import encode, encoding_of
 from services.errors import UsageError, one_sentence
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
@@ -140,6 +141,28 @@ def open_session(args: argparse.Namespace, role: str, extra: dict[str, str] | No
                              "program listens there); stop it or give another -l") from None
         raise UsageError(f"{role} could not open a zenoh session ({where}): {message}; "
                          "is the router running (acch-servo router), and is the port free?") from None
+
+
+def put(publisher, message) -> None:
+    """Publish one message, with the encoding that names its format and kind."""
+    publisher.put(encode(message), encoding=zenoh_encoding(message.kind))
+
+
+def reply(query, key: str, message) -> None:
+    """Answer a query with one message (a snapshot in parts answers several times)."""
+    query.reply(key, encode(message), encoding=zenoh_encoding(message.kind))
+
+
+def zenoh_encoding(kind: str):
+    """The zenoh.Encoding of a message kind (made once)."""
+    import zenoh
+
+    if kind not in _ZENOH_ENCODINGS:
+        _ZENOH_ENCODINGS[kind] = zenoh.Encoding(encoding_of(kind))
+    return _ZENOH_ENCODINGS[kind]
+
+
+_ZENOH_ENCODINGS: dict = {}
 
 
 def query_payloads(session, key: str, timeout: float):

@@ -51,6 +51,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="extra argument for the learner (repeatable), e.g. --learner-arg=--alpha=0.3")
     parser.add_argument("--actor-arg", action="append", default=[], metavar="ARG",
                         help="extra argument for every actor (repeatable)")
+    parser.add_argument("--no-eval", action="store_true",
+                        help="skip the evaluation over the 360 object rolls at the end (about 20 s)")
 
 
 def _wait_listening(endpoint: str, process: subprocess.Popen, timeout: float = 15.0) -> None:
@@ -201,7 +203,14 @@ def run(args: argparse.Namespace) -> int:
         progress.show(status, final=True)
     print(f"train: {'interrupted' if interrupted else 'done'}; checkpoint {checkpoint_file}"
           f"{'' if checkpoint_file.is_file() else ' (missing: see ' + str(out / 'logs') + ')'}", flush=True)
-    return 130 if interrupted else (0 if checkpoint_file.is_file() else 1)
+    if interrupted or not checkpoint_file.is_file():
+        return 130 if interrupted else 1
+    if not args.no_eval:
+        from services.evaluation.run_eval import evaluate_checkpoint, summary_line
+        print("train: evaluating the greedy controller over object rolls 0..359 (--no-eval to skip)", flush=True)
+        report = evaluate_checkpoint(checkpoint_file, out / "eval")
+        print(summary_line(report, out / "eval"), flush=True)
+    return 0
 
 
 def _supervise(args, endpoint, run_id, services: Services, actor_names, progress: "Progress"):

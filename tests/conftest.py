@@ -1,5 +1,7 @@
 """Helpers for tests that run real services as separate processes on loopback."""
 
+import subprocess
+import sys
 from contextlib import contextmanager
 
 import pytest
@@ -24,3 +26,18 @@ def service(*argv, log_path=None):
 def router(endpoint, tmp_path):
     with processes.router(endpoint, tmp_path / "router.log") as proc:
         yield proc
+
+
+@pytest.fixture(scope="session")
+def short_run(tmp_path_factory):
+    """One short real training run (2 actors, 8 episodes, then the evaluation over the 360 rolls
+    that ends every train), shared by the tests that read it."""
+    from services.processes import free_port
+    out = tmp_path_factory.mktemp("train") / "run"
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "train", "--actors", "2", "--episodes", "8",
+                           "--out", str(out), "-l", f"tcp/127.0.0.1:{free_port()}", "--run-id", "t-train"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=400)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "checkpoint" in proc.stdout
+    assert "eval: 360 rolls, mean grasp error" in proc.stdout and (out / "eval" / "eval.json").is_file()
+    return out

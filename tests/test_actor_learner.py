@@ -21,19 +21,6 @@ def read_jsonl(path):
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-@pytest.fixture(scope="module")
-def short_run(tmp_path_factory):
-    """One short real training run (2 actors, 8 episodes), shared by the tests that read it."""
-    from services.processes import free_port
-    out = tmp_path_factory.mktemp("train") / "run"
-    proc = subprocess.run([sys.executable, "-m", "services.cli", "train", "--actors", "2", "--episodes", "8",
-                           "--out", str(out), "-l", f"tcp/127.0.0.1:{free_port()}", "--run-id", "t-train"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=240)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "checkpoint" in proc.stdout
-    return out
-
-
 def test_short_train_with_two_actors(short_run):
     out = short_run
     arrays, meta = checkpoint.load(out / "checkpoint.msgpack")
@@ -520,3 +507,18 @@ def test_eval_refuses_a_checkpoint_of_another_palette(tmp_path):
                           text=True, timeout=120)
     assert proc.returncode == 2 and "palette 0123456789abcdef" in proc.stderr and "Traceback" not in proc.stderr
     assert proc.stderr.count("\n") == 1
+
+
+def test_constant_alpha_monte_carlo_forgets_old_returns():
+    """--mc-alpha: Q moves a fixed fraction toward each return instead of averaging them all."""
+    learner = TabularLearner(LearnerSettings(algo="mc", gamma=1.0, q_init_scale=0.0, mc_alpha=0.5))
+    s = np.zeros((1, 2100), np.float32)
+    s[0, 10] = 1
+    for k, reward in enumerate((1.0, -1.0)):
+        learner.apply(TransitionBatch(
+            run_id="r", actor_id="x", first_seq=k, episode_id=np.array([k], np.int64), step=np.zeros(1, np.int32),
+            state=np.array([-1 if k == 0 else 0], np.int32), action=np.array([2], np.int8),
+            reward=np.array([reward], np.float32), next_state=np.array([-1 if k == 0 else 0], np.int32),
+            terminated=np.array([True]), truncated=np.zeros(1, bool), policy_version=np.zeros(1, np.int64),
+            new_acchs=s if k == 0 else np.zeros((0, 2100), np.float32)))
+    assert learner.q[0, 2] == pytest.approx(0.5 * (0.5 * 1.0) + 0.5 * -1.0)   # 1/N would give 0.0

@@ -238,3 +238,25 @@ def test_greedy_controller_rules():
     for action in (0, 0, 3, 1):
         turns = turns_after(turns, action)
     assert turns == 1
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_vector_envs_run_and_seeding_reproduces(mode):
+    """gymnasium.make_vec, both modes: two envs, and the same seed gives the same episodes."""
+    def rollout():
+        envs = gym.make_vec("AcchServo-v0", num_envs=2, vectorization_mode=mode)
+        try:
+            obs, info = envs.reset(seed=7, options={"object_roll_deg": 30.0})
+            frames = [obs]
+            for _ in range(3):
+                obs, reward, terminated, truncated, info = envs.step(np.array([2, 0]))
+                frames.append(obs)
+            assert obs.shape == (2, 2100) and reward.shape == (2,) and np.allclose(obs.sum(axis=1), 1, atol=1e-4)
+            return np.stack(frames), info["gripper_roll_deg"]
+        finally:
+            envs.close()
+    first, rolls = rollout()
+    again, rolls_again = rollout()
+    np.testing.assert_array_equal(first, again)
+    np.testing.assert_array_equal(rolls, rolls_again)
+    assert not np.array_equal(first[:, 0], first[:, 1])     # the two envs draw different noise

@@ -54,7 +54,7 @@ def templates(stream_payload: bytes) -> dict[str, dict]:
                                         updates_per_s=1, applied_per_actor={}, gaps=0, duplicates=0, rejected={},
                                         wall_time=time.time()),
     }
-    return {k: (v if isinstance(v, dict) else msgpack.unpackb(encode(v))) for k, v in valid.items()}
+    return {k: (v if isinstance(v, dict) else v.model_dump(by_alias=True)) for k, v in valid.items()}
 
 
 def _array(value: np.ndarray) -> dict:

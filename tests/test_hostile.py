@@ -87,7 +87,7 @@ def test_statuses_bound_every_field():
     for change in ({"applied_per_actor": {"a" * 65: 1}}, {"rejected": {f"r{i}": 1 for i in range(100)}},
                    {"gaps": 2**63}, {"version": -1}, {"algo": "x" * 41}, {"wall_time": float("inf")}):
         with pytest.raises(ProtocolError):
-            decode(msgpack.packb({**msgpack.unpackb(encode(LearnerStatus(**base))), **change}, use_bin_type=True))
+            decode(msgpack.packb({**LearnerStatus(**base).model_dump(by_alias=True), **change}, use_bin_type=True))
 
 
 def _service(tmp_path, algo="q"):

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from services.errors import UsageError
+from services.events import EventLog
 from services.sim_actor.task import DEFAULT_JOINT_NOISE_DEG
 
 _worker = {}
@@ -102,28 +103,31 @@ def check_palette(policy, env) -> None:
                          "match; evaluate with the scene and palette it was trained on")
 
 
-def run(args: argparse.Namespace) -> int:
+def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:360:1", workers: int = 2,
+                        noise_deg: float = DEFAULT_JOINT_NOISE_DEG, seed: int = 0, figures: bool = True) -> dict:
+    """The whole evaluation (``acch-servo eval``, and the end of ``acch-servo train``): the greedy
+    controller over the rolls, ``OUT/eval.json`` and the figures; returns the report."""
     from services.learner import CheckpointError
     from services.sim_actor.env import AcchServoEnv
 
     from .policy import GreedyPolicy
 
-    rolls = parse_rolls(args.rolls)
-    if args.workers < 1:
-        raise UsageError(f"--workers must be >= 1, got {args.workers}")
-    if not (math.isfinite(args.noise_deg) and args.noise_deg >= 0):
-        raise UsageError(f"--noise-deg must be a number >= 0, got {args.noise_deg}")
+    rolls = parse_rolls(rolls_spec)
+    if workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {workers}")
+    if not (math.isfinite(noise_deg) and noise_deg >= 0):
+        raise UsageError(f"--noise-deg must be a number >= 0, got {noise_deg}")
     try:
-        policy = GreedyPolicy.load(args.checkpoint)   # fail here, not in every worker
+        policy = GreedyPolicy.load(checkpoint_path)   # fail here, not in every worker
     except CheckpointError as exc:
         raise UsageError(str(exc)) from None
-    env = AcchServoEnv(joint_noise_deg=args.noise_deg)
+    env = AcchServoEnv(joint_noise_deg=noise_deg)
     check_palette(policy, env)
     env.close()
     try:
-        args.out.mkdir(parents=True, exist_ok=True)
+        out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise UsageError(f"--out {args.out} cannot be created: {exc.strerror}") from None
+        raise UsageError(f"--out {out} cannot be created: {exc.strerror}") from None
     tty = sys.stderr.isatty()
     started = time.time()
 
@@ -134,27 +138,46 @@ def run(args: argparse.Namespace) -> int:
             rate = done / max(time.time() - started, 1e-9)
             print(f"\reval [{bar:<{width}}] {done}/{total} rolls, {rate:.1f}/s", end="" if tty else "\n",
                   file=sys.stderr, flush=True)
-    results = evaluate(args.checkpoint, rolls, args.workers, args.noise_deg, args.seed, progress)
+    results = evaluate(checkpoint_path, rolls, workers, noise_deg, seed, progress)
     if tty:
         print(file=sys.stderr)
     report = {**summarise(results),
-              "config": {"rolls": args.rolls, "workers": args.workers, "noise_deg": args.noise_deg,
-                         "seed": args.seed, "max_steps": env.max_steps, "palette": env.palette.digest},
-              "checkpoint": {"path": str(args.checkpoint), "version": policy.meta.get("version"),
+              "config": {"rolls": rolls_spec, "workers": workers, "noise_deg": noise_deg,
+                         "seed": seed, "max_steps": env.max_steps, "palette": env.palette.digest},
+              "checkpoint": {"path": str(checkpoint_path), "version": policy.meta.get("version"),
                              "n_states": int(len(policy.q)), "settings": policy.meta.get("settings"),
                              "counters": policy.meta.get("counters"), "palette": policy.trained.palette,
                              "step_cost": policy.meta.get("step_cost")},
               "wall_time_s": time.time() - started,
               "per_roll": [{k: r[k] for k in ("object_roll_deg", "final_roll_deg", "error_deg",
                                               "error_360_deg", "outcome", "steps")} for r in results]}
-    (args.out / "eval.json").write_text(json.dumps(report, indent=1))
-    if not args.no_figures:
+    (out / "eval.json").write_text(json.dumps(report, indent=1))
+    report["figures"] = []
+    events = EventLog(out)          # the figures and headline figures, for TensorBoard
+    events.scalars(0, {f"eval/{name}": report[name] for name in (
+        "mean_error_deg", "median_error_deg", "p95_error_deg", "max_error_deg", "success_rate", "reached_top_rate")})
+    if figures:
         from . import plots
-        plots.roll_errors(results, report["mean_error_deg"], args.out / "roll_errors.png")
-        plots.q_values_action3(policy, args.out / "q_values_action3.png")
-    print(f"eval: {len(results)} rolls, mean grasp error {report['mean_error_deg']:.2f} deg "
-          f"(median {report['median_error_deg']:.2f}, p95 {report['p95_error_deg']:.2f}, "
-          f"max {report['max_error_deg']:.2f}), mean error mod 360 {report['mean_error_360_deg']:.2f} deg, "
-          f"success {report['success_rate']:.0%}, reached the top {report['reached_top_rate']:.0%}, "
-          f"mean steps {report['mean_steps']:.1f}; wrote {args.out / 'eval.json'}")
+        report["figures"] = [plots.roll_errors(results, report["mean_error_deg"], out / "roll_errors.png"),
+                             plots.q_values_action3(policy, out / "q_values_action3.png")]
+        for figure in report["figures"]:
+            events.image(f"eval/{figure.stem}", figure)
+    events.close()
+    return report
+
+
+def summary_line(report: dict, out: Path) -> str:
+    """The paper-style result in one line."""
+    return (f"eval: {len(report['per_roll'])} rolls, mean grasp error {report['mean_error_deg']:.2f} deg "
+            f"(median {report['median_error_deg']:.2f}, p95 {report['p95_error_deg']:.2f}, "
+            f"max {report['max_error_deg']:.2f}), mean error mod 360 {report['mean_error_360_deg']:.2f} deg, "
+            f"success {report['success_rate']:.0%}, reached the top {report['reached_top_rate']:.0%}, "
+            f"mean steps {report['mean_steps']:.1f}; wrote {out / 'eval.json'}"
+            + (f" and {', '.join(str(f.name) for f in report['figures'])}" if report["figures"] else ""))
+
+
+def run(args: argparse.Namespace) -> int:
+    report = evaluate_checkpoint(args.checkpoint, args.out, args.rolls, args.workers, args.noise_deg, args.seed,
+                                 not args.no_figures)
+    print(summary_line(report, args.out))
     return 0

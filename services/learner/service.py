@@ -19,12 +19,12 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from protocol import keys
 from protocol.messages import (N_ACTIONS, CodebookUpdate, LearnerStatus, ProtocolError, QTableSnapshot,
-                               TransitionBatch, codebook_chunk_rows, decode, encode, q_chunk_rows)
+                               TransitionBatch, codebook_chunk_rows, decode, q_chunk_rows)
 from protocol.qtable import table_messages
 from services.config import add_field_flag, picked
 from services.errors import ServiceError, UsageError, from_validation, one_sentence
 from services.lifecycle import stop_on_signals
-from services.session import Inbox, Item, add_session_arguments, open_session
+from services.session import Inbox, Item, add_session_arguments, open_session, put, reply
 
 from . import checkpoint
 from .core import LearnerSettings, TabularLearner
@@ -34,7 +34,7 @@ LAG_WINDOW = 20_000   # transitions over which the policy lag is measured
 REPEAT_S = 1.0        # while nothing changes, the latest delta is sent again this often
 
 # the learning settings a user sets with flags (the rest keep their defaults)
-SETTINGS_FLAGS = ("algo", "alpha", "gamma", "seed", "q_init_scale", "inherit_q", "state_metric",
+SETTINGS_FLAGS = ("algo", "alpha", "gamma", "mc_alpha", "seed", "q_init_scale", "inherit_q", "state_metric",
                   "state_threshold", "state_budget")
 
 
@@ -230,7 +230,7 @@ class LearnerService:
                 self._publish_latest_delta(pub_q)
                 last_broadcast = now
             if now - last_status >= 1.0 / self.config.status_hz:
-                pub_status.put(encode(self.status_message()))
+                put(pub_status, self.status_message())
                 last_status = now
             if now - last_checkpoint >= self.config.checkpoint_every_s:
                 self.save_checkpoint()
@@ -247,7 +247,7 @@ class LearnerService:
         if self.learner.changed:
             self.learner.plan()
             self._broadcast(pub_q, pub_codebook)
-        pub_status.put(encode(self.status_message()))
+        put(pub_status, self.status_message())
         self.save_checkpoint()
 
     def _stop_on_error(self, exc: Exception, pub_status) -> None:
@@ -255,7 +255,7 @@ class LearnerService:
         sentence = one_sentence(exc)
         print(f"learner: stopping on an error it cannot handle: {sentence}", flush=True)
         try:
-            pub_status.put(encode(self.status_message(error=sentence)))
+            put(pub_status, self.status_message(error=sentence))
         except Exception:  # noqa: BLE001 - the status is a courtesy
             pass
         try:
@@ -277,12 +277,12 @@ class LearnerService:
 
     def _answer_qtable(self, item: Item) -> None:
         for message in self.qtable_messages():      # the table as broadcast at this version
-            item.query.reply(keys.qtable(self.run_id), encode(message))
+            reply(item.query, keys.qtable(self.run_id), message)
         item.query.drop()
 
     def _answer_codebook(self, item: Item) -> None:
         for message in self.codebook_messages(0):
-            item.query.reply(keys.codebook(self.run_id), encode(message))
+            reply(item.query, keys.codebook(self.run_id), message)
         item.query.drop()
 
     def _broadcast(self, pub_q, pub_codebook) -> None:
@@ -301,7 +301,7 @@ class LearnerService:
         self._publish_latest_delta(pub_q)
         if self.learner.n_states > self.broadcast_states:
             for message in self.codebook_messages(self.broadcast_states):
-                pub_codebook.put(encode(message))
+                put(pub_codebook, message)
             self.broadcast_states = self.learner.n_states
 
     def _publish_latest_delta(self, pub_q) -> None:
@@ -309,7 +309,7 @@ class LearnerService:
         stamp = time.time()
         for message in self.latest_delta:
             message.wall_time = stamp
-            pub_q.put(encode(message))
+            put(pub_q, message)
 
 
 def run(args: argparse.Namespace) -> int:

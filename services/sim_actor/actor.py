@@ -24,7 +24,7 @@ from protocol import keys
 from protocol.messages import N_ACTIONS, EpisodeSummary, encode
 from services.acch import Codebook
 from services.lifecycle import stop_on_signals
-from services.session import Inbox, open_session, query_payloads
+from services.session import Inbox, open_session, put, query_payloads, zenoh_encoding
 
 from .actions import greedy_action, must_rise, turns_after
 from .batches import BatchBuilder
@@ -128,7 +128,8 @@ class Actor:
                 session.liveliness().declare_subscriber(keys.alive_role(run, "learner"),
                                                         inbox.callback("learner_alive"), history=True)]
         token = session.liveliness().declare_token(keys.alive(run, "actor", cfg.actor_id))
-        self.publish = pub_transitions.put
+        transitions_encoding = zenoh_encoding("transitions")
+        self.publish = lambda payload: pub_transitions.put(payload, encoding=transitions_encoding)
         handlers = {"codebook": lambda item: replica.on_codebook(item.payload),
                     "qtable": lambda item: replica.on_qtable(item.payload),
                     "learner_alive": lambda item: replica.on_learner_alive(item.key, item.kind)}
@@ -167,7 +168,7 @@ class Actor:
                     summary = self.episode(episode_id, float(rolls[i]), poll)
                     if summary is None:
                         break
-                    pub_episodes.put(encode(summary))
+                    put(pub_episodes, summary)
                     self.episodes_done += 1
                     episode_id += 1
         finally:

@@ -1,5 +1,6 @@
 """The whole system in one process, no Zenoh: a learner applying (and planning on) each batch
-an actor flushes, and the actor's replica refreshed from it. Shared by the benchmarks."""
+an actor flushes, and the actor's replica refreshed from it. For benchmarks, the learning
+regression test and notebooks: the same code paths as the services, without the network."""
 
 from __future__ import annotations
 

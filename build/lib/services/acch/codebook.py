@@ -1,0 +1,176 @@
+"""The codebook of states: stored ACCHs, the paper's "closest match amongst the stored ACCH's".
+
+The learner owns it and grows it online; actors keep replicas from its broadcasts; the
+evaluation loads it from a checkpoint. Ids are append-only, so an id means the same state
+everywhere for ever. A new ACCH farther than ``threshold`` from every stored one becomes a
+state, until ``budget`` states are stored; from then on every ACCH is matched to its nearest
+state, however far. The learner sends its metric, threshold and budget with every update, so
+replicas decide exactly as it does.
+
+Metrics (``METRICS``): the L1 distance between the ACCHs' cross-colour parts
+(``cross_color_part``), plus a weight per degree of the rotation read between them
+(``rotation.part_harmonics``): 0 (``cross_l1``), 0.08 (``cross_l1_rot``), 0.12
+(``cross_l1_rot_fine``, the default). Why these, with the measurements: docs/codebook.md.
+
+Search: L1 of non-negative vectors is ``|a| + |b| - 2 sum min(a, b)``, and the sum needs only
+the query's non-zero bins, so the stored features are kept bin-major and the kernel walks the
+query's non-zeros across all states at once; the rotation term is computed only for states
+whose L1 alone is below the best score found so far.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from .histogram import cross_color_part
+from .rotation import part_harmonics
+
+METRICS = {"cross_l1": 0.0, "cross_l1_rot": 0.08, "cross_l1_rot_fine": 0.12}   # -> rotation weight per deg
+DEFAULT_STATE_METRIC = "cross_l1_rot_fine"
+DEFAULT_STATE_THRESHOLD = 0.4
+DEFAULT_STATE_BUDGET = 8192
+
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def _nearest(features_t, sums, size, idx, vals, q_sum, h_re, h_im, q_re, q_im, weight):  # pragma: no cover
+    """Nearest stored state by L1 of the cross-colour parts plus ``weight`` x |rotation| (deg)."""
+    overlap = np.zeros(size, dtype=np.float64)
+    for j in range(idx.shape[0]):
+        row = features_t[idx[j]]
+        v = vals[j]
+        for k in range(size):
+            p = row[k]
+            overlap[k] += p if p < v else v
+    l1 = np.empty(size, dtype=np.float64)
+    first, first_d = -1, np.inf
+    for k in range(size):
+        d = q_sum + sums[k] - 2.0 * overlap[k]
+        l1[k] = d if d > 0.0 else 0.0
+        if d < first_d:
+            first_d, first = d, k
+    if weight == 0.0 or first < 0:
+        return first, max(first_d, 0.0)
+    best, best_d = -1, np.inf
+    for k in range(size):      # the rotation term only where the L1 alone is below the best score
+        if l1[k] >= best_d:
+            continue
+        re, im = 0.0, 0.0
+        for p in range(q_re.shape[0]):
+            re += h_re[k, p] * q_re[p] + h_im[k, p] * q_im[p]
+            im += h_re[k, p] * q_im[p] - h_im[k, p] * q_re[p]
+        d = l1[k] + weight * abs(np.degrees(np.arctan2(im, re)) / 2.0)
+        if d < best_d:
+            best_d, best = d, k
+    return best, best_d
+
+
+class Codebook:
+    """Append-only array of ACCHs with nearest-match search on their cross-colour parts."""
+
+    def __init__(self, n_bins: int, metric: str = DEFAULT_STATE_METRIC,
+                 threshold: float = DEFAULT_STATE_THRESHOLD, acchs: np.ndarray | None = None,
+                 n_colors: int = 20, n_angle_bins: int = 10, budget: int = DEFAULT_STATE_BUDGET):
+        self.set_rule(metric, threshold, budget)
+        self.n_bins = int(n_bins)
+        self.n_colors, self.n_angle_bins = n_colors, n_angle_bins
+        n_features = cross_color_part(np.zeros(self.n_bins, np.float32), n_colors, n_angle_bins).shape[0]
+        capacity = 64
+        self._acchs = np.zeros((capacity, self.n_bins), dtype=np.float32)
+        self._features_t = np.zeros((n_features, capacity), dtype=np.float32)
+        self._sums = np.zeros(capacity, dtype=np.float64)
+        n_cross_pairs = n_features // n_angle_bins
+        self._h_re = np.zeros((capacity, n_cross_pairs), dtype=np.float64)
+        self._h_im = np.zeros((capacity, n_cross_pairs), dtype=np.float64)
+        self.size = 0
+        if acchs is not None and len(acchs):
+            self.extend(0, acchs)
+
+    @property
+    def acchs(self) -> np.ndarray:
+        return self._acchs[:self.size]
+
+    def __len__(self) -> int:
+        return self.size
+
+    def features(self, acch: np.ndarray) -> np.ndarray:
+        return cross_color_part(acch, self.n_colors, self.n_angle_bins)
+
+    def match(self, acch: np.ndarray) -> tuple[int, float]:
+        """(id, distance) of the nearest stored ACCH; (-1, inf) when the codebook is empty."""
+        if self.size == 0:
+            return -1, float("inf")
+        f = self.features(acch)
+        idx = np.flatnonzero(f)
+        h = part_harmonics(f, self.n_angle_bins) if self.weight else np.zeros(0, np.complex128)
+        index, dist = _nearest(self._features_t, self._sums, self.size, idx,
+                               f[idx].astype(np.float32), float(f.sum(dtype=np.float64)),
+                               self._h_re, self._h_im, h.real.copy(), h.imag.copy(), self.weight)
+        return int(index), float(dist)
+
+    def set_rule(self, metric: str, threshold: float, budget: int) -> None:
+        """The matching rule; a replica adopts its learner's from every update."""
+        if metric not in METRICS:
+            raise ValueError(f"codebook metric must be one of {sorted(METRICS)}, got {metric!r}")
+        if int(budget) < 1:
+            raise ValueError(f"codebook budget must be at least 1 state, got {budget!r}")
+        self.metric, self.weight = metric, METRICS[metric]
+        self.threshold, self.budget = float(threshold), int(budget)
+
+    @property
+    def full(self) -> bool:
+        return self.size >= self.budget
+
+    def classify(self, acch: np.ndarray) -> tuple[int, int]:
+        """(state, nearest): state is the stored ACCH within the threshold (any distance once
+        full) or -1 for a new state; nearest is the closest stored one (-1 when empty)."""
+        index, dist = self.match(acch)
+        return (index if dist <= self.threshold or self.full else -1), index
+
+    def add(self, acch: np.ndarray) -> int:
+        if self.size == self._acchs.shape[0]:
+            capacity = 2 * self.size
+            self._acchs = np.concatenate([self._acchs, np.zeros_like(self._acchs)])
+            grown = np.zeros((self._features_t.shape[0], capacity), dtype=np.float32)
+            grown[:, :self.size] = self._features_t[:, :self.size]
+            self._features_t = grown
+            self._sums = np.concatenate([self._sums, np.zeros(self.size)])
+            self._h_re = np.concatenate([self._h_re, np.zeros_like(self._h_re)])
+            self._h_im = np.concatenate([self._h_im, np.zeros_like(self._h_im)])
+        f = self.features(acch)
+        self._acchs[self.size] = acch
+        self._features_t[:, self.size] = f
+        self._sums[self.size] = float(f.sum(dtype=np.float64))
+        h = part_harmonics(f, self.n_angle_bins)
+        self._h_re[self.size], self._h_im[self.size] = h.real, h.imag
+        self.size += 1
+        return self.size - 1
+
+    def lookup_or_add(self, acch: np.ndarray) -> tuple[int, int]:
+        """(id, nearest): the matching state and nearest = -1, or a new state made from this
+        ACCH and the id of the stored state nearest to it (-1 for the very first)."""
+        index, nearest = self.classify(acch)
+        if index >= 0:
+            return index, -1
+        return self.add(acch), nearest
+
+    @classmethod
+    def compile_search(cls, n_bins: int, metric: str = DEFAULT_STATE_METRIC) -> None:
+        """Compile (or load from numba's cache) the search kernel now, so the first real
+        lookup of a service does not pay for it."""
+        probe = cls(n_bins, metric)
+        probe.add(np.zeros(n_bins, np.float32))
+        probe.match(np.zeros(n_bins, np.float32))
+
+    def extend(self, first_id: int, acchs: np.ndarray) -> bool:
+        """Apply a broadcast delta (or full set). False when it does not follow on (a gap)."""
+        acchs = np.asarray(acchs, dtype=np.float32)
+        if first_id + acchs.shape[0] > self.budget:
+            raise ValueError(f"codebook rows up to {first_id + acchs.shape[0]} exceed the budget of {self.budget} states")
+        if acchs.ndim != 2 or acchs.shape[1] != self.n_bins:
+            raise ValueError(f"codebook rows must have {self.n_bins} bins, got shape {acchs.shape}")
+        if first_id > self.size:
+            return False
+        for row in acchs[self.size - first_id:]:
+            self.add(row)
+        return True

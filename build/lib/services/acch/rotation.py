@@ -1,0 +1,58 @@
+"""How far one view is turned against another, read from their ACCHs.
+
+An in-plane rotation of the image by delta moves every offset angle by delta, so in each
+colour pair's angular histogram h_p(phi) (phi folded into [0, 180)) it is a circular shift.
+The k-th circular harmonic ``c_p = sum_b h_p[b] exp(i k 2 pi (b + 1/2) / n)`` of a shifted
+histogram is turned by ``2 k delta``; pooled over the cross-colour pairs (weighted by their
+own strength, ``sum_p c_p(a) conj(c_p(b))``), the phase gives delta to a fraction of a bin
+though every single bin is 180/n deg wide. k = 1 is unambiguous over (-90, 90]; with 20 bins
+or more, k = 2 (ambiguous modulo 90 deg, about twice as precise) refines it.
+
+Measured on this scene at elevation 90, 36 bins, radius 12, with joint noise: the estimate is
+within 0.15 deg (median) of the true rotation up to 5 deg, and within 0.5 deg up to 20 deg;
+with the state's 10 bins it reads about 3.8 deg for 5 deg (k = 1 only, coarser binning).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+
+from .histogram import cross_color_part
+
+
+@functools.lru_cache(maxsize=16)
+def _phasors(n_angle_bins: int, k: int) -> np.ndarray:
+    return np.exp(1j * 2.0 * np.pi * k * (np.arange(n_angle_bins) + 0.5) / n_angle_bins)
+
+
+def part_harmonics(part: np.ndarray, n_angle_bins: int, k: int = 1) -> np.ndarray:
+    """The k-th angular harmonic of every pair of a cross-colour part (``cross_color_part``)."""
+    part = np.asarray(part).reshape(*np.shape(part)[:-1], -1, n_angle_bins).astype(np.float64)
+    return part @ _phasors(n_angle_bins, k)
+
+
+def harmonics(hist: np.ndarray, n_colors: int, n_angle_bins: int, k: int = 1) -> np.ndarray:
+    """The k-th angular harmonic of every cross-colour pair of an ACCH (complex, one per pair)."""
+    return part_harmonics(cross_color_part(hist, n_colors, n_angle_bins), n_angle_bins, k)
+
+
+def rotation_deg(a: np.ndarray, b: np.ndarray, n_colors: int, n_angle_bins: int) -> float:
+    """The rotation of view ``a`` against view ``b`` in degrees, in (-90, 90].
+
+    Only relative: 0 for a view and itself; the sign follows the image's angle convention."""
+    part_a = cross_color_part(a, n_colors, n_angle_bins)
+    part_b = cross_color_part(b, n_colors, n_angle_bins)
+
+    def phase_deg(k: int) -> float:
+        return math.degrees(np.angle(np.vdot(part_harmonics(part_b, n_angle_bins, k),
+                                             part_harmonics(part_a, n_angle_bins, k))))
+
+    coarse = phase_deg(1) / 2.0
+    if n_angle_bins < 20:
+        return coarse
+    fine = phase_deg(2) / 4.0
+    best = min((fine + 90.0 * m for m in (-2, -1, 0, 1, 2)), key=lambda f: abs(f - coarse))
+    return float((best + 90.0) % 180.0 - 90.0)

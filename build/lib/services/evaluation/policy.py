@@ -1,0 +1,49 @@
+"""The greedy controller of a trained codebook and Q-table: nearest stored ACCH, then argmax Q."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from services.learner import Trained, load_trained
+from services.sim_actor.actions import greedy_action, must_rise, turns_after
+
+
+class GreedyPolicy:
+    def __init__(self, trained: Trained):
+        self.trained = trained
+        self.codebook, self.q, self.meta = trained.codebook, np.asarray(trained.q), trained.meta
+
+    @classmethod
+    def load(cls, path: Path) -> "GreedyPolicy":
+        """From a checkpoint; ``services.learner.CheckpointError`` when it cannot be used."""
+        return cls(load_trained(path))
+
+    def state(self, acch: np.ndarray) -> int:
+        """The closest stored ACCH, however far (the paper's rule for acting)."""
+        return self.codebook.match(acch)[0]
+
+    def action(self, acch: np.ndarray, turns_in_place: int = 0, rise: bool = False) -> int:
+        """argmax Q of the nearest state over the allowed actions (actions.greedy_action)."""
+        return greedy_action(self.q[self.state(acch)], turns_in_place, rise)
+
+    def q_values(self, acch: np.ndarray) -> np.ndarray:
+        return self.q[self.state(acch)]
+
+
+def rollout(env, policy: GreedyPolicy, roll: float, seed: int) -> dict:
+    """One greedy episode from elevation 0, roll 0; its end as a dict (eval.json's rows)."""
+    obs, info = env.reset(seed=seed, options={"object_roll_deg": roll})
+    steps, turns = 0, 0
+    while True:
+        rise = must_rise(steps, env.max_steps, info["commanded_elevation_deg"])
+        action = policy.action(obs, turns, rise)
+        turns = turns_after(turns, action)
+        obs, _, terminated, truncated, info = env.step(action)
+        steps += 1
+        if terminated or truncated:
+            break
+    return {"object_roll_deg": roll, "final_roll_deg": info["gripper_roll_deg"],
+            "final_elevation_deg": info["gripper_elevation_deg"], "error_deg": info["roll_error_deg"],
+            "error_360_deg": info["roll_error_360_deg"], "outcome": info["outcome"], "steps": steps}

@@ -1,0 +1,176 @@
+"""``acch-servo eval``: the greedy controller over object rolls, in parallel workers.
+
+For each object roll, the arm starts at elevation 0 and roll 0 and follows the greedy policy
+until the episode terminates or is truncated; the achieved final roll and its errors are
+recorded. Writes ``DIR/eval.json``, ``DIR/roll_errors.png`` (paper Figs. 4 and 6) and
+``DIR/q_values_action3.png`` (paper Figs. 5 and 7).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from services.errors import UsageError
+from services.sim_actor.task import DEFAULT_JOINT_NOISE_DEG
+
+_worker = {}
+
+
+def parse_rolls(spec: str) -> list[float]:
+    """START:STOP:STEP (degrees, STOP excluded; fractions allowed), e.g. 0:360:1 or 0.5:360:1."""
+    parts = spec.split(":")
+    try:
+        if len(parts) != 3:
+            raise ValueError
+        start, stop, step = (float(p) for p in parts)
+    except ValueError:
+        raise UsageError(f"--rolls {spec!r} must be START:STOP:STEP in degrees, e.g. 0:360:1") from None
+    if not all(math.isfinite(v) for v in (start, stop, step)) or step <= 0 or stop <= start:
+        raise UsageError(f"--rolls {spec!r} needs STEP > 0 and STOP > START")
+    rolls = np.arange(start, stop - 1e-9, step)
+    if len(rolls) > 100_000:
+        raise UsageError(f"--rolls {spec!r} asks for {len(rolls)} episodes; at most 100000")
+    return [round(float(r), 6) for r in rolls]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", type=Path, required=True, help="a learner checkpoint (checkpoint.msgpack)")
+    parser.add_argument("--out", type=Path, required=True, help="folder for eval.json and the figures")
+    parser.add_argument("--rolls", default="0:360:1", help="object rolls START:STOP:STEP in deg (default 0:360:1)")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    parser.add_argument("--noise-deg", type=float, default=DEFAULT_JOINT_NOISE_DEG,
+                        help=f"joint noise sigma (default {DEFAULT_JOINT_NOISE_DEG})")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-figures", action="store_true", help="write eval.json only")
+
+
+def _init(checkpoint_path: str, noise_deg: float) -> None:
+    from services.sim_actor.env import AcchServoEnv
+
+    from .policy import GreedyPolicy
+
+    _worker["policy"] = GreedyPolicy.load(Path(checkpoint_path))
+    _worker["env"] = AcchServoEnv(joint_noise_deg=noise_deg)
+
+
+def _episode(job: tuple[int, float, int]) -> dict:
+    from .policy import rollout
+
+    index, roll, seed = job
+    return {"index": index, **rollout(_worker["env"], _worker["policy"], roll, seed)}
+
+
+def evaluate(checkpoint_path: Path, rolls: list[float], workers: int, noise_deg: float, seed: int,
+             progress=None) -> list[dict]:
+    jobs = [(i, r, int(np.random.SeedSequence([seed, i]).generate_state(1)[0])) for i, r in enumerate(rolls)]
+    results = []
+    ctx = mp.get_context("spawn")   # GL contexts do not survive fork
+    with ctx.Pool(workers, initializer=_init, initargs=(str(checkpoint_path), noise_deg)) as pool:
+        for result in pool.imap_unordered(_episode, jobs, chunksize=4):
+            results.append(result)
+            if progress:
+                progress(len(results), len(jobs))
+    return sorted(results, key=lambda r: r["index"])
+
+
+def summarise(results: list[dict]) -> dict:
+    errors = np.array([r["error_deg"] for r in results])
+    return {
+        "mean_error_deg": float(errors.mean()), "median_error_deg": float(np.median(errors)),
+        "p95_error_deg": float(np.percentile(errors, 95)), "max_error_deg": float(errors.max()),
+        "mean_error_360_deg": float(np.mean([r["error_360_deg"] for r in results])),
+        "success_rate": float(np.mean([r["outcome"] == "goal" for r in results])),
+        "reached_top_rate": float(np.mean([r["outcome"] in ("goal", "crash") for r in results])),
+        "mean_steps": float(np.mean([r["steps"] for r in results])),
+    }
+
+
+def check_palette(policy, env) -> None:
+    """Refuse a controller whose states were labelled with another palette than ``env``'s."""
+    recorded = policy.trained.palette
+    if recorded is not None and recorded != env.palette.digest:
+        raise UsageError(f"the checkpoint's states were labelled with palette {recorded}, this machine's "
+                         f"scene labels with {env.palette.digest} ({env.palette_path}): the ACCHs would not "
+                         "match; evaluate with the scene and palette it was trained on")
+
+
+def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:360:1", workers: int = 2,
+                        noise_deg: float = DEFAULT_JOINT_NOISE_DEG, seed: int = 0, figures: bool = True) -> dict:
+    """The whole evaluation (``acch-servo eval``, and the end of ``acch-servo train``): the greedy
+    controller over the rolls, ``OUT/eval.json`` and the figures; returns the report."""
+    from services.learner import CheckpointError
+    from services.sim_actor.env import AcchServoEnv
+
+    from .policy import GreedyPolicy
+
+    rolls = parse_rolls(rolls_spec)
+    if workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {workers}")
+    if not (math.isfinite(noise_deg) and noise_deg >= 0):
+        raise UsageError(f"--noise-deg must be a number >= 0, got {noise_deg}")
+    try:
+        policy = GreedyPolicy.load(checkpoint_path)   # fail here, not in every worker
+    except CheckpointError as exc:
+        raise UsageError(str(exc)) from None
+    env = AcchServoEnv(joint_noise_deg=noise_deg)
+    check_palette(policy, env)
+    env.close()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"--out {out} cannot be created: {exc.strerror}") from None
+    tty = sys.stderr.isatty()
+    started = time.time()
+
+    def progress(done: int, total: int) -> None:
+        if tty or done == total or done % max(1, total // 10) == 0:
+            width = 30
+            bar = "#" * (width * done // total)
+            rate = done / max(time.time() - started, 1e-9)
+            print(f"\reval [{bar:<{width}}] {done}/{total} rolls, {rate:.1f}/s", end="" if tty else "\n",
+                  file=sys.stderr, flush=True)
+    results = evaluate(checkpoint_path, rolls, workers, noise_deg, seed, progress)
+    if tty:
+        print(file=sys.stderr)
+    report = {**summarise(results),
+              "config": {"rolls": rolls_spec, "workers": workers, "noise_deg": noise_deg,
+                         "seed": seed, "max_steps": env.max_steps, "palette": env.palette.digest},
+              "checkpoint": {"path": str(checkpoint_path), "version": policy.meta.get("version"),
+                             "n_states": int(len(policy.q)), "settings": policy.meta.get("settings"),
+                             "counters": policy.meta.get("counters"), "palette": policy.trained.palette,
+                             "step_cost": policy.meta.get("step_cost")},
+              "wall_time_s": time.time() - started,
+              "per_roll": [{k: r[k] for k in ("object_roll_deg", "final_roll_deg", "error_deg",
+                                              "error_360_deg", "outcome", "steps")} for r in results]}
+    (out / "eval.json").write_text(json.dumps(report, indent=1))
+    report["figures"] = []
+    if figures:
+        from . import plots
+        report["figures"] = [plots.roll_errors(results, report["mean_error_deg"], out / "roll_errors.png"),
+                             plots.q_values_action3(policy, out / "q_values_action3.png")]
+    return report
+
+
+def summary_line(report: dict, out: Path) -> str:
+    """The paper-style result in one line."""
+    return (f"eval: {len(report['per_roll'])} rolls, mean grasp error {report['mean_error_deg']:.2f} deg "
+            f"(median {report['median_error_deg']:.2f}, p95 {report['p95_error_deg']:.2f}, "
+            f"max {report['max_error_deg']:.2f}), mean error mod 360 {report['mean_error_360_deg']:.2f} deg, "
+            f"success {report['success_rate']:.0%}, reached the top {report['reached_top_rate']:.0%}, "
+            f"mean steps {report['mean_steps']:.1f}; wrote {out / 'eval.json'}"
+            + (f" and {', '.join(str(f.name) for f in report['figures'])}" if report["figures"] else ""))
+
+
+def run(args: argparse.Namespace) -> int:
+    report = evaluate_checkpoint(args.checkpoint, args.out, args.rolls, args.workers, args.noise_deg, args.seed,
+                                 not args.no_figures)
+    print(summary_line(report, args.out))
+    return 0

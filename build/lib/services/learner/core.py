@@ -1,0 +1,264 @@
+"""Tabular Q-learning and Monte-Carlo control over the codebook's states (paper section 5).
+
+No networking here: the service (``service.py``) feeds ``apply`` with decoded batches, and tests
+feed it directly. ``apply`` does the bookkeeping (per-actor sequence order, checks that refuse a
+batch before anything changes, new states); the learning rules are three short functions:
+
+Q-learning (5.2.2), ``_q_learning``:
+    Q(s,a) <- Q(s,a) + alpha * [r + gamma * max_a' Q(s',a') - Q(s,a)]
+    no bootstrap when the episode terminated (goal or crash), bootstrap when it was truncated.
+
+Monte Carlo (5.2.1), every visit, from complete episodes, ``_mc_update``:
+    G_t = r_t + gamma * G_{t+1};  N(s,a) += 1;  Q(s,a) <- Q(s,a) + (G_t - Q(s,a)) / N(s,a)
+
+Dyna-Q (ours, the default of ``acch-servo train``): the Q-learning update, plus a learned
+tabular model of every transition seen (``model.py``) whose expected backups are swept over all
+(s, a) before each broadcast (``plan``).
+
+The rewards are the environment's own (``AcchServoEnv``), step cost included: the learner adds
+nothing. Every batch names the palette its ACCHs were labelled with and the task's step cost;
+the first batch sets both, and a batch with others is refused (mixing them would mix states
+or returns).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from protocol.messages import (MAX_ACTORS, MAX_SEQ_JUMP, N_ACTIONS, LearnerCounters, ProtocolError,
+                               TransitionBatch)
+from services.acch import DEFAULT_STATE_BUDGET, DEFAULT_STATE_METRIC, DEFAULT_STATE_THRESHOLD, Codebook
+from services.acch.codebook import METRICS
+
+from .model import TransitionModel
+
+
+class LearnerSettings(BaseModel):
+    """The learning rule's settings (written into every checkpoint)."""
+    model_config = ConfigDict(extra="forbid")
+    algo: Literal["dyna", "q", "mc"] = Field("dyna", description="dyna: Q-learning plus planning on a "
+                                             "learned model; q: Q-learning, mc: Monte Carlo (the paper's)")
+    alpha: float = Field(0.2, gt=0, le=1, description="Q-learning step size")
+    gamma: float = Field(0.98, gt=0, le=1, description="discount")
+    q_init_scale: float = Field(0.01, ge=0, le=1, description="Q starts uniform in [-scale, scale]")
+    inherit_q: bool | None = Field(None, description="a new state starts from its nearest state's "
+                                   "Q-values; default on for dyna, off (the paper) otherwise")
+    seed: int = Field(0, ge=0, lt=2**63, description="seed of the Q initialisation")
+    state_metric: Literal[tuple(METRICS)] = Field(DEFAULT_STATE_METRIC, description="codebook metric")
+    state_threshold: float = Field(DEFAULT_STATE_THRESHOLD, gt=0, description="distance beyond which an "
+                                   "ACCH becomes a new state")
+    state_budget: int = Field(DEFAULT_STATE_BUDGET, ge=1, le=1_000_000, description="most states; past "
+                              "it every ACCH is matched to its nearest state")
+    plan_sweeps: int = Field(50, ge=0, description="dyna: most model sweeps per planning round")
+    plan_tol: float = Field(1e-4, gt=0, description="dyna: stop sweeping when no Q moves more")
+    n_bins: int = Field(2100, ge=1)
+
+    @property
+    def inherits_q(self) -> bool:
+        return self.inherit_q if self.inherit_q is not None else self.algo == "dyna"
+
+
+class TabularLearner:
+    def __init__(self, settings: LearnerSettings):
+        self.settings = settings
+        self.codebook = Codebook(settings.n_bins, settings.state_metric, settings.state_threshold,
+                                 budget=settings.state_budget)
+        self._q = np.zeros((64, N_ACTIONS), dtype=np.float64)        # grown by doubling
+        self._visits = np.zeros((64, N_ACTIONS), dtype=np.int64)
+        self.model = TransitionModel() if settings.algo == "dyna" else None
+        self.rng = np.random.default_rng(settings.seed)
+        self.counters = LearnerCounters()
+        self.expected_seq: dict[str, tuple[str, int]] = {}  # actor -> (incarnation, next seq)
+        self.palette: str | None = None      # what the first batch named (None: no batch yet)
+        self.step_cost: float | None = None
+        self._episodes: dict[str, tuple[int, list]] = {}     # MC: actor -> (episode id, rows)
+        self.changed = False
+
+    # -- states ---------------------------------------------------------------------------
+    @property
+    def n_states(self) -> int:
+        return self.codebook.size
+
+    @property
+    def q(self) -> np.ndarray:
+        return self._q[:self.codebook.size]
+
+    @property
+    def visits(self) -> np.ndarray:
+        return self._visits[:self.codebook.size]
+
+    def _add_state(self, acch: np.ndarray) -> int:
+        """The state of a new ACCH: a match, or a new state.
+
+        With ``inherit_q`` a new state starts from the Q-values of its nearest stored state (it
+        lies just past the threshold, so that is the best guess there is), plus the small random
+        initialisation; otherwise (and for the very first state) from the initialisation alone."""
+        size_before = self.codebook.size
+        state, nearest = self.codebook.lookup_or_add(acch)
+        if self.codebook.size > size_before:
+            if state >= self._q.shape[0]:
+                grow = self._q.shape[0]
+                self._q = np.vstack([self._q, np.zeros((grow, N_ACTIONS))])
+                self._visits = np.vstack([self._visits, np.zeros((grow, N_ACTIONS), np.int64)])
+            scale = self.settings.q_init_scale
+            prior = self._q[nearest] if nearest >= 0 and self.settings.inherits_q else 0.0
+            self._q[state] = prior + self.rng.uniform(-scale, scale, N_ACTIONS)
+        return state
+
+    # -- batches: bookkeeping -------------------------------------------------------------
+    def apply(self, batch: TransitionBatch) -> int:
+        """Apply one actor's batch in sequence order; returns how many rows were applied.
+
+        Raises ProtocolError for a batch it refuses; a refused batch changes nothing but the
+        rejection count (the caller counts it: ``counters.rejected``)."""
+        skip, expected = self._admit(batch)
+        n = len(batch)
+        if skip == n:
+            self.counters.duplicates += skip
+            return 0
+        actor = batch.actor_id
+        known = self.expected_seq.get(actor)
+        if known is not None and known[0] != batch.incarnation:
+            self.drop_actor_episode(actor)   # the actor restarted: its old episode never ends
+        self.palette, self.step_cost = batch.palette, batch.step_cost
+        new_ids: dict[int, int] = {}
+        states = self._resolve(batch, batch.state[skip:], new_ids)
+        next_states = self._resolve(batch, batch.next_state[skip:], new_ids)
+        rows = slice(skip, n)
+        self.learn(actor, batch.episode_id[rows], states, batch.action[rows].astype(np.int64),
+                   batch.reward[rows].astype(np.float64), next_states,
+                   batch.terminated[rows].astype(bool), batch.truncated[rows].astype(bool))
+        applied = n - skip
+        counters = self.counters
+        counters.gaps += max(0, batch.first_seq - expected)
+        counters.duplicates += skip
+        counters.transitions_applied += applied
+        counters.applied_per_actor[actor] = counters.applied_per_actor.get(actor, 0) + applied
+        self.expected_seq[actor] = (batch.incarnation, batch.first_seq + n)
+        self.changed = True
+        return applied
+
+    def _admit(self, batch: TransitionBatch) -> tuple[int, int]:
+        """Check a batch before anything changes: (leading rows already applied, the sequence
+        number expected next from this actor)."""
+        if batch.new_acchs.shape[0] and batch.new_acchs.shape[1] != self.codebook.n_bins:
+            raise ProtocolError("bins", f"ACCHs of {batch.new_acchs.shape[1]} bins, expected {self.codebook.n_bins}")
+        if self.palette is not None and batch.palette != self.palette:
+            raise ProtocolError("palette_mismatch", f"ACCHs labelled with palette {batch.palette!r}, "
+                                f"this learner's are {self.palette!r}")
+        if self.step_cost is not None and batch.step_cost != self.step_cost:
+            raise ProtocolError("task_mismatch", f"rewards with step cost {batch.step_cost}, "
+                                f"this learner's have {self.step_cost}")
+        known = self.expected_seq.get(batch.actor_id)
+        if known is None and len(self.expected_seq) >= MAX_ACTORS:
+            raise ProtocolError("too_many_actors", f"this learner keeps {MAX_ACTORS} actors apart already")
+        expected = known[1] if known is not None and known[0] == batch.incarnation else 0
+        if batch.first_seq - expected > MAX_SEQ_JUMP:
+            raise ProtocolError("seq_jump", f"sequence number {batch.first_seq} is {batch.first_seq - expected} "
+                                f"past the expected {expected}")
+        skip = min(len(batch), max(0, expected - batch.first_seq))
+        for refs in (batch.state[skip:], batch.next_state[skip:]):
+            if refs.size and int(refs.max()) >= self.codebook.size:
+                raise ProtocolError("state_out_of_range", f"state id {int(refs.max())} >= {self.codebook.size} states")
+        return skip, expected
+
+    def _resolve(self, batch: TransitionBatch, refs: np.ndarray, new_ids: dict) -> np.ndarray:
+        """State ids of a batch's references: ids as they are, new ACCHs matched or added."""
+        out = np.empty(refs.shape[0], dtype=np.int64)
+        for i, ref in enumerate(refs.tolist()):
+            if ref < 0 and ref not in new_ids:
+                new_ids[ref] = self._add_state(batch.new_acchs[-ref - 1])
+            out[i] = ref if ref >= 0 else new_ids[ref]
+        return out
+
+    # -- the learning rules ---------------------------------------------------------------
+    def learn(self, actor, episode_ids, states, actions, rewards, next_states, terminated, truncated) -> None:
+        """One actor's consecutive transitions, through the configured rule."""
+        if self.settings.algo == "mc":
+            self._monte_carlo(actor, episode_ids, states, actions, rewards, terminated | truncated)
+            return
+        self._q_learning(states, actions, rewards, next_states, terminated)
+        if self.model is not None:
+            self.model.add(states, actions, rewards, next_states, terminated)
+
+    def _q_learning(self, states, actions, rewards, next_states, terminated) -> None:
+        q, visits, alpha, gamma = self._q, self._visits, self.settings.alpha, self.settings.gamma
+        for s, a, r, s2, done in zip(states, actions, rewards, next_states, terminated):
+            target = r if done else r + gamma * q[s2].max()   # no bootstrap on termination
+            q[s, a] += alpha * (target - q[s, a])
+            visits[s, a] += 1
+
+    def _monte_carlo(self, actor, episode_ids, states, actions, rewards, ended) -> None:
+        for e, s, a, r, end in zip(episode_ids.tolist(), states, actions, rewards, ended):
+            current = self._episodes.get(actor)
+            if current is None or current[0] != e:
+                if current is not None and current[1]:
+                    self.counters.episodes_dropped += 1   # the actor moved on without ending it
+                current = (e, [])
+                self._episodes[actor] = current
+            current[1].append((s, a, r))
+            if end:
+                self._mc_update(current[1])
+                del self._episodes[actor]
+
+    def _mc_update(self, episode: list) -> None:
+        g, gamma, q, visits = 0.0, self.settings.gamma, self._q, self._visits
+        for s, a, r in reversed(episode):          # every visit
+            g = r + gamma * g
+            visits[s, a] += 1
+            q[s, a] += (g - q[s, a]) / visits[s, a]
+
+    def plan(self) -> int:
+        """Dyna: sweep the model's backups over Q (a no-op for q and mc); returns the sweeps run."""
+        if self.model is None or not self.changed:
+            return 0
+        sweeps, _ = self.model.plan(self._q, self._visits, self.settings.gamma,
+                                    self.settings.plan_sweeps, self.settings.plan_tol)
+        return sweeps
+
+    def drop_actor_episode(self, actor: str) -> None:
+        """An actor left: its unfinished Monte-Carlo episode can never end."""
+        current = self._episodes.pop(actor, None)
+        if current is not None and current[1]:
+            self.counters.episodes_dropped += 1
+
+    # -- state: what a checkpoint holds ---------------------------------------------------
+    def state_dict(self) -> tuple[dict[str, np.ndarray], dict]:
+        """(arrays, meta): everything needed to continue, for ``load_state_dict``."""
+        arrays = {"codebook": self.codebook.acchs.copy(), "q": self.q.copy(),   # float64: resume exactly
+                  "visits": self.visits.copy()}
+        if self.model is not None:
+            arrays.update(self.model.arrays())
+        meta = {"settings": self.settings.model_dump(), "counters": self.counters.model_dump(),
+                "expected_seq": {a: list(v) for a, v in self.expected_seq.items()},
+                "palette": self.palette, "step_cost": self.step_cost}
+        return arrays, meta
+
+    def load_state_dict(self, arrays: dict[str, np.ndarray], meta: dict) -> None:
+        """Continue from ``state_dict``'s output; raises ValueError when it does not fit."""
+        if meta["settings"].get("algo") != self.settings.algo:
+            raise ValueError(f"it was trained with --algo {meta['settings'].get('algo')}, not {self.settings.algo}")
+        codebook = np.asarray(arrays["codebook"], np.float32)
+        n = codebook.shape[0]
+        q, visits = arrays["q"], arrays["visits"]
+        if q.shape != (n, N_ACTIONS) or visits.shape != (n, N_ACTIONS):
+            raise ValueError(f"Q {q.shape} and visits {visits.shape} must both be ({n}, {N_ACTIONS})")
+        self.codebook = Codebook(self.settings.n_bins, self.settings.state_metric, self.settings.state_threshold,
+                                 budget=self.settings.state_budget)
+        self.codebook.extend(0, codebook)
+        self._q = np.zeros((max(64, 2 * n), N_ACTIONS), np.float64)
+        self._visits = np.zeros_like(self._q, dtype=np.int64)
+        self._q[:n], self._visits[:n] = q, visits
+        if self.model is not None:
+            self.model.load(arrays)
+        self.counters = LearnerCounters.model_validate(meta["counters"])
+        self.expected_seq = {a: (str(inc), int(seq)) for a, (inc, seq) in meta["expected_seq"].items()}
+        palette = meta.get("palette")   # a string since the actors report it (older checkpoints: a map)
+        self.palette = palette if isinstance(palette, str) else None
+        self.step_cost = meta.get("step_cost")
+        self.rng = np.random.default_rng([self.settings.seed, int(meta.get("version", 0))])
+        self._episodes = {}
+        self.changed = True

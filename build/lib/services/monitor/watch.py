@@ -1,0 +1,85 @@
+"""``acch-servo watch``: the live status of a running system, from any machine that reaches it.
+
+Subscribes to ``acchservo/<run>/monitor/status`` and redraws a small terminal view on every
+status (twice a second); ``--once`` prints the first status and exits. Ctrl-C to leave.
+"""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import sys
+import time
+
+from protocol import keys
+from protocol.messages import MonitorStatus, ProtocolError, decode
+from services.errors import UsageError
+from services.session import add_session_arguments, open_session
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--once", action="store_true", help="print one status and exit")
+    parser.add_argument("--timeout", type=float, default=30.0,
+                        help="give up after this many seconds without a status (default 30)")
+    add_session_arguments(parser)
+
+
+def render(status: MonitorStatus) -> str:
+    pct = lambda v: "-" if v is None else f"{v:.0%}"  # noqa: E731
+    deg = lambda v: "-" if v is None else f"{v:.2f} deg"  # noqa: E731
+    lag = status.policy_lag
+    lines = [
+        f"run {status.run_id}   {time.strftime('%H:%M:%S', time.localtime(status.wall_time))}"
+        f"   {'CONVERGED' if status.converged else 'training'}",
+        f"episodes {status.episodes}   success {pct(status.success_rate)}   mean grasp error "
+        f"{deg(status.mean_roll_error_deg)}   (last {status.window})",
+        f"states {status.n_states}   Q version {status.q_version}   max |dQ| "
+        f"{'-' if status.max_abs_dq is None else f'{status.max_abs_dq:.4f}'}   transitions applied "
+        f"{status.transitions_applied}",
+        f"env steps/s {status.env_steps_per_s:.0f}   episodes/s {status.episodes_per_s:.2f}   policy lag "
+        + (f"p50 {lag['p50']:.0f} p99 {lag['p99']:.0f} max {lag['max']:.0f} versions" if lag else "-"),
+        f"actors alive: {', '.join(status.actors_alive) or 'none'}",
+        *(f"STOPPED {service}: {sentence}" for service, sentence in status.errors.items()),
+    ]
+    for actor, figures in sorted(status.per_actor.items()):
+        lines.append(f"  actor {actor}: {figures['episodes']:.0f} episodes, "
+                     f"{figures['env_steps_per_s']:.0f} steps/s, {figures['episodes_per_s']:.2f} episodes/s")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    if not args.timeout > 0:
+        raise UsageError(f"--timeout must be > 0, got {args.timeout}")
+    inbox: queue.Queue = queue.Queue(maxsize=100)
+
+    def on_status(sample) -> None:
+        try:
+            inbox.put_nowait(sample.payload.to_bytes())
+        except queue.Full:
+            pass
+    tty = sys.stdout.isatty() and not args.once
+    with open_session(args, "watch") as session:
+        sub = session.declare_subscriber(keys.monitor_status(args.run_id), on_status)
+        try:
+            last = time.time()
+            while True:
+                try:
+                    payload = inbox.get(timeout=0.5)
+                except queue.Empty:
+                    if time.time() - last > args.timeout:
+                        raise UsageError(f"no status on {keys.monitor_status(args.run_id)} for "
+                                         f"{args.timeout:g} s; is a monitor running with --run-id {args.run_id}?")
+                    continue
+                try:
+                    status = decode(payload, MonitorStatus, run_id=args.run_id)
+                except ProtocolError:
+                    continue
+                last = time.time()
+                text = render(status)
+                print(("\033[H\033[2J" + text) if tty else text + "\n", flush=True)
+                if args.once:
+                    return 0
+        except KeyboardInterrupt:
+            return 0
+        finally:
+            sub.undeclare()

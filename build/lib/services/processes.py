@@ -1,0 +1,93 @@
+"""Starting and stopping services as separate processes (train, tests and benchmarks share it)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def port_open(endpoint: str) -> bool:
+    """Whether something accepts TCP connections at a tcp/HOST:PORT endpoint."""
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    with socket.socket() as sock:
+        return sock.connect_ex((host.strip("[]"), int(port))) == 0
+
+
+def wait_for(condition, timeout: float = 30.0, interval: float = 0.05, message: str = "condition"):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(interval)
+    raise TimeoutError(f"timed out after {timeout:g} s waiting for {message}")
+
+
+def start(argv: list[str], log_path: Path | None = None) -> subprocess.Popen:
+    """``acch-servo ARGV`` in its own process (and session, so a terminal's Ctrl-C reaches the
+    parent only, which stops the children in order)."""
+    log = open(log_path, "w") if log_path else subprocess.DEVNULL
+    try:
+        return subprocess.Popen([sys.executable, "-m", "services.cli", *map(str, argv)],
+                                stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                                env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    finally:
+        if log_path:
+            log.close()
+
+
+def stop(proc: subprocess.Popen, timeout: float = 30.0) -> int:
+    """SIGTERM, then SIGKILL after ``timeout``; returns the exit code."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
+
+
+@contextmanager
+def running(argv: list[str], log_path: Path | None = None):
+    proc = start(argv, log_path)
+    try:
+        yield proc
+    finally:
+        stop(proc)
+
+
+@contextmanager
+def router(endpoint: str, log_path: Path | None = None):
+    """A router on ``endpoint``, up and listening inside the block."""
+    with running(["router", "-l", endpoint], log_path) as proc:
+        wait_for(lambda: port_open(endpoint) or proc.poll() is not None, 15, message=f"router on {endpoint}")
+        if proc.poll() is not None:
+            raise RuntimeError(f"the router on {endpoint} exited at start-up")
+        yield proc
+
+
+def zenoh_client(endpoint: str):
+    """A plain zenoh client session (not the project's flags), for tests and benchmarks."""
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(conf)

@@ -1,0 +1,40 @@
+"""``acch-servo router``: zenoh's own router, run from Python (no zenohd needed).
+
+Listens on ``tcp/127.0.0.1:7447`` unless ``-l`` says otherwise; runs until SIGTERM/SIGINT.
+"""
+
+from __future__ import annotations
+
+import argparse
+import threading
+from pathlib import Path
+
+from services.errors import UsageError
+from services.lifecycle import stop_on_signals
+from services.session import add_session_arguments, open_session
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--access-control", type=Path, default=None, metavar="FILE",
+                        help="a zenoh access_control block (JSON5), e.g. deploy/zenoh/access-control.json5: "
+                             "which user may publish on which keys")
+    add_session_arguments(parser, default_mode="router")
+
+
+def run(args: argparse.Namespace) -> int:
+    stop = threading.Event()
+    stop_on_signals(stop.set)
+    args.mode = args.mode or "router"
+    extra = {}
+    if args.access_control is not None:
+        if not args.access_control.is_file():
+            raise UsageError(f"--access-control {args.access_control} does not exist")
+        extra["access_control"] = args.access_control.read_text()
+    with open_session(args, "router", extra) as session:
+        endpoints = ", ".join(args.listen) if args.listen else \
+            (f"the endpoints of {args.config}" if args.config else "tcp/127.0.0.1:7447")
+        print(f"router: listening on {endpoints} (zenoh id {session.zid()})", flush=True)
+        while not stop.wait(0.5):
+            pass
+    print("router: stopped", flush=True)
+    return 0

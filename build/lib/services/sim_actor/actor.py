@@ -1,0 +1,253 @@
+"""``acch-servo actor``: a simulation actor, a thin loop around ``AcchServoEnv``.
+
+Acts epsilon-greedily from its replica of the learner's codebook and Q-table (``replica.py``:
+snapshot queries at start, then the broadcasts), publishes every transition (``batches.py``:
+batched, flushed within 50 ms) and an episode summary, and takes its share of the object rolls
+(``shard.py``). Exploration: epsilon falls linearly from ``--epsilon-start`` to
+``--epsilon-end`` over ``--epsilon-episodes`` of this actor's episodes, then stays.
+
+Before its second episode an actor waits until it holds a table the learner made after it
+joined (one that learned from its first episode, or from another actor's): an actor never runs
+its whole budget on the table it started with, however slow the learner is to answer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+import uuid
+import zlib
+
+import numpy as np
+
+from protocol import keys
+from protocol.messages import N_ACTIONS, EpisodeSummary, encode
+from services.acch import Codebook
+from services.lifecycle import stop_on_signals
+from services.session import Inbox, open_session, put, query_payloads, zenoh_encoding
+
+from .actions import greedy_action, must_rise, turns_after
+from .batches import BatchBuilder
+from .config import ActorConfig, add_arguments, config_from_args  # noqa: F401 (the CLI's entry points)
+from .replica import Replica
+from .shard import Shard
+from .task import Rewards
+
+LEARNING_WAIT_S = 30.0   # the longest an actor waits for a table that learned from anything
+FETCH_INTERVAL_S = 0.5   # the most often an actor that is out of step asks for the full snapshots
+
+
+class Actor:
+    def __init__(self, config: ActorConfig, run_id: str, env=None):
+        from .env import AcchServoEnv
+
+        self.config = config
+        self.run_id = run_id
+        self.env = env or AcchServoEnv(joint_noise_deg=config.joint_noise_deg,
+                                       rewards=Rewards(step_cost=config.step_cost))
+        self.shard = Shard(config.actor_id, config.actor_index, config.n_actors)
+        stream = config.actor_index if config.actor_index is not None else zlib.crc32(config.actor_id.encode())
+        self.rng = np.random.default_rng([config.seed, stream])
+        self.replica = Replica(run_id, self.env.observation_space.shape[0])
+        self.batches = BatchBuilder(run_id, config.actor_id, uuid.uuid4().hex[:12],
+                                    self.env.palette.digest, self.env.rewards.step_cost)
+        self.transitions_sent = 0
+        self.episodes_done = 0
+        self.stop_requested = False
+        self.publish = None   # set by run(): callable(batch bytes)
+        Codebook.compile_search(self.replica.codebook.n_bins)   # now, not in the first step
+
+    # -- the loop -------------------------------------------------------------------------
+    def choose(self, state: int, epsilon: float, turns_in_place: int = 0, rise: bool = False) -> int:
+        """Epsilon-greedy on the Q-values of ``state`` (for a new state: of its nearest one);
+        the greedy choice follows the controller's rules (actions.greedy_action)."""
+        q = self.replica.q_values(state)
+        if q is None or self.rng.random() < epsilon:
+            return int(self.rng.integers(N_ACTIONS))
+        return greedy_action(q, turns_in_place, rise)
+
+    def flush(self) -> None:
+        batch = self.batches.take()
+        if batch is not None:
+            self.publish(encode(batch))
+            self.transitions_sent += len(batch)
+
+    def episode(self, episode_id: int, object_roll: float, poll) -> EpisodeSummary | None:
+        """One episode; None when a stop cut it short (its transitions are still sent)."""
+        env, replica, batches = self.env, self.replica, self.batches
+        epsilon = self.config.epsilon(episode_id)
+        obs, info = env.reset(seed=int(self.rng.integers(2**31)), options={"object_roll_deg": object_roll})
+        state, nearest = replica.state_id(obs)
+        looked_up_at = replica.codebook.size   # the codebook size that lookup searched
+        total, t0, steps = 0.0, time.perf_counter(), 0
+        terminated = truncated = False
+        turns = 0
+        while not (terminated or truncated) and not self.stop_requested:
+            poll()
+            if state < 0 and replica.codebook.size > looked_up_at:
+                state, nearest = replica.state_id(obs)    # the learner added states meanwhile
+            rise = must_rise(steps, env.max_steps, info["commanded_elevation_deg"])
+            action = self.choose(state if state >= 0 else nearest, epsilon, turns, rise)
+            turns = turns_after(turns, action)
+            version = replica.version
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            next_state, next_nearest = replica.state_id(next_obs)
+            looked_up_at = replica.codebook.size
+            batches.add(episode_id, steps, batches.ref(state, obs), action, reward,
+                        batches.ref(next_state, next_obs), terminated, truncated, version)
+            obs, state, nearest = next_obs, next_state, next_nearest
+            total += reward
+            steps += 1
+            if batches.due(self.config.batch_size):
+                self.flush()
+        self.flush()
+        if not (terminated or truncated):
+            return None
+        elapsed = time.perf_counter() - t0
+        return EpisodeSummary(
+            run_id=self.run_id, actor_id=self.config.actor_id, episode_id=episode_id,
+            object_roll_deg=info["object_roll_deg"], final_roll_deg=info["gripper_roll_deg"],
+            roll_error_deg=info["roll_error_deg"], roll_error_360_deg=info["roll_error_360_deg"],
+            outcome=info["outcome"], steps=steps, episode_return=total,
+            policy_version=replica.version, epsilon=epsilon, transitions_sent=self.transitions_sent,
+            env_steps_per_s=steps / elapsed if elapsed > 0 else 0.0, wall_time=time.time(),
+            rejected=dict(self.replica.rejected), received_bytes=self.replica.received_bytes)
+
+    def run(self, session) -> None:
+        import zenoh
+
+        run, cfg, replica = self.run_id, self.config, self.replica
+        inbox = Inbox()
+        reliable = dict(congestion_control=zenoh.CongestionControl.BLOCK,
+                        reliability=zenoh.Reliability.RELIABLE)
+        pub_transitions = session.declare_publisher(keys.transitions(run, cfg.actor_id), **reliable)
+        pub_episodes = session.declare_publisher(keys.episodes(run, cfg.actor_id), **reliable)
+        replica.live_learners = set()   # from now on, updates from a live learner only
+        subs = [session.declare_subscriber(keys.codebook(run), inbox.callback("codebook", drop_when_full=True)),
+                session.declare_subscriber(keys.qtable(run), inbox.callback("qtable", drop_when_full=True)),
+                session.liveliness().declare_subscriber(keys.alive_role(run, "learner"),
+                                                        inbox.callback("learner_alive"), history=True)]
+        token = session.liveliness().declare_token(keys.alive(run, "actor", cfg.actor_id))
+        transitions_encoding = zenoh_encoding("transitions")
+        self.publish = lambda payload: pub_transitions.put(payload, encoding=transitions_encoding)
+        handlers = {"codebook": lambda item: replica.on_codebook(item.payload),
+                    "qtable": lambda item: replica.on_qtable(item.payload),
+                    "learner_alive": lambda item: replica.on_learner_alive(item.key, item.kind)}
+
+        last_fetch = [0.0]
+
+        def poll(timeout: float = 0.0) -> None:
+            inbox.dispatch(handlers, timeout)
+            if not replica.in_step and time.monotonic() - last_fetch[0] >= FETCH_INTERVAL_S:
+                last_fetch[0] = time.monotonic()
+                self._fetch_snapshots(session)   # a gap, a late join or a new learner
+
+        try:
+            if not self._wait_for_learner(session):
+                return
+            started = time.perf_counter()
+            if self._fetch_snapshots(session):
+                print(f"actor {cfg.actor_id}: in step with the learner: {replica.codebook.size} states, "
+                      f"Q version {replica.version}, in {time.perf_counter() - started:.2f} s", flush=True)
+            else:
+                print(f"actor {cfg.actor_id}: not in step with the learner after asking "
+                      f"({replica.codebook.size} of {replica.codebook_total} states); going on", flush=True)
+            joined = (replica.learner_incarnation, replica.version)
+            episode_id = 0
+            while not self.stop_requested and (cfg.episodes is None or episode_id < cfg.episodes):
+                self._refresh_shard(session)
+                rolls = self.shard.rolls()
+                order = self.rng.permutation(len(rolls))
+                for i in order:
+                    if self.stop_requested or (cfg.episodes is not None and episode_id >= cfg.episodes):
+                        break
+                    if i != order[0] and self._refresh_shard(session):
+                        break   # replicas came or went: start a pass over the new share
+                    if episode_id == 1:
+                        self._wait_for_learning(poll, joined)
+                    summary = self.episode(episode_id, float(rolls[i]), poll)
+                    if summary is None:
+                        break
+                    put(pub_episodes, summary)
+                    self.episodes_done += 1
+                    episode_id += 1
+        finally:
+            self.flush()
+            inbox.close()
+            for entity in (*subs, token):
+                entity.undeclare()
+
+    def _refresh_shard(self, session) -> bool:
+        changed = self.shard.refresh(session, self.run_id)
+        if changed:
+            print(f"actor {self.config.actor_id}: now actor {self.shard.index} of {self.shard.count}, "
+                  f"{len(self.shard.rolls())} object rolls", flush=True)
+        return changed
+
+    def _live_learners(self, session) -> set[str]:
+        """The incarnations of the run's live learners (their liveliness tokens)."""
+        found = set()
+        for reply in session.liveliness().get(keys.alive_role(self.run_id, "learner"), timeout=1.0):
+            parsed = keys.parse_alive(reply.ok.key_expr) if reply.ok is not None else None
+            if parsed is not None:
+                found.add(parsed[1])
+        return found
+
+    def _wait_for_learner(self, session) -> bool:
+        """Publish nothing until a learner is there to apply it (its liveliness token)."""
+        waited = time.time()
+        while not self.stop_requested:
+            live = self._live_learners(session)
+            if live:
+                self.replica.live_learners |= live
+                return True
+            if time.time() - waited > 5.0:
+                print(f"actor {self.config.actor_id}: waiting for a learner on run {self.run_id}", flush=True)
+                waited = time.time()
+            time.sleep(0.1)
+        return False
+
+    def _wait_for_learning(self, poll, joined: tuple) -> None:
+        """Wait until the replica holds a table the learner made after this actor joined."""
+        replica, started = self.replica, time.time()
+        while (replica.learner_incarnation, replica.version) == joined and not self.stop_requested:
+            poll(0.05)
+            if time.time() - started > LEARNING_WAIT_S:
+                print(f"actor {self.config.actor_id}: no new Q-table {LEARNING_WAIT_S:g} s after the first "
+                      f"episode (is the learner refusing this actor's batches? see its status); going on",
+                      flush=True)
+                return
+
+    def _fetch_snapshots(self, session, attempts: int = 3) -> bool:
+        """Late joiner, or behind: ask the learner's queryables for the full codebook (in chunks),
+        then the full Q-table (in parts); True when the replica is in step with the learner."""
+        replica = self.replica
+        replica.live_learners |= self._live_learners(session)
+        for key, handler, missing in ((keys.codebook(self.run_id), replica.on_codebook, lambda: replica.needs_codebook),
+                                      (keys.qtable(self.run_id), replica.on_qtable, lambda: replica.needs_qtable)):
+            for _ in range(attempts):
+                for payload in query_payloads(session, key, self.config.snapshot_timeout_s):
+                    handler(payload)
+                if not missing() or self.stop_requested:
+                    break
+        return replica.in_step
+
+
+def run(args: argparse.Namespace) -> int:
+    config = config_from_args(args)
+    actor = Actor(config, args.run_id)
+
+    stop_on_signals(lambda: setattr(actor, "stop_requested", True))
+    with open_session(args, "actor") as session:
+        if config.actor_index is None:
+            share = "its share of the object rolls among the live actors"
+        else:
+            rolls = actor.shard.rolls()
+            share = f"{len(rolls)} object rolls ({rolls[0]}, {rolls[1] if len(rolls) > 1 else ''}...)"
+        print(f"actor {config.actor_id}: run {args.run_id}, {share}, step cost {config.step_cost:g}, "
+              f"publishing {keys.transitions(args.run_id, config.actor_id)}", flush=True)
+        actor.run(session)
+    print(f"actor {config.actor_id}: stopped after {actor.episodes_done} episodes, "
+          f"{actor.transitions_sent} transitions sent", flush=True)
+    actor.env.close()
+    return 0

@@ -1,0 +1,61 @@
+"""Transitions waiting to be published, as the columns of one ``TransitionBatch``."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from protocol.messages import MAX_NEW_ACCHS, TransitionBatch
+
+FLUSH_SECONDS = 0.05
+
+
+class BatchBuilder:
+    def __init__(self, run_id: str, actor_id: str, incarnation: str, palette: str, step_cost: float):
+        self.run_id, self.actor_id, self.incarnation = run_id, actor_id, incarnation
+        self.palette, self.step_cost = palette, step_cost
+        self.next_seq = 0
+        self.rows: list[tuple] = []
+        self.new_acchs: list[np.ndarray] = []
+        self._new_ref: dict[int, int] = {}
+        self.first_time = 0.0
+
+    def ref(self, state_id: int, acch: np.ndarray) -> int:
+        """A state as the batch refers to it: its id, or -(k + 1) for row k of new_acchs."""
+        if state_id >= 0:
+            return state_id
+        key = id(acch)
+        if key not in self._new_ref:
+            self.new_acchs.append(acch)
+            self._new_ref[key] = -len(self.new_acchs)
+        return self._new_ref[key]
+
+    def add(self, episode_id, step, state, action, reward, next_state, terminated, truncated, version):
+        if not self.rows:
+            self.first_time = time.monotonic()
+        self.rows.append((episode_id, step, state, action, reward, next_state, terminated, truncated, version))
+
+    def due(self, batch_size: int) -> bool:
+        """Time to publish: enough rows, 50 ms since the first, or as many new ACCHs as a batch
+        may carry less the two that one more step can bring."""
+        return bool(self.rows) and (len(self.rows) >= batch_size or len(self.new_acchs) >= MAX_NEW_ACCHS - 2
+                                    or time.monotonic() - self.first_time >= FLUSH_SECONDS)
+
+    def take(self) -> TransitionBatch | None:
+        if not self.rows:
+            return None
+        cols = list(zip(*self.rows))
+        n_bins = self.new_acchs[0].shape[0] if self.new_acchs else 0
+        batch = TransitionBatch(
+            run_id=self.run_id, actor_id=self.actor_id, incarnation=self.incarnation,
+            palette=self.palette, step_cost=self.step_cost, first_seq=self.next_seq,
+            episode_id=np.array(cols[0], np.int64), step=np.array(cols[1], np.int32),
+            state=np.array(cols[2], np.int32), action=np.array(cols[3], np.int8),
+            reward=np.array(cols[4], np.float32), next_state=np.array(cols[5], np.int32),
+            terminated=np.array(cols[6], bool), truncated=np.array(cols[7], bool),
+            policy_version=np.array(cols[8], np.int64),
+            new_acchs=np.array(self.new_acchs, np.float32).reshape(len(self.new_acchs), n_bins))
+        self.next_seq += len(self.rows)
+        self.rows, self.new_acchs, self._new_ref = [], [], {}
+        return batch

@@ -1,0 +1,81 @@
+"""The actor's settings (``ActorConfig``) and the flags that fill them."""
+
+from __future__ import annotations
+
+import argparse
+import uuid
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from protocol import keys
+from services.config import add_field_flag, picked
+from services.errors import from_validation
+from services.session import add_session_arguments
+
+from .task import DEFAULT_JOINT_NOISE_DEG, DEFAULT_STEP_COST
+
+FLAGS = ("episodes", "seed", "epsilon_start", "epsilon_end", "epsilon_episodes", "batch_size",
+         "joint_noise_deg", "step_cost")
+
+
+class ActorConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    actor_index: int | None = Field(0, ge=0)   # None: auto (see shard.py)
+    n_actors: int = Field(1, ge=1)
+    actor_id: str = "0"
+    episodes: int | None = Field(None, ge=1, description="stop after this many episodes (default: run until stopped)")
+    seed: int = Field(0, ge=0, lt=2**63, description="seed of the episodes and the exploration")
+    epsilon_start: float = Field(1.0, ge=0, le=1, description="exploration at the first episode")
+    epsilon_end: float = Field(0.05, ge=0, le=1, description="exploration after --epsilon-episodes")
+    epsilon_episodes: int = Field(200, ge=1, description="episodes over which epsilon falls linearly")
+    batch_size: int = Field(64, ge=1, le=4096, description="transitions per message (flushed within 50 ms anyway)")
+    joint_noise_deg: float = Field(DEFAULT_JOINT_NOISE_DEG, ge=0, le=10, allow_inf_nan=False,
+                                   description="joint noise sigma, deg")
+    step_cost: float = Field(DEFAULT_STEP_COST, ge=0, le=1, description="the task's cost per step, "
+                             "subtracted from every reward (0: the paper's rewards)")
+    snapshot_timeout_s: float = Field(5.0, gt=0)
+
+    @model_validator(mode="after")
+    def _check(self) -> "ActorConfig":
+        if self.actor_index is not None and self.actor_index >= self.n_actors:
+            raise ValueError(f"actor index {self.actor_index} must be below the actor count {self.n_actors}")
+        keys.check_chunk("actor id", self.actor_id)
+        return self
+
+    def epsilon(self, episode: int) -> float:
+        frac = min(1.0, episode / self.epsilon_episodes)
+        return self.epsilon_start + (self.epsilon_end - self.epsilon_start) * frac
+
+
+def _actor_index(text: str) -> int | None:
+    if text == "auto":
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer or 'auto', got {text!r}") from None
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--actor-index", type=_actor_index, default=0, metavar="K|auto",
+                        help="k of --actors N: takes rolls r with r mod N == k; 'auto': k and N "
+                             "from the run's live actors (for compose replicas)")
+    add_field_flag(parser, ActorConfig, "n_actors", "--actors", help="N, the number of actors")
+    parser.add_argument("--actor-id", default=None,
+                        help="id in keys and counters (default: the index; with auto, a random one)")
+    for name in FLAGS:
+        flag = {"joint_noise_deg": "--noise-deg"}.get(name)
+        add_field_flag(parser, ActorConfig, name, flag)
+    add_session_arguments(parser)
+
+
+def config_from_args(args: argparse.Namespace) -> ActorConfig:
+    fields = picked(args, ("actor_index", "n_actors", *FLAGS))
+    if args.actor_id is not None:
+        fields["actor_id"] = args.actor_id
+    else:
+        fields["actor_id"] = str(args.actor_index) if args.actor_index is not None else f"a{uuid.uuid4().hex[:8]}"
+    try:
+        return ActorConfig(**fields)
+    except ValidationError as exc:
+        raise from_validation(exc, {"joint_noise_deg": "--noise-deg", "n_actors": "--actors"}) from None

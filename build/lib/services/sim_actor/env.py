@@ -1,0 +1,200 @@
+"""``AcchServo-v0``: the visual-servoing task (``task.py``) on the Katana physics
+(``physics.py``) as a Gymnasium environment. What it returns is what is learned from: the
+actors publish its rewards, step cost included, and the learner adds nothing.
+
+## Observation Space
+The ACCH (``Box(0, 1, (2100,), float32)``, sums to 1) of the gripper camera's 200x200 image,
+over the camera's disk of view. The arm's pose is (gripper elevation, gripper roll); each
+action changes it, inverse kinematics gives the joint angles, the physics adds Gaussian noise
+to every joint (``joint_noise_deg``, 0.5 by default), and the camera renders from there.
+
+## Action Space
+``Discrete(5)``: the table in ``actions.py`` (turn +-5 deg in place; rise 5 deg, turning 0 or
++-5).
+
+## Rewards
++1 for the goal, -1 for a crash, 0 otherwise, minus ``rewards.step_cost`` on every step (0.03
+by default; ``task.PAPER_REWARDS`` has none). Judged from the images alone.
+
+## Episode End
+It starts at elevation 0, roll 0 (as in the paper's tests) with the pack at
+``options["object_roll_deg"]`` (uniform in [0, 360) when not given). It terminates when the
+elevation reaches 90: **goal** when the final image is turned by at most ``goal_tolerance_deg``
+against the goal image (rendered noise-free at elevation 90, gripper roll = object roll), as
+read from the two images' ACCHs, else **crash**. Truncation after ``max_steps`` (100).
+
+The half-turn symmetry: seen from above, gripper roll r and r + 180 give the same image turned
+by half a turn, whose ACCHs are identical, and a parallel gripper grasps the box equally well at
+both. So the goal is gripper roll = object roll modulo 180 deg, and ``roll_error_deg`` is the
+grasp error in [0, 90]; ``roll_error_360_deg`` is the paper's literal error in [0, 180].
+"""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+
+from services.acch import (DEFAULT_RADIUS, acch, acch_length, cross_color_part, disk_mask,
+                           distance, rotation_deg)
+
+from .actions import ACTIONS_DEG, N_ACTIONS
+from .palette_cache import scene_palette
+from .physics import DEFAULT_CAMERA_DISTANCE_M, KatanaPhysics
+from .task import (DEFAULT_GOAL_TOLERANCE_DEG, DEFAULT_JOINT_NOISE_DEG, DEFAULT_MAX_STEPS,  # noqa: F401
+                   GOAL_ELEVATION_DEG, GoalCheck, Rewards, roll_error_deg)
+
+class AcchServoEnv(gym.Env):
+    """Gymnasium environment; see the module docstring for the task and the action table."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, render_mode: str | None = None,
+                 joint_noise_deg: float = DEFAULT_JOINT_NOISE_DEG,
+                 max_steps: int = DEFAULT_MAX_STEPS,
+                 goal_tolerance_deg: float = DEFAULT_GOAL_TOLERANCE_DEG,
+                 rewards: Rewards | None = None,
+                 camera_distance_m: float = DEFAULT_CAMERA_DISTANCE_M,
+                 n_colors: int = 20, n_angle_bins: int = 10, radius: float = DEFAULT_RADIUS):
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if not (math.isfinite(joint_noise_deg) and joint_noise_deg >= 0):
+            raise ValueError(f"joint_noise_deg must be a finite number >= 0, got {joint_noise_deg!r}")
+        if not (isinstance(max_steps, (int, np.integer)) and max_steps >= 1):
+            raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
+        if not (math.isfinite(goal_tolerance_deg) and 0 < goal_tolerance_deg <= 90):
+            raise ValueError(f"goal_tolerance_deg must be a number of degrees in (0, 90], got {goal_tolerance_deg!r}")
+        self.render_mode = render_mode
+        self.joint_noise_deg = float(joint_noise_deg)
+        self.max_steps = int(max_steps)
+        self.goal_check = GoalCheck(tolerance_deg=float(goal_tolerance_deg))
+        self.rewards = rewards or Rewards()
+        self.n_colors, self.n_angle_bins, self.radius = n_colors, n_angle_bins, radius
+        self.physics = KatanaPhysics(camera_distance_m=camera_distance_m)
+        self.palette, self.palette_path = scene_palette(self.physics, n_colors)
+        self.mask = disk_mask(self.physics.image_size)
+        self._goal_features: dict[float, np.ndarray] = {}
+        n_bins = acch_length(n_colors, n_angle_bins)
+        self.observation_space = gym.spaces.Box(0.0, 1.0, shape=(n_bins,), dtype=np.float32)
+        self.action_space = gym.spaces.Discrete(N_ACTIONS)
+        self._image: np.ndarray | None = None
+        self._started = False
+        self.object_roll_deg = 0.0
+        self.elevation_deg = 0.0  # commanded
+        self.roll_deg = 0.0       # commanded
+        self.steps = 0
+
+    # -- the camera ---------------------------------------------------------------------
+    def observe(self, rgb: np.ndarray) -> np.ndarray:
+        """The state: ACCH of the camera's disk of view, with this env's palette and settings."""
+        return acch(self.palette.labels(rgb), self.n_colors, self.n_angle_bins, self.radius, self.mask)
+
+    def goal_features(self, rgb: np.ndarray) -> np.ndarray:
+        """What the goal check compares: a finer ACCH of the camera's disk."""
+        check = self.goal_check
+        return acch(self.palette.labels(rgb), self.n_colors, check.n_angle_bins, check.radius, self.mask)
+
+    def goal_comparison(self, rgb: np.ndarray, object_roll_deg: float) -> tuple[float, float]:
+        """(rotation in deg, cross-colour L1 distance) of an image against the goal image."""
+        n, bins = self.n_colors, self.goal_check.n_angle_bins
+        mine, goal = self.goal_features(rgb), self._goal_of(object_roll_deg)
+        return (rotation_deg(mine, goal, n, bins),
+                distance(cross_color_part(mine, n, bins), cross_color_part(goal, n, bins), "l1"))
+
+    def _move(self) -> np.ndarray:
+        self.physics.move_to(self.elevation_deg, self.roll_deg, self.joint_noise_deg, self.np_random)
+        self._image = self.physics.render()
+        return self.observe(self._image)
+
+    def goal_image(self, object_roll_deg: float) -> np.ndarray:
+        """The goal view: noise-free, elevation 90, gripper roll = object roll.
+
+        Leaves the arm where it was (the joints are restored afterwards)."""
+        joints = self.physics.joints()
+        self.physics.set_object_roll(object_roll_deg)
+        self.physics.set_joints(self.physics.inverse_kinematics(GOAL_ELEVATION_DEG, object_roll_deg))
+        image = self.physics.render()
+        self.physics.set_joints(joints)
+        return image
+
+    def _goal_of(self, object_roll_deg: float) -> np.ndarray:
+        key = round(object_roll_deg % 360.0, 6)
+        if key not in self._goal_features:
+            if len(self._goal_features) >= 720:
+                self._goal_features.clear()
+            self._goal_features[key] = self.goal_features(self.goal_image(key))
+        return self._goal_features[key]
+
+    # -- Gymnasium API ------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        unknown = set(options) - {"object_roll_deg"}
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; the one option is 'object_roll_deg'")
+        roll = options.get("object_roll_deg")
+        if roll is None:
+            roll = float(self.np_random.uniform(0.0, 360.0))
+        try:
+            roll = float(roll)
+        except (TypeError, ValueError):
+            raise ValueError(f"object_roll_deg must be a number of degrees, got {roll!r}") from None
+        if not math.isfinite(roll):
+            raise ValueError(f"object_roll_deg must be a finite number of degrees, got {roll!r}")
+        self.object_roll_deg = roll % 360.0
+        self.physics.set_object_roll(self.object_roll_deg)
+        self._started = True
+        self.elevation_deg, self.roll_deg, self.steps = 0.0, 0.0, 0
+        obs = self._move()
+        return obs, self._info(None, None)
+
+    def step(self, action):
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        if not (isinstance(action, (int, np.integer)) and 0 <= int(action) < N_ACTIONS):
+            raise ValueError(f"action must be an integer in 0..{N_ACTIONS - 1} (see the action table "
+                             f"in services/sim_actor/actions.py), got {action!r}")
+        d_elevation, d_roll = ACTIONS_DEG[int(action)]
+        self.elevation_deg = min(GOAL_ELEVATION_DEG, self.elevation_deg + d_elevation)
+        self.roll_deg = (self.roll_deg + d_roll) % 360.0
+        self.steps += 1
+        obs = self._move()
+        terminated = self.elevation_deg >= GOAL_ELEVATION_DEG
+        comparison = None
+        outcome = None
+        reward = self.rewards.intermediate
+        if terminated:
+            comparison = self.goal_comparison(self._image, self.object_roll_deg)
+            outcome = "goal" if self.goal_check.is_goal(*comparison) else "crash"
+            reward = self.rewards.goal if outcome == "goal" else self.rewards.crash
+        truncated = not terminated and self.steps >= self.max_steps
+        if truncated:
+            outcome = "timeout"
+        reward -= self.rewards.step_cost
+        return obs, float(reward), terminated, truncated, self._info(outcome, comparison)
+
+    def render(self):
+        if self.render_mode == "rgb_array":
+            return None if self._image is None else self._image.copy()
+        return None
+
+    def close(self):
+        self.physics.close()
+
+    def _info(self, outcome: str | None, comparison: tuple[float, float] | None) -> dict:
+        achieved = self.physics.achieved_pose()
+        return {
+            "gripper_elevation_deg": achieved.gripper_elevation_deg,
+            "gripper_roll_deg": achieved.gripper_roll_deg,
+            "commanded_elevation_deg": self.elevation_deg,
+            "commanded_roll_deg": self.roll_deg,
+            "object_roll_deg": self.object_roll_deg,
+            "roll_error_deg": roll_error_deg(achieved.gripper_roll_deg, self.object_roll_deg),
+            "roll_error_360_deg": roll_error_deg(achieved.gripper_roll_deg, self.object_roll_deg, 360.0),
+            "off_axis_m": achieved.off_axis_m,
+            "goal_rotation_deg": None if comparison is None else comparison[0],
+            "goal_distance": None if comparison is None else comparison[1],
+            "outcome": outcome,
+            "steps": self.steps,
+        }

@@ -1,0 +1,44 @@
+"""``acch-servo render``: the gripper camera's view of one pose, as a PNG."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+from services.errors import UsageError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--object-roll", type=float, default=0.0, metavar="DEG",
+                        help="the pack's roll on the turntable (deg, default 0)")
+    parser.add_argument("--elevation", type=float, default=0.0, metavar="DEG",
+                        help="gripper elevation, 0 (level) .. 90 (above), default 0")
+    parser.add_argument("--roll", type=float, default=0.0, metavar="DEG", help="gripper roll (deg)")
+    parser.add_argument("--out", type=Path, default=Path("view.png"), help="PNG to write (default view.png)")
+
+
+def run(args: argparse.Namespace) -> int:
+    import cv2
+
+    from .physics import KatanaPhysics
+
+    for name in ("object_roll", "elevation", "roll"):
+        if not math.isfinite(getattr(args, name)):
+            raise UsageError(f"--{name.replace('_', '-')} must be a finite number of degrees")
+    if not 0.0 <= args.elevation <= 90.0:
+        raise UsageError(f"--elevation must lie in 0..90 deg, got {args.elevation:g}")
+    if not args.out.parent.is_dir():
+        raise UsageError(f"folder {args.out.parent} does not exist")
+    physics = KatanaPhysics()
+    try:
+        physics.set_object_roll(args.object_roll)
+        physics.set_joints(physics.inverse_kinematics(args.elevation, args.roll))
+        rgb = physics.render()
+    finally:
+        physics.close()
+    if not cv2.imwrite(str(args.out), rgb[..., ::-1]):
+        raise UsageError(f"could not write {args.out}")
+    print(f"wrote {args.out} ({rgb.shape[1]}x{rgb.shape[0]}): object roll {args.object_roll:g}, "
+          f"elevation {args.elevation:g}, roll {args.roll:g} deg")
+    return 0

@@ -1,0 +1,278 @@
+"""``acch-servo train``: the whole system on this machine, each service its own process.
+
+Starts a zenoh router (``acch-servo router``, on ``tcp/127.0.0.1:7447`` unless ``-l``), the
+learner, N actors and the monitor; shows progress; stops at the episode or time budget, or when
+the monitor declares convergence; makes the learner checkpoint; exits cleanly on Ctrl-C
+(checkpoint first). Logs of every service go to ``DIR/logs/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from protocol import keys
+from protocol.messages import EpisodeSummary, LearnerStatus, MonitorStatus, decode_counted
+from services import processes
+from services.config import add_field_flag
+from services.errors import ServiceError, UsageError
+from services.learner import checkpoint
+from services.learner.core import LearnerSettings
+from services.processes import port_open
+from services.session import DEFAULT_ROUTER, Inbox, Item, check_endpoint, open_session, session_args
+from services.sim_actor.task import default_step_cost
+
+DEFAULT_EPISODES = 5000   # about 7.5 minutes with 2 actors on 2 cores (README, reproduction table)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--actors", type=int, default=2, help="simulation actor processes (default 2)")
+    add_field_flag(parser, LearnerSettings, "algo")
+    parser.add_argument("--step-cost", type=float, default=None,
+                        help="the task's cost per step, subtracted from every reward the actors "
+                             "publish (default 0.03 for dyna, 0 for q and mc: the paper's rewards)")
+    budget = parser.add_mutually_exclusive_group()
+    budget.add_argument("--episodes", type=int, default=None, help=f"total episodes over all actors (default {DEFAULT_EPISODES})")
+    budget.add_argument("--minutes", type=float, default=None, help="wall-clock budget")
+    parser.add_argument("--out", type=Path, default=None, help="run folder (default runs/<run-id>)")
+    parser.add_argument("--run-id", default=None, help="default: train-<date>-<time>")
+    parser.add_argument("-l", "--listen", metavar="ENDPOINT", default=DEFAULT_ROUTER,
+                        help=f"the router's endpoint (default {DEFAULT_ROUTER})")
+    add_field_flag(parser, LearnerSettings, "seed", help="seed of the learner and the actors")
+    parser.add_argument("--no-stop-on-convergence", action="store_true",
+                        help="run the whole budget even after the monitor declares convergence")
+    parser.add_argument("--learner-arg", action="append", default=[], metavar="ARG",
+                        help="extra argument for the learner (repeatable), e.g. --learner-arg=--alpha=0.3")
+    parser.add_argument("--actor-arg", action="append", default=[], metavar="ARG",
+                        help="extra argument for every actor (repeatable)")
+    parser.add_argument("--no-eval", action="store_true",
+                        help="skip the evaluation over the 360 object rolls at the end (about 20 s)")
+
+
+def _wait_listening(endpoint: str, process: subprocess.Popen, timeout: float = 15.0) -> None:
+    try:
+        processes.wait_for(lambda: port_open(endpoint) or process.poll() is not None, timeout,
+                           message=f"the router on {endpoint}")
+    except TimeoutError:
+        raise UsageError(f"the router did not listen on {endpoint} within {timeout:g} s") from None
+    if process.poll() is not None:
+        raise UsageError(f"the router exited at start-up (code {process.returncode}); see its log")
+
+
+class Services:
+    """The child processes, started and stopped in order."""
+
+    def __init__(self, out: Path):
+        self.logs = out / "logs"
+        self.logs.mkdir(parents=True, exist_ok=True)
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
+        proc = processes.start(argv, self.logs / f"{name}.log")
+        self.procs[name] = proc
+        return proc
+
+    def stop(self, names: list[str], timeout: float = 30.0) -> None:
+        for name in names:
+            proc = self.procs.get(name)
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        deadline = time.time() + timeout
+        for name in names:
+            proc = self.procs.get(name)
+            if proc is None:
+                continue
+            try:
+                proc.wait(max(0.1, deadline - time.time()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+    def close(self) -> None:
+        self.stop(list(self.procs), timeout=10.0)
+
+
+def _split(total: int, parts: int) -> list[int]:
+    return [total // parts + (1 if k < total % parts else 0) for k in range(parts)]
+
+
+class Progress:
+    def __init__(self, total_episodes: int | None):
+        self.total = total_episodes
+        self.tty = sys.stdout.isatty()
+        self.last = 0.0
+        self.started = time.time()
+
+    def show(self, status: MonitorStatus | None, final: bool = False) -> None:
+        now = time.time()
+        if not final and now - self.last < (1.0 if self.tty else 10.0):
+            return
+        self.last = now
+        if status is None:
+            line = f"[{now - self.started:6.0f}s] starting..."
+        else:
+            budget = f"/{self.total}" if self.total else ""
+            rate = "-" if status.success_rate is None else f"{status.success_rate:4.0%}"
+            err = "-" if status.mean_roll_error_deg is None else f"{status.mean_roll_error_deg:5.1f} deg"
+            line = (f"[{now - self.started:6.0f}s] episodes {status.episodes}{budget} | success {rate} | "
+                    f"roll error {err} | states {status.n_states} | Q v{status.q_version} | "
+                    f"{status.env_steps_per_s:5.0f} steps/s | actors {len(status.actors_alive)}")
+        print(("\r" + line.ljust(110)) if self.tty and not final else line, end="" if self.tty and not final else "\n",
+              flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.actors < 1:
+        raise UsageError(f"--actors must be >= 1, got {args.actors}")
+    if args.episodes is not None and args.episodes < 1:
+        raise UsageError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.minutes is not None and not (math.isfinite(args.minutes) and args.minutes > 0):
+        raise UsageError(f"--minutes must be > 0, got {args.minutes}")
+    step_cost = default_step_cost(args.algo) if args.step_cost is None else args.step_cost
+    if not (math.isfinite(step_cost) and 0 <= step_cost <= 1):
+        raise UsageError(f"--step-cost must lie in 0..1, got {step_cost}")
+    endpoint = check_endpoint(args.listen)
+    if not endpoint.startswith("tcp/"):
+        raise UsageError("train's router endpoint must be tcp/HOST:PORT")
+    if port_open(endpoint):
+        raise UsageError(f"{endpoint} is in use; stop what listens there or give another with -l")
+    run_id = args.run_id or time.strftime("train-%Y%m%d-%H%M%S")
+    try:
+        keys.check_chunk("run id", run_id)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    out = (args.out or Path("runs") / run_id).resolve()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"--out {out} cannot be created: {exc.strerror}") from None
+    if (out / checkpoint.CHECKPOINT_NAME).is_file():
+        raise UsageError(f"{out} already holds a trained checkpoint; give another --out or --run-id "
+                         "(to continue it, run the learner with --resume)")
+    session_flags = ["-e", endpoint, "--run-id", run_id]
+    episodes = args.episodes if args.episodes is not None else (None if args.minutes else DEFAULT_EPISODES)
+    shares = _split(episodes, args.actors) if episodes is not None else [None] * args.actors
+    if any(s == 0 for s in (shares if episodes is not None else [])):
+        raise UsageError(f"--episodes {episodes} gives some of the {args.actors} actors no episode")
+    (out / "train.json").write_text(json.dumps({
+        "run_id": run_id, "actors": args.actors, "algo": args.algo, "step_cost": step_cost, "episodes": episodes,
+        "minutes": args.minutes, "seed": args.seed, "router": endpoint,
+        "learner_args": args.learner_arg, "actor_args": args.actor_arg, "started": time.time()}, indent=2))
+    print(f"train: run {run_id}, {args.actors} actors, algo {args.algo}, "
+          f"budget {f'{episodes} episodes' if episodes else f'{args.minutes:g} min'}, router {endpoint}, "
+          f"out {out}", flush=True)
+
+    services = Services(out)
+    progress = Progress(episodes)
+    interrupted = False
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        router = services.start("router", ["router", "-l", endpoint, "--run-id", run_id])
+        _wait_listening(endpoint, router)
+        services.start("learner", ["learner", "--out", str(out), "--algo", args.algo, "--seed",
+                                   str(args.seed), *session_flags, *args.learner_arg])
+        services.start("monitor", ["monitor", "--out", str(out), *session_flags])
+        actor_names = []
+        for k in range(args.actors):
+            argv = ["actor", "--actor-index", str(k), "--actors", str(args.actors), "--seed", str(args.seed),
+                    "--step-cost", str(step_cost), *session_flags, *args.actor_arg]
+            if shares[k] is not None:
+                argv += ["--episodes", str(shares[k])]
+            services.start(f"actor-{k}", argv)
+            actor_names.append(f"actor-{k}")
+        status = _supervise(args, endpoint, run_id, services, actor_names, progress)
+    except KeyboardInterrupt:
+        interrupted = True
+        print("\ntrain: interrupted; stopping the actors, then the learner checkpoints", flush=True)
+        status = None
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        services.stop([n for n in services.procs if n.startswith("actor-")])
+        services.stop(["learner"], timeout=60.0)
+        services.stop(["monitor"])
+        services.stop(["router"])
+        services.close()
+    checkpoint_file = out / checkpoint.CHECKPOINT_NAME
+    if status is not None:
+        progress.show(status, final=True)
+    print(f"train: {'interrupted' if interrupted else 'done'}; checkpoint {checkpoint_file}"
+          f"{'' if checkpoint_file.is_file() else ' (missing: see ' + str(out / 'logs') + ')'}", flush=True)
+    if interrupted or not checkpoint_file.is_file():
+        return 130 if interrupted else 1
+    if not args.no_eval:
+        from services.evaluation.run_eval import evaluate_checkpoint, summary_line
+        print("train: evaluating the greedy controller over object rolls 0..359 (--no-eval to skip)", flush=True)
+        report = evaluate_checkpoint(checkpoint_file, out / "eval")
+        print(summary_line(report, out / "eval"), flush=True)
+    return 0
+
+
+def _supervise(args, endpoint, run_id, services: Services, actor_names, progress: "Progress"):
+    """Show progress until the budget or convergence; then wait for the learner to catch up."""
+    inbox = Inbox()
+    latest: dict[str, MonitorStatus | LearnerStatus | None] = {"monitor": None, "learner": None}
+    sent: dict[str, int] = {}
+    rejected: dict[str, int] = {}
+
+    def on_episode(item: Item) -> None:
+        summary = decode_counted(item.payload, EpisodeSummary, run_id, rejected)
+        if summary is not None:
+            sent[summary.actor_id] = max(sent.get(summary.actor_id, 0), summary.transitions_sent)
+
+    def latest_of(kind, cls):
+        def on_status(item: Item) -> None:
+            message = decode_counted(item.payload, cls, run_id, rejected)
+            if message is not None:
+                latest[kind] = message
+        return on_status
+
+    handlers = {"monitor": latest_of("monitor", MonitorStatus), "learner": latest_of("learner", LearnerStatus),
+                "episode": on_episode}
+    with open_session(session_args(["-e", endpoint, "--run-id", run_id]), "train") as session:
+        subs = [session.declare_subscriber(keys.monitor_status(run_id), inbox.callback("monitor")),
+                session.declare_subscriber(keys.learner_status(run_id), inbox.callback("learner")),
+                session.declare_subscriber(keys.all_episodes(run_id), inbox.callback("episode"))]
+        try:
+            deadline = time.time() + args.minutes * 60 if args.minutes else math.inf
+            reason = "budget"
+            while True:
+                inbox.dispatch(handlers, 0.2)
+                status = latest["monitor"]
+                progress.show(status)
+                if services.procs["learner"].poll() is not None:
+                    inbox.dispatch(handlers, 0.5)       # its last status says why, when it could
+                    said = latest["learner"].error if latest["learner"] else None
+                    raise ServiceError(f"the learner exited (code {services.procs['learner'].returncode})"
+                                       f"{': ' + said if said else ''}; see {services.logs / 'learner.log'}")
+                if all(services.procs[n].poll() is not None for n in actor_names):
+                    break
+                if time.time() >= deadline:
+                    reason = "time budget"
+                    break
+                if status is not None and status.converged and not args.no_stop_on_convergence:
+                    reason = "convergence"
+                    break
+            if reason != "budget":
+                services.stop(actor_names)
+            failed = [n for n in actor_names if services.procs[n].returncode not in (0, -signal.SIGTERM)]
+            if failed:
+                print(f"\ntrain: {', '.join(failed)} failed; see {services.logs}", flush=True)
+            # every transition an actor reported sending must be applied before the checkpoint
+            wait_until = time.time() + 10.0
+            while time.time() < wait_until:
+                inbox.dispatch(handlers, 0.2)
+                applied = latest["learner"].applied_per_actor if latest["learner"] else {}
+                if all(applied.get(a, 0) >= n for a, n in sent.items()):
+                    break
+            print(f"{chr(10) if progress.tty else ''}train: stopping ({reason})", flush=True)
+        finally:
+            inbox.close()
+            for sub in subs:
+                sub.undeclare()
+    return latest["monitor"]

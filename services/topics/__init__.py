@@ -1,0 +1,66 @@
+"""``acch-servo sub`` and ``acch-servo get``: any live topic of a run, one JSON line a sample.
+
+Messages of the project are decoded and printed whole, arrays summarised (dtype, shape, min,
+max, mean, and the values when there are at most ``SMALL`` of them; ``--full`` prints every
+value); any other payload is shown as its size and encoding (and the text, if it is UTF-8).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+
+import numpy as np
+
+from protocol.messages import ProtocolError, decode
+from services.session import add_session_arguments
+
+SMALL = 16
+
+
+def add_common_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("key", metavar="KEY_EXPR", help="a zenoh key expression, e.g. 'acchservo/*/monitor/status'")
+    parser.add_argument("--full", action="store_true", help="print every array value, not a summary")
+    parser.add_argument("--timeout", type=float, default=None, metavar="S",
+                        help="stop after this many seconds (default: sub runs until Ctrl-C, get waits 10 s)")
+    add_session_arguments(parser)
+
+
+def _plain(value, full: bool):
+    if isinstance(value, np.ndarray):
+        summary = {"dtype": value.dtype.str, "shape": list(value.shape)}
+        if value.size and value.dtype.kind in "biuf":
+            numbers = value.astype(np.float64)
+            summary.update(min=float(numbers.min()), max=float(numbers.max()), mean=float(numbers.mean()))
+        if full or value.size <= SMALL:
+            summary["values"] = value.tolist()
+        return summary
+    if isinstance(value, dict):
+        return {str(k): _plain(v, full) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v, full) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    return value
+
+
+def describe(key: str, payload: bytes, encoding: str, full: bool = False) -> dict:
+    """One sample as a JSON-ready dict: the decoded message, or what can be said of the bytes."""
+    line = {"key": key, "encoding": encoding, "size": len(payload)}
+    try:
+        message = decode(payload)
+    except ProtocolError as exc:
+        line["not_a_message"] = exc.reason
+        try:
+            line["text"] = payload.decode("utf-8")[:2000]
+        except UnicodeDecodeError:
+            pass
+        return line
+    line["kind"] = message.kind
+    line["message"] = _plain({name: getattr(message, name) for name in type(message).model_fields}, full)
+    return line
+
+
+def print_line(line: dict) -> None:
+    print(json.dumps(line), flush=True)

@@ -1,0 +1,38 @@
+"""A real install: ``pip install .`` (not editable) into a fresh venv, then ``acch-servo train``
+and ``acch-servo eval`` from a folder outside the checkout. The scene XML and everything else
+the services need must be in the wheel."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from conftest import ROOT
+from services.processes import free_port
+
+
+@pytest.mark.timeout(900)
+def test_pip_install_then_train_and_eval_outside_the_checkout(tmp_path):
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    python = venv / "bin" / "python"
+    install = subprocess.run([str(python), "-m", "pip", "install", "-q", str(ROOT)], capture_output=True,
+                             text=True, timeout=800)
+    assert install.returncode == 0, install.stdout[-3000:] + install.stderr[-3000:]
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH",)}
+    where = subprocess.run([str(python), "-c", "import services, protocol; print(services.__file__)"], cwd=elsewhere,
+                           capture_output=True, text=True, env=env)
+    assert str(venv) in where.stdout and str(ROOT) not in where.stdout, where.stdout + where.stderr
+    cli = str(venv / "bin" / "acch-servo")
+    train = subprocess.run([cli, "train", "--episodes", "20", "--out", "run", "-l", f"tcp/127.0.0.1:{free_port()}",
+                            "--no-eval"], cwd=elsewhere, capture_output=True, text=True, timeout=400, env=env)
+    assert train.returncode == 0, train.stdout[-3000:] + train.stderr[-3000:]
+    assert (elsewhere / "run" / "checkpoint.msgpack").is_file()
+    evaluation = subprocess.run([cli, "eval", "--checkpoint", "run/checkpoint.msgpack", "--out", "run/eval",
+                                 "--rolls", "0:360:30"], cwd=elsewhere, capture_output=True, text=True, timeout=300,
+                                env=env)
+    assert evaluation.returncode == 0, evaluation.stdout[-3000:] + evaluation.stderr[-3000:]
+    assert "mean grasp error" in evaluation.stdout and (elsewhere / "run" / "eval" / "eval.json").is_file()
