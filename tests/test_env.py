@@ -1,5 +1,6 @@
 """The simulated world and the AcchServo-v0 environment (real MuJoCo rendering, EGL)."""
 
+import json
 import math
 import subprocess
 import sys
@@ -240,23 +241,36 @@ def test_greedy_controller_rules():
     assert turns == 1
 
 
+VECTOR_ROLLOUT = """
+import json, sys
+import gymnasium as gym, numpy as np
+import services.sim_actor  # registers AcchServo-v0
+
+def rollout(mode):
+    envs = gym.make_vec("AcchServo-v0", num_envs=2, vectorization_mode=mode)
+    try:
+        obs, info = envs.reset(seed=7, options={"object_roll_deg": 30.0})
+        frames = [obs]
+        for _ in range(3):
+            obs, reward, terminated, truncated, info = envs.step(np.array([2, 0]))
+            frames.append(obs)
+        assert obs.shape == (2, 2100) and reward.shape == (2,) and np.allclose(obs.sum(axis=1), 1, atol=1e-4)
+        return np.stack(frames), info["gripper_roll_deg"]
+    finally:
+        envs.close()
+
+first, rolls = rollout(sys.argv[1])
+again, rolls_again = rollout(sys.argv[1])
+print(json.dumps({"same": bool(np.array_equal(first, again) and np.array_equal(rolls, rolls_again)),
+                  "envs_differ": bool(not np.array_equal(first[:, 0], first[:, 1]))}))
+"""
+
+
 @pytest.mark.parametrize("mode", ["sync", "async"])
 def test_vector_envs_run_and_seeding_reproduces(mode):
-    """gymnasium.make_vec, both modes: two envs, and the same seed gives the same episodes."""
-    def rollout():
-        envs = gym.make_vec("AcchServo-v0", num_envs=2, vectorization_mode=mode)
-        try:
-            obs, info = envs.reset(seed=7, options={"object_roll_deg": 30.0})
-            frames = [obs]
-            for _ in range(3):
-                obs, reward, terminated, truncated, info = envs.step(np.array([2, 0]))
-                frames.append(obs)
-            assert obs.shape == (2, 2100) and reward.shape == (2,) and np.allclose(obs.sum(axis=1), 1, atol=1e-4)
-            return np.stack(frames), info["gripper_roll_deg"]
-        finally:
-            envs.close()
-    first, rolls = rollout()
-    again, rolls_again = rollout()
-    np.testing.assert_array_equal(first, again)
-    np.testing.assert_array_equal(rolls, rolls_again)
-    assert not np.array_equal(first[:, 0], first[:, 1])     # the two envs draw different noise
+    """gymnasium.make_vec, both modes, in a fresh interpreter as a user's program would be (the
+    async workers fork it): two envs, and the same seed gives the same episodes."""
+    proc = subprocess.run([sys.executable, "-c", VECTOR_ROLLOUT, mode], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout.splitlines()[-1])
+    assert result == {"same": True, "envs_differ": True}

@@ -46,7 +46,7 @@ def test_two_runs_on_one_router_do_not_see_each_other(tmp_path, endpoint):
                 pass
         subs = [session.declare_subscriber(keys.learner_status(r), on_status) for r in ("iso-a", "iso-b")]
         subs.append(session.declare_subscriber(f"{keys.run_prefix('iso-b')}/**", lambda s: seen_in_b.append(
-            msgpack.unpackb(s.payload.to_bytes()).get("run_id"))))
+            decode(s.payload.to_bytes()).run_id)))
         try:
             wait_for(lambda: len(status) == 2, 30, message="both learners")
             pub = session.declare_publisher(keys.transitions("iso-a", "a"), congestion_control=zenoh.CongestionControl.BLOCK)

@@ -23,8 +23,8 @@ class Sink:
     def __init__(self):
         self.payloads = []
 
-    def put(self, payload):
-        assert len(payload) <= MAX_MESSAGE_BYTES
+    def put(self, payload, **options):
+        assert len(payload) <= MAX_MESSAGE_BYTES and str(options["encoding"]).startswith("application/msgpack")
         self.payloads.append(payload)
 
 

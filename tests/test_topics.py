@@ -92,10 +92,16 @@ def test_tensorboard_reads_the_runs_scalars_and_figures(short_run):
     TensorBoard's own loader."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
     episodes = read_jsonl(short_run / "episodes.jsonl")
+    statuses = read_jsonl(short_run / "status.jsonl")
     monitor = EventAccumulator(str(short_run), size_guidance={"scalars": 0, "images": 0}).Reload()
     tags = monitor.Tags()
-    for tag in ("train/success_rate", "train/mean_grasp_error_deg", "learner/states", "actors/env_steps_per_s",
-                "learner/policy_lag_p50", "learner/max_abs_dq", "monitor/rejected"):
+    expected = ["train/success_rate", "train/mean_grasp_error_deg", "learner/states", "actors/env_steps_per_s",
+                "learner/transitions_applied", "monitor/rejected"]
+    if any(s["policy_lag"] for s in statuses):            # what a short run has measured yet
+        expected.append("learner/policy_lag_p50")
+    if any(s["max_abs_dq"] is not None for s in statuses):
+        expected.append("learner/max_abs_dq")
+    for tag in expected:
         assert tag in tags["scalars"], (tag, tags["scalars"])
     last = monitor.Scalars("learner/states")[-1]
     assert last.value > 0 and last.step <= len(episodes)

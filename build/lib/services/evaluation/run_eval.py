@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from services.errors import UsageError
+from services.events import EventLog
 from services.sim_actor.task import DEFAULT_JOINT_NOISE_DEG
 
 _worker = {}
@@ -152,10 +153,16 @@ def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:3
                                               "error_360_deg", "outcome", "steps")} for r in results]}
     (out / "eval.json").write_text(json.dumps(report, indent=1))
     report["figures"] = []
+    events = EventLog(out)          # the figures and headline figures, for TensorBoard
+    events.scalars(0, {f"eval/{name}": report[name] for name in (
+        "mean_error_deg", "median_error_deg", "p95_error_deg", "max_error_deg", "success_rate", "reached_top_rate")})
     if figures:
         from . import plots
         report["figures"] = [plots.roll_errors(results, report["mean_error_deg"], out / "roll_errors.png"),
                              plots.q_values_action3(policy, out / "q_values_action3.png")]
+        for figure in report["figures"]:
+            events.image(f"eval/{figure.stem}", figure)
+    events.close()
     return report
 
 

@@ -10,6 +10,7 @@ Q-learning (5.2.2), ``_q_learning``:
 
 Monte Carlo (5.2.1), every visit, from complete episodes, ``_mc_update``:
     G_t = r_t + gamma * G_{t+1};  N(s,a) += 1;  Q(s,a) <- Q(s,a) + (G_t - Q(s,a)) / N(s,a)
+    (or a constant step, ``mc_alpha``, instead of 1/N: the textbook's constant-alpha MC)
 
 Dyna-Q (ours, the default of ``acch-servo train``): the Q-learning update, plus a learned
 tabular model of every transition seen (``model.py``) whose expected backups are swept over all
@@ -43,6 +44,8 @@ class LearnerSettings(BaseModel):
                                              "learned model; q: Q-learning, mc: Monte Carlo (the paper's)")
     alpha: float = Field(0.2, gt=0, le=1, description="Q-learning step size")
     gamma: float = Field(0.98, gt=0, le=1, description="discount")
+    mc_alpha: float | None = Field(None, gt=0, le=1, description="mc: a constant step size (forgets old "
+                                   "returns); none averages every visit's return, 1/N (the paper)")
     q_init_scale: float = Field(0.01, ge=0, le=1, description="Q starts uniform in [-scale, scale]")
     inherit_q: bool | None = Field(None, description="a new state starts from its nearest state's "
                                    "Q-values; default on for dyna, off (the paper) otherwise")
@@ -205,11 +208,11 @@ class TabularLearner:
                 del self._episodes[actor]
 
     def _mc_update(self, episode: list) -> None:
-        g, gamma, q, visits = 0.0, self.settings.gamma, self._q, self._visits
+        g, gamma, q, visits, alpha = 0.0, self.settings.gamma, self._q, self._visits, self.settings.mc_alpha
         for s, a, r in reversed(episode):          # every visit
             g = r + gamma * g
             visits[s, a] += 1
-            q[s, a] += (g - q[s, a]) / visits[s, a]
+            q[s, a] += (g - q[s, a]) * (alpha if alpha is not None else 1.0 / visits[s, a])
 
     def plan(self) -> int:
         """Dyna: sweep the model's backups over Q (a no-op for q and mc); returns the sweeps run."""

@@ -36,6 +36,7 @@ from protocol.qtable import QTableReplica
 from services.config import add_field_flag, picked
 from services.errors import UsageError, from_validation
 from services.lifecycle import stop_on_signals
+from services.events import EventLog, monitor_scalars
 from services.session import Inbox, Item, add_session_arguments, open_session, put, query_payloads
 
 
@@ -170,7 +171,7 @@ def run(args: argparse.Namespace) -> int:
     monitor = Monitor(args.run_id, config)
     stop = {"now": False}
     stop_on_signals(lambda: stop.update(now=True))
-    status_file = episodes_file = None
+    status_file = episodes_file = events = None
     if args.out is not None:
         try:
             args.out.mkdir(parents=True, exist_ok=True)
@@ -178,6 +179,7 @@ def run(args: argparse.Namespace) -> int:
             episodes_file = open(args.out / "episodes.jsonl", "a", buffering=1)
         except OSError as exc:
             raise UsageError(f"--out {args.out} cannot be written: {exc.strerror}") from None
+        events = EventLog(args.out)       # TensorBoard: tensorboard --logdir runs
     run_id = args.run_id
     inbox = Inbox()
     with open_session(args, "monitor") as session:
@@ -215,6 +217,7 @@ def run(args: argparse.Namespace) -> int:
                     put(publisher, status)
                     if status_file:
                         status_file.write(status.model_dump_json(by_alias=True) + "\n")
+                        events.scalars(status.episodes, monitor_scalars(status))
                     last = time.time()
         finally:
             inbox.close()
@@ -227,6 +230,8 @@ def run(args: argparse.Namespace) -> int:
         from .plots import learning_curve
         figure = learning_curve(args.out, args.window)
         if figure is not None:
+            events.image("figures/learning_curve", figure, len(monitor.episodes))
             print(f"monitor: wrote {figure}", flush=True)
+        events.close()
     print(f"monitor: stopped after {len(monitor.episodes)} episodes", flush=True)
     return 0

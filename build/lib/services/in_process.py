@@ -1,0 +1,30 @@
+"""The whole system in one process, no Zenoh: a learner applying (and planning on) each batch
+an actor flushes, and the actor's replica refreshed from it. For benchmarks, the learning
+regression test and notebooks: the same code paths as the services, without the network."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from protocol.messages import decode
+from protocol.qtable import table_messages
+
+
+def connect(learner, actor) -> None:
+    """Make ``actor.publish`` feed ``learner`` directly and keep the actor's replica current."""
+    replica, book = actor.replica, learner.codebook
+    replica.codebook.set_rule(book.metric, book.threshold, book.budget)
+    replica.learner_incarnation = replica.table.incarnation = "in-process"
+
+    def publish(payload: bytes) -> None:
+        learner.apply(decode(payload))
+        learner.plan()
+        learner.changed = False
+        replica.codebook.extend(replica.codebook.size, book.acchs[replica.codebook.size:])
+        table = learner.q.astype(np.float32)
+        for message in table_messages("in-process", "in-process", replica.version + 1, table,
+                                      np.arange(table.shape[0]), -1, time.time(), table.shape[0] + 1):
+            replica.table.offer(message)
+    actor.publish = publish
