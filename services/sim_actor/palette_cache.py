@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +23,10 @@ FIT_ELEVATIONS_DEG = tuple(range(0, 91, 15))
 FIT_GRIPPER_ROLLS_DEG = tuple(range(0, 180, 30))
 FIT_OBJECT_ROLLS_DEG = tuple(range(0, 360, 45))
 FIT_SEED = 0
+
+
+def _unique() -> str:
+    return f"{os.getpid()}-{uuid.uuid4().hex[:12]}"
 
 
 def cache_dir() -> Path:
@@ -62,15 +67,16 @@ def scene_palette(physics: KatanaPhysics, n_colors: int = 20) -> tuple[Palette, 
     if palette is None:
         palette = fit_scene_palette(physics, n_colors)
         path.parent.mkdir(parents=True, exist_ok=True)
-        # a private temporary name, so concurrent fits never write the same temporary file
-        tmp = path.with_name(f"{path.stem}.{os.getpid()}.npz")
+        # a private temporary name, so concurrent fits never write the same temporary file (not
+        # the pid alone: every container's first process is pid 1)
+        tmp = path.with_name(f"{path.stem}.{_unique()}.npz")
         palette.save(tmp)
         os.replace(tmp, path)
         table_path.unlink(missing_ok=True)
     try:
         palette.install_label_table(np.load(table_path, allow_pickle=False))
     except (OSError, ValueError, PaletteError):
-        tmp = table_path.with_name(f"{table_path.stem}.{os.getpid()}.npy")
+        tmp = table_path.with_name(f"{table_path.stem}.{_unique()}.npy")
         np.save(tmp, palette.label_table())
         os.replace(tmp, table_path)
     return palette, path
