@@ -3,6 +3,7 @@ and ``acch-servo eval`` from a folder outside the checkout. The scene XML and ev
 the services need must be in the wheel."""
 
 import os
+import shutil
 import subprocess
 import sys
 
@@ -14,10 +15,14 @@ from services.processes import free_port
 
 @pytest.mark.timeout(900)
 def test_pip_install_then_train_and_eval_outside_the_checkout(tmp_path):
+    # a copy of the checkout: pip builds in the source tree, and the checkout must stay clean
+    source = tmp_path / "source"
+    shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(".git", ".venv", "runs", "build", "*.egg-info",
+                                                                  "__pycache__", ".pytest_cache"))
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
     python = venv / "bin" / "python"
-    install = subprocess.run([str(python), "-m", "pip", "install", "-q", str(ROOT)], capture_output=True,
+    install = subprocess.run([str(python), "-m", "pip", "install", "-q", str(source)], capture_output=True,
                              text=True, timeout=800)
     assert install.returncode == 0, install.stdout[-3000:] + install.stderr[-3000:]
     elsewhere = tmp_path / "elsewhere"
@@ -25,7 +30,8 @@ def test_pip_install_then_train_and_eval_outside_the_checkout(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH",)}
     where = subprocess.run([str(python), "-c", "import services, protocol; print(services.__file__)"], cwd=elsewhere,
                            capture_output=True, text=True, env=env)
-    assert str(venv) in where.stdout and str(ROOT) not in where.stdout, where.stdout + where.stderr
+    assert str(venv) in where.stdout and str(ROOT) not in where.stdout and str(source) not in where.stdout, \
+        where.stdout + where.stderr
     cli = str(venv / "bin" / "acch-servo")
     train = subprocess.run([cli, "train", "--episodes", "20", "--out", "run", "-l", f"tcp/127.0.0.1:{free_port()}",
                             "--no-eval"], cwd=elsewhere, capture_output=True, text=True, timeout=400, env=env)
