@@ -359,12 +359,17 @@ KINDS = {cls.model_fields["kind"].default: cls for cls in
          (TransitionBatch, EpisodeSummary, QTableSnapshot, CodebookUpdate, LearnerStatus, MonitorStatus)}
 
 
+def count(rejected: dict, reason: str) -> None:
+    """One more refused message in a counter of reasons (every service's ``rejected``)."""
+    rejected[reason] = rejected.get(reason, 0) + 1
+
+
 def decode_counted(payload: bytes, expected: type[Message], run_id: str, rejected) -> Message | None:
     """``decode``, or None after counting the rejection by reason in ``rejected`` (a dict)."""
     try:
         return decode(payload, expected, run_id=run_id)
     except ProtocolError as exc:
-        rejected[exc.reason] = rejected.get(exc.reason, 0) + 1
+        count(rejected, exc.reason)
         return None
 
 

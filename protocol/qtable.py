@@ -98,6 +98,13 @@ class QTableReplica:
             del self._parts[stale]
 
 
+def from_followed_learner(incarnation: str, followed: str | None, live: set[str]) -> bool:
+    """Whether an update from learner ``incarnation`` may be taken by a replica that follows
+    ``followed``, given the live learners' incarnations (their liveliness tokens): only from a
+    live learner, and, while the followed one lives, from no other."""
+    return incarnation in live and (followed in (None, incarnation) or followed not in live)
+
+
 def table_messages(run_id: str, incarnation: str, version: int, table: np.ndarray, rows: np.ndarray,
                    base_version: int, wall_time: float, chunk_rows: int) -> list[QTableSnapshot]:
     """``rows`` of ``table`` (float32) as the parts of one full snapshot or delta."""

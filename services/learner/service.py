@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from protocol import keys
 from protocol.messages import (N_ACTIONS, CodebookUpdate, LearnerStatus, ProtocolError, QTableSnapshot,
-                               TransitionBatch, codebook_chunk_rows, decode, q_chunk_rows)
+                               TransitionBatch, codebook_chunk_rows, count, decode, q_chunk_rows)
 from protocol.qtable import table_messages
 from services.config import add_field_flag, picked
 from services.errors import ServiceError, UsageError, from_validation, one_sentence
@@ -140,7 +140,7 @@ class LearnerService:
             applied = learner.apply(batch)
             learner.counters.apply_seconds += time.perf_counter() - started
         except ProtocolError as exc:
-            learner.counters.rejected[exc.reason] = learner.counters.rejected.get(exc.reason, 0) + 1
+            count(learner.counters.rejected, exc.reason)
             return
         if first and learner.palette is not None:
             print(f"learner: states are ACCHs labelled with palette {learner.palette or '(unnamed)'}, rewards "

@@ -31,8 +31,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from protocol import keys
 from protocol.messages import (EpisodeSummary, LearnerStatus, MonitorStatus, QTableSnapshot,
-                               decode_counted)
-from protocol.qtable import QTableReplica
+                               count, decode_counted)
+from protocol.qtable import QTableReplica, from_followed_learner
 from services.config import add_field_flag, picked
 from services.errors import UsageError, from_validation
 from services.lifecycle import stop_on_signals
@@ -82,14 +82,13 @@ class Monitor:
         if snapshot is None:
             return
         live = {name.split("/", 1)[1] for name in self.alive if name.startswith("learner/")}
-        if snapshot.learner_incarnation not in live or (self.table.incarnation in live
-                                                        and snapshot.learner_incarnation != self.table.incarnation):
-            self.rejected["not_the_learner"] = self.rejected.get("not_the_learner", 0) + 1
+        if not from_followed_learner(snapshot.learner_incarnation, self.table.incarnation, live):
+            count(self.rejected, "not_the_learner")
             return
         before, incarnation = self.table.q, self.table.incarnation
         moved = self.table.offer(snapshot)
         if moved is None:
-            self.rejected["out_of_range"] = self.rejected.get("out_of_range", 0) + 1
+            count(self.rejected, "out_of_range")
         elif moved and incarnation == self.table.incarnation and len(before):
             n = min(len(before), len(self.table.q))
             dq = float(np.abs(self.table.q[:n] - before[:n]).max()) if n else 0.0

@@ -19,8 +19,8 @@ from __future__ import annotations
 import numpy as np
 
 from protocol import keys
-from protocol.messages import CodebookUpdate, QTableSnapshot, decode_counted
-from protocol.qtable import QTableReplica
+from protocol.messages import CodebookUpdate, QTableSnapshot, count, decode_counted
+from protocol.qtable import QTableReplica, from_followed_learner
 from services.acch import DEFAULT_STATE_METRIC, Codebook
 
 MAX_PENDING_ROWS = 50_000
@@ -61,15 +61,12 @@ class Replica:
         return not self.needs_codebook and not self.needs_qtable
 
     def _count(self, reason: str) -> None:
-        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        count(self.rejected, reason)
 
     def from_our_learner(self, incarnation: str) -> bool:
         """Is ``incarnation`` the learner this replica follows (or may follow)?"""
-        if self.live_learners is None:
-            return True
-        if incarnation not in self.live_learners:
-            return False
-        return self.learner_incarnation in (None, incarnation) or self.learner_incarnation not in self.live_learners
+        return self.live_learners is None or from_followed_learner(incarnation, self.learner_incarnation,
+                                                                   self.live_learners)
 
     def on_learner_alive(self, key: str, kind: str) -> None:
         """A learner's liveliness token came or went."""
