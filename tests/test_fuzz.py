@@ -114,7 +114,7 @@ def mutants(kind: str, t: dict, n: int, rng: np.random.Generator):
         yield msgpack.packb(m, use_bin_type=True)
 
 
-def publish_garbage(session, key: str, payloads) -> int:
+def publish_garbage(session, key: str, payloads, oversized: bool = True) -> int:
     import zenoh
     pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
                                     reliability=zenoh.Reliability.RELIABLE)
@@ -122,9 +122,11 @@ def publish_garbage(session, key: str, payloads) -> int:
     for payload in payloads:
         pub.put(payload)
         n += 1
-    pub.put(b"\x00" * (MAX_MESSAGE_BYTES + 1))      # one oversized payload
+    if oversized:
+        pub.put(b"\x00" * (MAX_MESSAGE_BYTES + 1))      # one oversized payload
+        n += 1
     pub.undeclare()
-    return n + 1
+    return n
 
 
 @pytest.mark.timeout(600)
@@ -213,8 +215,15 @@ def test_actor_survives_garbage_broadcasts(tmp_path, endpoint):
             decode(s.payload.to_bytes(), EpisodeSummary)))
         try:
             wait_for(lambda: summaries, 90, message="actor under way")
-            sent = publish_garbage(session, keys.codebook(RUN), mutants("codebook", tmpl["codebook"], PER_KEY, rng))
-            sent += publish_garbage(session, keys.qtable(RUN), mutants("qtable", tmpl["qtable"], PER_KEY, rng))
+            # in rounds the actor can read: past its inbox's 64 MiB, broadcasts are dropped unread
+            # by design (latest wins), and this test is about what it does with what it reads
+            sent = 0
+            for key, kind in ((keys.codebook(RUN), "codebook"), (keys.qtable(RUN), "qtable")):
+                for chunk in np.array_split(np.arange(PER_KEY), 20):
+                    sent += publish_garbage(session, key, mutants(kind, tmpl[kind], len(chunk), rng), oversized=False)
+                    wait_for(lambda: sum(summaries[-1].rejected.values()) >= sent, 180,
+                             message="actor counted the garbage")
+                sent += publish_garbage(session, key, [], oversized=True)
             wait_for(lambda: sum(summaries[-1].rejected.values()) >= sent, 180, message="actor counted the garbage")
             episodes_then = len(summaries)
             wait_for(lambda: len(summaries) > episodes_then + 3, 60, message="actor goes on")
