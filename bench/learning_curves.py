@@ -29,19 +29,22 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def run_one(job: tuple[str, int, int, int, int]) -> dict:
-    algo, seed, total_steps, every, n_rolls, extra, out = job
+    algo, seed, total_steps, every, n_rolls, extra, actor_extra, out = job
     from services.in_process import connect
     from services.evaluation.policy import GreedyPolicy, rollout
+    from services.evaluation.run_eval import by_turning
     from services.learner.core import LearnerSettings, TabularLearner
     from services.sim_actor.actor import Actor
-    from services.sim_actor.config import ActorConfig
+    from services.sim_actor.config import EPSILON_EPISODES_BY_ALGO, ActorConfig
     from services.learner import Trained
     from services.sim_actor.env import AcchServoEnv
     from services.sim_actor.task import default_step_cost
 
     settings = LearnerSettings(algo=algo, seed=seed, **extra)
     learner = TabularLearner(settings)
-    actor = Actor(ActorConfig(seed=seed, step_cost=default_step_cost(algo)), f"curve-{algo}-{seed}")
+    actor_settings = {"step_cost": default_step_cost(algo), "epsilon_episodes": EPSILON_EPISODES_BY_ALGO[algo],
+                      **actor_extra}
+    actor = Actor(ActorConfig(seed=seed, **actor_settings), f"curve-{algo}-{seed}")
     replica = actor.replica
     connect(learner, actor)
 
@@ -60,7 +63,9 @@ def run_one(job: tuple[str, int, int, int, int]) -> dict:
         points.append({"env_steps": steps, "mean_error_deg": float(np.mean(errors)),
                        "p95_error_deg": float(np.percentile(errors, 95)),
                        "timeouts": sum(e["outcome"] == "timeout" for e in ends),
-                       "states": learner.n_states, "episodes": episode})
+                       "by_turning": by_turning(ends), "states": learner.n_states, "episodes": episode})
+        print(f"  {algo} seed {seed}: {steps} steps, {episode} episodes, mean {points[-1]['mean_error_deg']:.2f} "
+              f"p95 {points[-1]['p95_error_deg']:.2f} deg, {learner.n_states} states", file=sys.stderr, flush=True)
 
     rng = np.random.default_rng(seed)
     steps, episode, next_eval = 0, 0, every
@@ -122,10 +127,12 @@ def main() -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("runs/learning_curves"))
     parser.add_argument("--settings", default="{}", help='learner settings as JSON, e.g. \'{"alpha": 0.3}\'')
+    parser.add_argument("--actor-settings", default="{}", help='actor settings as JSON, e.g. \'{"epsilon_episodes": 1000}\'')
     args = parser.parse_args()
     algos = [a for a in args.algos.split(",") if a]
     extra = json.loads(args.settings)
-    jobs = [(a, s, args.steps, args.every, args.rolls, extra, str(args.out)) for a in algos for s in range(args.seeds)]
+    actor_extra = json.loads(args.actor_settings)
+    jobs = [(a, s, args.steps, args.every, args.rolls, extra, actor_extra, str(args.out)) for a in algos for s in range(args.seeds)]
     args.out.mkdir(parents=True, exist_ok=True)
     results = []
     with mp.get_context("spawn").Pool(args.workers) as pool:

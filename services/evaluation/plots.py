@@ -31,8 +31,10 @@ def roll_errors(results: list[dict], mean_error: float, path: Path) -> Path:
     return path
 
 
-def q_grid(policy, object_roll_deg: float = 50.0, step_deg: float = 5.0, action: int = 2) -> np.ndarray:
-    """Q of ``action`` at every (elevation, gripper roll) of 0..90 x 0..90, noise-free renders."""
+def q_grid(policy, object_roll_deg: float = 50.0, step_deg: float = 5.0,
+           action: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """(Q of ``action``, the matched state) at every (elevation, gripper roll) of 0..90 x 0..90,
+    noise-free renders; rows are elevations, columns gripper rolls."""
     from services.sim_actor.env import AcchServoEnv
 
     env = AcchServoEnv(joint_noise_deg=0.0)
@@ -40,19 +42,21 @@ def q_grid(policy, object_roll_deg: float = 50.0, step_deg: float = 5.0, action:
     physics.set_object_roll(object_roll_deg)
     angles = np.arange(0.0, 90.0 + 1e-9, step_deg)
     grid = np.zeros((len(angles), len(angles)))
+    states = np.zeros(grid.shape, dtype=np.int64)
     for i, elevation in enumerate(angles):
         for j, roll in enumerate(angles):
             physics.set_joints(physics.inverse_kinematics(elevation, roll))
-            grid[i, j] = policy.q_values(env.observe(physics.render()))[action]
+            states[i, j] = policy.state(env.observe(physics.render()))
+            grid[i, j] = policy.q[states[i, j], action]
     env.close()
-    return grid
+    return grid, states
 
 
 def q_values_action3(policy, path: Path, object_roll_deg: float = 50.0) -> Path:
     import cv2
 
     plt = _pyplot()
-    grid = q_grid(policy, object_roll_deg)
+    grid, _ = q_grid(policy, object_roll_deg)
     smooth = cv2.GaussianBlur(grid.astype(np.float32), (0, 0), sigmaX=1.0, borderType=cv2.BORDER_REPLICATE)
     angles = np.arange(0, 91, 5)
     fig, ax = plt.subplots(figsize=(5.6, 4.6), dpi=100)

@@ -20,6 +20,8 @@ import numpy as np
 
 from services.errors import UsageError
 from services.events import EventLog
+from services.acch.constancy import DEFAULT_METHOD, METHODS
+from services.sim_actor.physics import DEFAULT_LIGHT, parse_light
 from services.sim_actor.task import DEFAULT_JOINT_NOISE_DEG
 
 _worker = {}
@@ -50,16 +52,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--noise-deg", type=float, default=DEFAULT_JOINT_NOISE_DEG,
                         help=f"joint noise sigma (default {DEFAULT_JOINT_NOISE_DEG})")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--light", default="1,1,1", metavar="R,G,B",
+                        help="multipliers of the scene light's red, green, blue (default 1,1,1; "
+                             "e.g. 1.1,0.85,0.6 for a warm cast)")
+    parser.add_argument("--color-constancy", choices=METHODS, default=DEFAULT_METHOD,
+                        help=f"how the camera corrects the light's colour (default {DEFAULT_METHOD}; "
+                             "services/acch/constancy.py)")
     parser.add_argument("--no-figures", action="store_true", help="write eval.json only")
 
 
-def _init(checkpoint_path: str, noise_deg: float) -> None:
+def _init(checkpoint_path: str, noise_deg: float, light, color_constancy: str) -> None:
     from services.sim_actor.env import AcchServoEnv
 
     from .policy import GreedyPolicy
 
     _worker["policy"] = GreedyPolicy.load(Path(checkpoint_path))
-    _worker["env"] = AcchServoEnv(joint_noise_deg=noise_deg)
+    _worker["env"] = AcchServoEnv(joint_noise_deg=noise_deg, light=light, color_constancy=color_constancy)
 
 
 def _episode(job: tuple[int, float, int]) -> dict:
@@ -70,16 +78,34 @@ def _episode(job: tuple[int, float, int]) -> dict:
 
 
 def evaluate(checkpoint_path: Path, rolls: list[float], workers: int, noise_deg: float, seed: int,
-             progress=None) -> list[dict]:
+             progress=None, light=DEFAULT_LIGHT, color_constancy: str = DEFAULT_METHOD) -> list[dict]:
     jobs = [(i, r, int(np.random.SeedSequence([seed, i]).generate_state(1)[0])) for i, r in enumerate(rolls)]
     results = []
     ctx = mp.get_context("spawn")   # GL contexts do not survive fork
-    with ctx.Pool(workers, initializer=_init, initargs=(str(checkpoint_path), noise_deg)) as pool:
+    with ctx.Pool(workers, initializer=_init,
+                  initargs=(str(checkpoint_path), noise_deg, tuple(light), color_constancy)) as pool:
         for result in pool.imap_unordered(_episode, jobs, chunksize=4):
             results.append(result)
             if progress:
                 progress(len(results), len(jobs))
     return sorted(results, key=lambda r: r["index"])
+
+
+TURNING_GROUPS = ((0.0, 45.0), (45.0, 90.0))
+
+
+def by_turning(results: list[dict]) -> dict:
+    """Mean error of the rolls grouped by how far the goal roll is from the start's roll 0
+    (mod 180: 0-45 and 45-90 deg of turning), with each group's count."""
+    from services.sim_actor.task import roll_error_deg
+
+    turning = [roll_error_deg(0.0, r["object_roll_deg"]) for r in results]   # in [0, 90]
+    groups = {}
+    for low, high in TURNING_GROUPS:
+        errors = [r["error_deg"] for r, t in zip(results, turning) if low <= t < high or t == high == 90.0]
+        groups[f"{low:g}-{high:g}"] = {"rolls": len(errors),
+                                       "mean_error_deg": float(np.mean(errors)) if errors else None}
+    return groups
 
 
 def summarise(results: list[dict]) -> dict:
@@ -91,6 +117,7 @@ def summarise(results: list[dict]) -> dict:
         "success_rate": float(np.mean([r["outcome"] == "goal" for r in results])),
         "reached_top_rate": float(np.mean([r["outcome"] in ("goal", "crash") for r in results])),
         "mean_steps": float(np.mean([r["steps"] for r in results])),
+        "by_turning": by_turning(results),
     }
 
 
@@ -104,7 +131,8 @@ def check_palette(policy, env) -> None:
 
 
 def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:360:1", workers: int = 2,
-                        noise_deg: float = DEFAULT_JOINT_NOISE_DEG, seed: int = 0, figures: bool = True) -> dict:
+                        noise_deg: float = DEFAULT_JOINT_NOISE_DEG, seed: int = 0, figures: bool = True,
+                        light=DEFAULT_LIGHT, color_constancy: str = DEFAULT_METHOD) -> dict:
     """The whole evaluation (``acch-servo eval``, and the end of ``acch-servo train``): the greedy
     controller over the rolls, ``OUT/eval.json`` and the figures; returns the report."""
     from services.learner import CheckpointError
@@ -117,6 +145,9 @@ def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:3
         raise UsageError(f"--workers must be >= 1, got {workers}")
     if not (math.isfinite(noise_deg) and noise_deg >= 0):
         raise UsageError(f"--noise-deg must be a number >= 0, got {noise_deg}")
+    light = parse_light(light) if isinstance(light, str) else parse_light(",".join(map(str, light)))
+    if color_constancy not in METHODS:
+        raise UsageError(f"--color-constancy must be one of {', '.join(METHODS)}, got {color_constancy!r}")
     try:
         policy = GreedyPolicy.load(checkpoint_path)   # fail here, not in every worker
     except CheckpointError as exc:
@@ -138,12 +169,13 @@ def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:3
             rate = done / max(time.time() - started, 1e-9)
             print(f"\reval [{bar:<{width}}] {done}/{total} rolls, {rate:.1f}/s", end="" if tty else "\n",
                   file=sys.stderr, flush=True)
-    results = evaluate(checkpoint_path, rolls, workers, noise_deg, seed, progress)
+    results = evaluate(checkpoint_path, rolls, workers, noise_deg, seed, progress, light, color_constancy)
     if tty:
         print(file=sys.stderr)
     report = {**summarise(results),
               "config": {"rolls": rolls_spec, "workers": workers, "noise_deg": noise_deg,
-                         "seed": seed, "max_steps": env.max_steps, "palette": env.palette.digest},
+                         "seed": seed, "max_steps": env.max_steps, "palette": env.palette.digest,
+                         "light": list(light), "color_constancy": color_constancy},
               "checkpoint": {"path": str(checkpoint_path), "version": policy.meta.get("version"),
                              "n_states": int(len(policy.q)), "settings": policy.meta.get("settings"),
                              "counters": policy.meta.get("counters"), "palette": policy.trained.palette,
@@ -172,12 +204,15 @@ def summary_line(report: dict, out: Path) -> str:
             f"(median {report['median_error_deg']:.2f}, p95 {report['p95_error_deg']:.2f}, "
             f"max {report['max_error_deg']:.2f}), mean error mod 360 {report['mean_error_360_deg']:.2f} deg, "
             f"success {report['success_rate']:.0%}, reached the top {report['reached_top_rate']:.0%}, "
-            f"mean steps {report['mean_steps']:.1f}; wrote {out / 'eval.json'}"
+            f"mean steps {report['mean_steps']:.1f}; by turning from the start "
+            + ", ".join(f"{k} deg {v['mean_error_deg']:.2f}" for k, v in report["by_turning"].items()
+                        if v["mean_error_deg"] is not None)
+            + f"; wrote {out / 'eval.json'}"
             + (f" and {', '.join(str(f.name) for f in report['figures'])}" if report["figures"] else ""))
 
 
 def run(args: argparse.Namespace) -> int:
     report = evaluate_checkpoint(args.checkpoint, args.out, args.rolls, args.workers, args.noise_deg, args.seed,
-                                 not args.no_figures)
+                                 not args.no_figures, args.light, args.color_constancy)
     print(summary_line(report, args.out))
     return 0
