@@ -26,9 +26,12 @@ from services.learner import checkpoint
 from services.learner.core import LearnerSettings
 from services.processes import port_open
 from services.session import DEFAULT_ROUTER, Inbox, Item, check_endpoint, open_session, session_args
+from services.sim_actor.config import EPSILON_EPISODES_BY_ALGO
 from services.sim_actor.task import default_step_cost
 
-DEFAULT_EPISODES = 5000   # about 7.5 minutes with 2 actors on 2 cores (README, reproduction table)
+# total episodes by learning rule: dyna about 7.5 minutes with 2 actors on 2 cores, q and mc
+# about 10 (README, reproduction table)
+DEFAULT_EPISODES = {"dyna": 5000, "q": 10000, "mc": 10000}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -38,7 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the task's cost per step, subtracted from every reward the actors "
                              "publish (default 0.03 for dyna, 0 for q and mc: the paper's rewards)")
     budget = parser.add_mutually_exclusive_group()
-    budget.add_argument("--episodes", type=int, default=None, help=f"total episodes over all actors (default {DEFAULT_EPISODES})")
+    budget.add_argument("--episodes", type=int, default=None, help="total episodes over all actors (default "
+                        + ", ".join(f"{n} for {a}" for a, n in DEFAULT_EPISODES.items()) + ")")
     budget.add_argument("--minutes", type=float, default=None, help="wall-clock budget")
     parser.add_argument("--out", type=Path, default=None, help="run folder (default runs/<run-id>)")
     parser.add_argument("--run-id", default=None, help="default: train-<date>-<time>")
@@ -156,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"{out} already holds a trained checkpoint; give another --out or --run-id "
                          "(to continue it, run the learner with --resume)")
     session_flags = ["-e", endpoint, "--run-id", run_id]
-    episodes = args.episodes if args.episodes is not None else (None if args.minutes else DEFAULT_EPISODES)
+    episodes = args.episodes if args.episodes is not None else (None if args.minutes else DEFAULT_EPISODES[args.algo])
     shares = _split(episodes, args.actors) if episodes is not None else [None] * args.actors
     if any(s == 0 for s in (shares if episodes is not None else [])):
         raise UsageError(f"--episodes {episodes} gives some of the {args.actors} actors no episode")
@@ -181,7 +185,8 @@ def run(args: argparse.Namespace) -> int:
         actor_names = []
         for k in range(args.actors):
             argv = ["actor", "--actor-index", str(k), "--actors", str(args.actors), "--seed", str(args.seed),
-                    "--step-cost", str(step_cost), *session_flags, *args.actor_arg]
+                    "--step-cost", str(step_cost), "--epsilon-episodes", str(EPSILON_EPISODES_BY_ALGO[args.algo]),
+                    *session_flags, *args.actor_arg]
             if shares[k] is not None:
                 argv += ["--episodes", str(shares[k])]
             services.start(f"actor-{k}", argv)

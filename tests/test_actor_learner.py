@@ -173,7 +173,7 @@ def test_q_learning_update_matches_the_paper():
 
 
 def test_monte_carlo_is_every_visit_from_complete_episodes():
-    learner = TabularLearner(LearnerSettings(algo="mc", gamma=0.5, q_init_scale=0.0))
+    learner = TabularLearner(LearnerSettings(algo="mc", gamma=0.5, q_init_scale=0.0, mc_alpha=0.0))
     s = np.zeros((1, 2100), np.float32)
     s[0, 10] = 1
     rows = dict(run_id="r", actor_id="x", incarnation="", episode_id=np.zeros(3, np.int64),
@@ -522,3 +522,28 @@ def test_constant_alpha_monte_carlo_forgets_old_returns():
             terminated=np.array([True]), truncated=np.zeros(1, bool), policy_version=np.zeros(1, np.int64),
             new_acchs=s if k == 0 else np.zeros((0, 2100), np.float32)))
     assert learner.q[0, 2] == pytest.approx(0.5 * (0.5 * 1.0) + 0.5 * -1.0)   # 1/N would give 0.0
+
+
+def test_backward_q_learning_carries_the_final_reward_to_the_start_in_one_episode():
+    """--q-order backward: the paper's update, once per transition, last step first, when the
+    episode ends; online order moves the start's value only one step a visit."""
+    def episode_batch(first_seq):
+        chain = np.zeros((4, 2100), np.float32)
+        chain[np.arange(4), 10 + np.arange(4) * 30] = 1    # four colour pairs: states 0 -> 1 -> 2 -> 3
+        new = first_seq == 0
+        return TransitionBatch(
+            run_id="r", actor_id="x", first_seq=first_seq, episode_id=np.full(3, first_seq, np.int64),
+            step=np.arange(3, dtype=np.int32), state=np.array([-1, -2, -3] if new else [0, 1, 2], np.int32),
+            action=np.full(3, 2, np.int8), reward=np.array([0, 0, 1], np.float32),
+            next_state=np.array([-2, -3, -4] if new else [1, 2, 3], np.int32),
+            terminated=np.array([False, False, True]), truncated=np.zeros(3, bool),
+            policy_version=np.zeros(3, np.int64), new_acchs=chain if new else np.zeros((0, 2100), np.float32))
+    learners = {order: TabularLearner(LearnerSettings(algo="q", alpha=0.5, gamma=0.9, q_init_scale=0.0,
+                                                      q_order=order)) for order in ("online", "backward")}
+    for learner in learners.values():
+        learner.apply(episode_batch(0))
+    assert learners["online"].q[0, 2] == 0.0                       # the reward is two steps away
+    assert learners["backward"].q[:3, 2] == pytest.approx([0.5 * 0.9 * 0.5 * 0.9 * 0.5, 0.5 * 0.9 * 0.5, 0.5])
+    unfinished = TabularLearner(LearnerSettings(algo="q", alpha=0.5, gamma=0.9, q_init_scale=0.0, q_order="backward"))
+    unfinished.apply(episode_batch(0).model_copy(update={"terminated": np.zeros(3, bool)}))
+    assert not unfinished.q.any()                                  # nothing until the episode ends

@@ -7,10 +7,12 @@ batch before anything changes, new states); the learning rules are three short f
 Q-learning (5.2.2), ``_q_learning``:
     Q(s,a) <- Q(s,a) + alpha * [r + gamma * max_a' Q(s',a') - Q(s,a)]
     no bootstrap when the episode terminated (goal or crash), bootstrap when it was truncated.
+    Online (each transition as it arrives, the default) or, with ``q_order="backward"``, the
+    same update applied once to each transition of an episode when it ends, last step first.
 
 Monte Carlo (5.2.1), every visit, from complete episodes, ``_mc_update``:
     G_t = r_t + gamma * G_{t+1};  N(s,a) += 1;  Q(s,a) <- Q(s,a) + (G_t - Q(s,a)) / N(s,a)
-    (or a constant step, ``mc_alpha``, instead of 1/N: the textbook's constant-alpha MC)
+    (or a constant step, ``mc_alpha`` > 0, instead of 1/N: the textbook's constant-alpha MC)
 
 Dyna-Q (ours, the default of ``acch-servo train``): the Q-learning update, plus a learned
 tabular model of every transition seen (``model.py``) whose expected backups are swept over all
@@ -27,7 +29,7 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from protocol.messages import (MAX_ACTORS, MAX_SEQ_JUMP, N_ACTIONS, LearnerCounters, ProtocolError,
                                TransitionBatch)
@@ -37,18 +39,36 @@ from services.acch.codebook import METRICS
 from .model import TransitionModel
 
 
+# Each rule's defaults where they differ (the README's reproduction table has the runs behind
+# them). q and mc keep the paper's update equations and rewards; what they set is what the
+# paper leaves open: the discount (q: 0.9, so that a step spent turning in place costs 10% of
+# the value instead of 2%), a constant step size (mc: the textbook's constant-alpha MC, which
+# forgets the returns of its first, near-random episodes), and new states' initial values
+# (the nearest state's). The actors' exploration is set by algo too (sim_actor/config.py).
+ALGO_DEFAULTS = {
+    "dyna": {"q_order": "online", "gamma": 0.98, "mc_alpha": 0.0, "inherit_q": True},
+    "q": {"q_order": "online", "gamma": 0.9, "mc_alpha": 0.0, "inherit_q": True},
+    "mc": {"q_order": "online", "gamma": 0.98, "mc_alpha": 0.1, "inherit_q": True},
+}
+
+
 class LearnerSettings(BaseModel):
     """The learning rule's settings (written into every checkpoint)."""
     model_config = ConfigDict(extra="forbid")
     algo: Literal["dyna", "q", "mc"] = Field("dyna", description="dyna: Q-learning plus planning on a "
                                              "learned model; q: Q-learning, mc: Monte Carlo (the paper's)")
     alpha: float = Field(0.2, gt=0, le=1, description="Q-learning step size")
-    gamma: float = Field(0.98, gt=0, le=1, description="discount")
-    mc_alpha: float | None = Field(None, gt=0, le=1, description="mc: a constant step size (forgets old "
-                                   "returns); none averages every visit's return, 1/N (the paper)")
+    q_order: Literal["online", "backward"] | None = Field(
+        None, description="q: apply each transition's update as it arrives (online), or each episode's, "
+        "once, last step first, when it ends (backward: the same update, in the order that carries the "
+        "final reward to the start in one pass); default by algo, ALGO_DEFAULTS")
+    gamma: float | None = Field(None, gt=0, le=1, description="discount; default by algo, ALGO_DEFAULTS")
+    mc_alpha: float | None = Field(None, ge=0, le=1, description="mc: a constant step size (forgets old "
+                                   "returns); 0 averages every visit's return, 1/N (the paper's); "
+                                   "default by algo, ALGO_DEFAULTS")
     q_init_scale: float = Field(0.01, ge=0, le=1, description="Q starts uniform in [-scale, scale]")
     inherit_q: bool | None = Field(None, description="a new state starts from its nearest state's "
-                                   "Q-values; default on for dyna, off (the paper) otherwise")
+                                   "Q-values (an initialisation: the paper leaves it open); default by algo")
     seed: int = Field(0, ge=0, lt=2**63, description="seed of the Q initialisation")
     state_metric: Literal[tuple(METRICS)] = Field(DEFAULT_STATE_METRIC, description="codebook metric")
     state_threshold: float = Field(DEFAULT_STATE_THRESHOLD, gt=0, description="distance beyond which an "
@@ -59,9 +79,17 @@ class LearnerSettings(BaseModel):
     plan_tol: float = Field(1e-4, gt=0, description="dyna: stop sweeping when no Q moves more")
     n_bins: int = Field(2100, ge=1)
 
+    @model_validator(mode="after")
+    def _algo_defaults(self) -> "LearnerSettings":
+        """Fill what was left unset with the algorithm's own defaults (so checkpoints say them)."""
+        for name, value in ALGO_DEFAULTS[self.algo].items():
+            if getattr(self, name) is None:
+                setattr(self, name, value)
+        return self
+
     @property
     def inherits_q(self) -> bool:
-        return self.inherit_q if self.inherit_q is not None else self.algo == "dyna"
+        return bool(self.inherit_q)
 
 
 class TabularLearner:
@@ -180,10 +208,17 @@ class TabularLearner:
     # -- the learning rules ---------------------------------------------------------------
     def learn(self, actor, episode_ids, states, actions, rewards, next_states, terminated, truncated) -> None:
         """One actor's consecutive transitions, through the configured rule."""
+        ended = terminated | truncated
         if self.settings.algo == "mc":
-            self._monte_carlo(actor, episode_ids, states, actions, rewards, terminated | truncated)
+            for episode in self._complete_episodes(actor, episode_ids, zip(states, actions, rewards), ended):
+                self._mc_update(episode)
             return
-        self._q_learning(states, actions, rewards, next_states, terminated)
+        if self.settings.q_order == "backward":
+            rows = zip(states, actions, rewards, next_states, terminated)
+            for episode in self._complete_episodes(actor, episode_ids, rows, ended):
+                self._q_learning(*(np.array(column)[::-1] for column in zip(*episode)))
+        else:
+            self._q_learning(states, actions, rewards, next_states, terminated)
         if self.model is not None:
             self.model.add(states, actions, rewards, next_states, terminated)
 
@@ -194,25 +229,29 @@ class TabularLearner:
             q[s, a] += alpha * (target - q[s, a])
             visits[s, a] += 1
 
-    def _monte_carlo(self, actor, episode_ids, states, actions, rewards, ended) -> None:
-        for e, s, a, r, end in zip(episode_ids.tolist(), states, actions, rewards, ended):
+    def _complete_episodes(self, actor, episode_ids, rows, ended) -> list[list]:
+        """Collect one actor's rows per episode; the episodes this batch completed, in order
+        (an episode left unfinished when the actor moves on is dropped and counted)."""
+        done = []
+        for e, row, end in zip(episode_ids.tolist(), rows, ended):
             current = self._episodes.get(actor)
             if current is None or current[0] != e:
                 if current is not None and current[1]:
                     self.counters.episodes_dropped += 1   # the actor moved on without ending it
                 current = (e, [])
                 self._episodes[actor] = current
-            current[1].append((s, a, r))
+            current[1].append(row)
             if end:
-                self._mc_update(current[1])
+                done.append(current[1])
                 del self._episodes[actor]
+        return done
 
     def _mc_update(self, episode: list) -> None:
         g, gamma, q, visits, alpha = 0.0, self.settings.gamma, self._q, self._visits, self.settings.mc_alpha
         for s, a, r in reversed(episode):          # every visit
             g = r + gamma * g
             visits[s, a] += 1
-            q[s, a] += (g - q[s, a]) * (alpha if alpha is not None else 1.0 / visits[s, a])
+            q[s, a] += (g - q[s, a]) * (alpha if alpha > 0 else 1.0 / visits[s, a])
 
     def plan(self) -> int:
         """Dyna: sweep the model's backups over Q (a no-op for q and mc); returns the sweeps run."""

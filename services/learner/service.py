@@ -34,7 +34,7 @@ LAG_WINDOW = 20_000   # transitions over which the policy lag is measured
 REPEAT_S = 1.0        # while nothing changes, the latest delta is sent again this often
 
 # the learning settings a user sets with flags (the rest keep their defaults)
-SETTINGS_FLAGS = ("algo", "alpha", "gamma", "mc_alpha", "seed", "q_init_scale", "inherit_q", "state_metric",
+SETTINGS_FLAGS = ("algo", "alpha", "q_order", "gamma", "mc_alpha", "seed", "q_init_scale", "inherit_q", "state_metric",
                   "state_threshold", "state_budget")
 
 

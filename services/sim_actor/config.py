@@ -14,6 +14,10 @@ from services.session import add_session_arguments
 
 from .task import DEFAULT_JOINT_NOISE_DEG, DEFAULT_STEP_COST
 
+# Exploration by learning rule: the one-step rules need more of it than Dyna-Q, whose model
+# plans over what it has seen (README, reproduction table). train passes it to every actor.
+EPSILON_EPISODES_BY_ALGO = {"dyna": 200, "q": 1000, "mc": 1000}
+
 FLAGS = ("episodes", "seed", "epsilon_start", "epsilon_end", "epsilon_episodes", "batch_size",
          "joint_noise_deg", "step_cost")
 
