@@ -36,12 +36,14 @@ import math
 import gymnasium as gym
 import numpy as np
 
+from services.acch.constancy import DEFAULT_METHOD as DEFAULT_CONSTANCY
+from services.acch.constancy import PaletteConstancy
 from services.acch import (DEFAULT_RADIUS, acch, acch_length, cross_color_part, disk_mask,
                            distance, rotation_deg)
 
 from .actions import ACTIONS_DEG, N_ACTIONS
 from .palette_cache import scene_palette
-from .physics import DEFAULT_CAMERA_DISTANCE_M, KatanaPhysics
+from .physics import DEFAULT_CAMERA_DISTANCE_M, DEFAULT_LIGHT, KatanaPhysics
 from .task import (DEFAULT_GOAL_TOLERANCE_DEG, DEFAULT_JOINT_NOISE_DEG, DEFAULT_MAX_STEPS,  # noqa: F401
                    GOAL_ELEVATION_DEG, GoalCheck, Rewards, roll_error_deg)
 
@@ -56,7 +58,8 @@ class AcchServoEnv(gym.Env):
                  goal_tolerance_deg: float = DEFAULT_GOAL_TOLERANCE_DEG,
                  rewards: Rewards | None = None,
                  camera_distance_m: float = DEFAULT_CAMERA_DISTANCE_M,
-                 n_colors: int = 20, n_angle_bins: int = 10, radius: float = DEFAULT_RADIUS):
+                 n_colors: int = 20, n_angle_bins: int = 10, radius: float = DEFAULT_RADIUS,
+                 light=DEFAULT_LIGHT, color_constancy: str = DEFAULT_CONSTANCY):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if not (math.isfinite(joint_noise_deg) and joint_noise_deg >= 0):
@@ -74,7 +77,10 @@ class AcchServoEnv(gym.Env):
         self.physics = KatanaPhysics(camera_distance_m=camera_distance_m)
         self.palette, self.palette_path = scene_palette(self.physics, n_colors)
         self.mask = disk_mask(self.physics.image_size)
+        self.constancy = PaletteConstancy(self.palette, self.mask, color_constancy, self.physics.light_headroom())
+        self._gains: np.ndarray | None = None   # this episode's colour correction so far
         self._goal_features: dict[float, np.ndarray] = {}
+        self.set_light(light)
         n_bins = acch_length(n_colors, n_angle_bins)
         self.observation_space = gym.spaces.Box(0.0, 1.0, shape=(n_bins,), dtype=np.float32)
         self.action_space = gym.spaces.Discrete(N_ACTIONS)
@@ -86,14 +92,27 @@ class AcchServoEnv(gym.Env):
         self.steps = 0
 
     # -- the camera ---------------------------------------------------------------------
-    def observe(self, rgb: np.ndarray) -> np.ndarray:
+    def set_light(self, light=DEFAULT_LIGHT) -> None:
+        """Multiply the scene light's colour by (R, G, B); ValueError for anything else."""
+        self.physics.set_light(light)
+        self.light = self.physics.light
+        self._goal_features.clear()
+
+    def labels(self, rgb: np.ndarray, gains: np.ndarray | None = None) -> np.ndarray:
+        """Palette labels of an image after colour constancy (``gains``: a correction already
+        estimated; otherwise estimated from this image alone)."""
+        if gains is None:
+            gains = self.constancy.estimate(rgb)
+        return self.palette.labels(self.constancy.correct(rgb, gains))
+
+    def observe(self, rgb: np.ndarray, gains: np.ndarray | None = None) -> np.ndarray:
         """The state: ACCH of the camera's disk of view, with this env's palette and settings."""
-        return acch(self.palette.labels(rgb), self.n_colors, self.n_angle_bins, self.radius, self.mask)
+        return acch(self.labels(rgb, gains), self.n_colors, self.n_angle_bins, self.radius, self.mask)
 
     def goal_features(self, rgb: np.ndarray) -> np.ndarray:
         """What the goal check compares: a finer ACCH of the camera's disk."""
         check = self.goal_check
-        return acch(self.palette.labels(rgb), self.n_colors, check.n_angle_bins, check.radius, self.mask)
+        return acch(self.labels(rgb), self.n_colors, check.n_angle_bins, check.radius, self.mask)
 
     def goal_comparison(self, rgb: np.ndarray, object_roll_deg: float) -> tuple[float, float]:
         """(rotation in deg, cross-colour L1 distance) of an image against the goal image."""
@@ -105,7 +124,10 @@ class AcchServoEnv(gym.Env):
     def _move(self) -> np.ndarray:
         self.physics.move_to(self.elevation_deg, self.roll_deg, self.joint_noise_deg, self.np_random)
         self._image = self.physics.render()
-        return self.observe(self._image)
+        # the light stays through an episode: its first image gets the full search, later ones
+        # refine the correction from there
+        self._gains = self.constancy.estimate(self._image, self._gains)
+        return self.observe(self._image, self._gains)
 
     def goal_image(self, object_roll_deg: float) -> np.ndarray:
         """The goal view: noise-free, elevation 90, gripper roll = object roll.
@@ -146,6 +168,7 @@ class AcchServoEnv(gym.Env):
         self.physics.set_object_roll(self.object_roll_deg)
         self._started = True
         self.elevation_deg, self.roll_deg, self.steps = 0.0, 0.0, 0
+        self._gains = None
         obs = self._move()
         return obs, self._info(None, None)
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from services.acch import Palette, PaletteError
 
-from .physics import KatanaPhysics, scene_digest
+from .physics import DEFAULT_LIGHT, KatanaPhysics, scene_digest
 
 FIT_ELEVATIONS_DEG = tuple(range(0, 91, 15))
 FIT_GRIPPER_ROLLS_DEG = tuple(range(0, 180, 30))
@@ -43,14 +43,18 @@ def palette_key(n_colors: int, physics: KatanaPhysics) -> str:
 
 
 def fit_scene_palette(physics: KatanaPhysics, n_colors: int) -> Palette:
-    """k-means over noise-free renders of every (elevation, gripper roll, object roll) of the grid."""
+    """k-means over noise-free renders of every (elevation, gripper roll, object roll) of the
+    grid, under the scene's own light."""
     images = []
+    light = physics.light
+    physics.set_light(DEFAULT_LIGHT)
     for object_roll in FIT_OBJECT_ROLLS_DEG:
         physics.set_object_roll(object_roll)
         for elevation in FIT_ELEVATIONS_DEG:
             for roll in FIT_GRIPPER_ROLLS_DEG:
                 physics.set_joints(physics.inverse_kinematics(elevation, roll))
                 images.append(physics.render())
+    physics.set_light(light)
     return Palette.fit(images, n_colors=n_colors, seed=FIT_SEED)
 
 

@@ -34,6 +34,30 @@ PACK_HALF_SIZE_M = (0.0475, 0.0325, 0.0975)  # the 9.5 x 6.5 x 19.5 cm milk pack
 DEFAULT_CAMERA_DISTANCE_M = 0.20
 IMAGE_SIZE = 200
 ARM_GEOM_GROUP = 3  # not drawn by the gripper camera
+DEFAULT_LIGHT = (1.0, 1.0, 1.0)
+LIGHT_RANGE = (0.05, 4.0)   # each multiplier of the light's colour
+
+
+def check_light(light) -> tuple[float, float, float]:
+    """Three multipliers of the scene light's red, green and blue (ValueError otherwise)."""
+    try:
+        values = tuple(float(v) for v in light)
+    except (TypeError, ValueError):
+        raise ValueError(f"the light must be three numbers R,G,B, got {light!r}") from None
+    low, high = LIGHT_RANGE
+    if len(values) != 3 or not all(math.isfinite(v) and low <= v <= high for v in values):
+        raise ValueError(f"the light must be three multipliers R,G,B, each in {low:g}..{high:g}, got {light!r}")
+    return values
+
+
+def parse_light(text: str) -> tuple[float, float, float]:
+    """``--light R,G,B`` (e.g. 1.1,0.85,0.6 for a warm, tungsten-like cast); UsageError otherwise."""
+    try:
+        return check_light(str(text).split(","))
+    except ValueError:
+        low, high = LIGHT_RANGE
+        raise UsageError(f"--light {text!r} must be three multipliers R,G,B of the scene light, each in "
+                         f"{low:g}..{high:g}, e.g. --light 1.1,0.85,0.6") from None
 
 
 GL_BACKENDS = ("egl", "osmesa", "glfw")
@@ -145,6 +169,8 @@ class KatanaPhysics:
         self.pan_nominal_rad = math.atan2(self.pack_centre[1] - self.shoulder[1],
                                           self.pack_centre[0] - self.shoulder[0])
         self._renderer = None
+        self._base_light = (self.model.light_diffuse.copy(), self.model.light_ambient.copy())
+        self.light = DEFAULT_LIGHT
         self._scene_option = mujoco.MjvOption()
         self._scene_option.geomgroup[ARM_GEOM_GROUP] = 0
         self._scene_option.sitegroup[ARM_GEOM_GROUP] = 0
@@ -220,6 +246,21 @@ class KatanaPhysics:
         return AchievedPose(elevation, roll, off_axis, float(np.linalg.norm(to_pack)))
 
     # -- rendering ----------------------------------------------------------------------
+    def set_light(self, light=DEFAULT_LIGHT) -> None:
+        """Multiply the scene light's diffuse and ambient colour by (R, G, B) (1,1,1: as built)."""
+        self.light = check_light(light)
+        diffuse, ambient = self._base_light
+        self.model.light_diffuse[:] = diffuse * np.array(self.light)
+        self.model.light_ambient[:] = ambient * np.array(self.light)
+
+    def light_headroom(self) -> float:
+        """The light term (ambient + diffuse * cos) of an upward-facing surface, the brightest in
+        this scene, under the default light: MuJoCo clamps each channel's at 1."""
+        diffuse, ambient = self._base_light
+        direction = -np.asarray(self.model.light_dir[0], float)
+        cos_up = max(0.0, direction[2] / np.linalg.norm(direction))
+        return float(min(1.0, (ambient[0] + diffuse[0] * cos_up).max()))
+
     def render(self) -> np.ndarray:
         """The gripper camera's image, (size, size, 3) uint8 RGB."""
         if self._renderer is None:

@@ -15,13 +15,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--elevation", type=float, default=0.0, metavar="DEG",
                         help="gripper elevation, 0 (level) .. 90 (above), default 0")
     parser.add_argument("--roll", type=float, default=0.0, metavar="DEG", help="gripper roll (deg)")
+    parser.add_argument("--light", default="1,1,1", metavar="R,G,B",
+                        help="multipliers of the scene light's red, green, blue (default 1,1,1; "
+                             "e.g. 1.1,0.85,0.6 for a warm cast)")
     parser.add_argument("--out", type=Path, default=Path("view.png"), help="PNG to write (default view.png)")
 
 
 def run(args: argparse.Namespace) -> int:
     import cv2
 
-    from .physics import KatanaPhysics
+    from .physics import KatanaPhysics, parse_light
 
     for name in ("object_roll", "elevation", "roll"):
         if not math.isfinite(getattr(args, name)):
@@ -30,8 +33,10 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--elevation must lie in 0..90 deg, got {args.elevation:g}")
     if not args.out.parent.is_dir():
         raise UsageError(f"folder {args.out.parent} does not exist")
+    light = parse_light(args.light)
     physics = KatanaPhysics()
     try:
+        physics.set_light(light)
         physics.set_object_roll(args.object_roll)
         physics.set_joints(physics.inverse_kinematics(args.elevation, args.roll))
         rgb = physics.render()
@@ -40,5 +45,5 @@ def run(args: argparse.Namespace) -> int:
     if not cv2.imwrite(str(args.out), rgb[..., ::-1]):
         raise UsageError(f"could not write {args.out}")
     print(f"wrote {args.out} ({rgb.shape[1]}x{rgb.shape[0]}): object roll {args.object_roll:g}, "
-          f"elevation {args.elevation:g}, roll {args.roll:g} deg")
+          f"elevation {args.elevation:g}, roll {args.roll:g} deg, light {','.join(f'{v:g}' for v in light)}")
     return 0

@@ -1,0 +1,251 @@
+"""Colour constancy: the light's colour estimated against the palette, and divided out.
+
+The scene's light multiplies every pixel's channels (a diagonal, von Kries model: MuJoCo's
+lighting is ``texture * min(1, ambient + diffuse * cos)`` per channel, so it is exact as long
+as no face's light term clamps at 1). ``normalize_colors`` already removes brightness from the
+chromaticity, but not the light's colour: a warm cast moves every pixel's chromaticity, the
+palette labels change and every view matches the wrong state.
+
+``PaletteConstancy`` estimates three channel gains ``g`` for an image so that the corrected
+pixels ``g * rgb`` sit as close to the palette's colours as possible: it minimises the mean
+squared distance (in the ``normalize_colors`` space, each pixel's term capped, so that a few
+pixels no gain explains do not decide) from a subsample of the camera's disk to the nearest
+palette centre. The palette was fitted on renders under the default light, so the default
+light needs no correction, and a cast is the gain that makes the colours look like the
+training colours again. Search: red/green and blue/green log ratios over +-0.6 (ratios up to
+1.8) and brightness over 0.35..1.6x, coarse to fine. The first image of an episode gets the
+full search (about 3 ms); the next ones refine the previous gains locally (``track``).
+
+The correction is applied only when it explains the image clearly better than no correction
+(``MIN_GAIN`` of the fit error: under the default light the best gain's fit is within a few
+per cent of the identity's, under a cast it is 2-50x better). So the default light's labels,
+and everything trained under it, stay exactly as they were.
+
+The alternative it was measured against (``bench/illumination.py``): grey-world, gains that
+give the image the training renders' mean colour.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from .colors import INTENSITY_KNEE, INTENSITY_WEIGHT
+
+METHODS = ("palette", "grey-world", "none")
+IDENTITY = np.array([1.0, 1.0, 1.0, 0.0])   # gains R, G, B and floor: no correction
+DEFAULT_METHOD = "palette"
+STRIDE = 5            # every 5th pixel of the disk each way: about 1,250 pixels
+ERROR_CAP = 0.01      # a pixel's squared distance counts at most this much
+MIN_ERROR = 3e-4      # no correction while the palette fits the image this well (the default
+                      # light's views: at most 1.7e-4 over 150 random poses; a mild 1.1,1,0.9 cast: 6.5e-4)
+MIN_GAIN = 0.6        # correct only when the fit error falls below 0.6x the identity's
+CLAMPED_GAIN = 0.5    # ... and the clamped-surface model only below 0.5x the plain model's
+CHROMA_RANGE = 0.6    # log ratio: up to 1.82x between channels
+BRIGHTNESS_RANGE = (-0.5, 1.1)   # log gain: 1/1.6 .. 1/0.33
+
+
+SIGMA = 0.01         # the soft nearest-centre distance's width (a smoother surface to search)
+TABLE_BITS = 7       # the error table's resolution per channel (128 levels: 2 in 8-bit steps)
+
+
+@numba.njit(cache=True, nogil=True)
+def _error_table(centres, cap, bits):  # pragma: no cover - jitted
+    """Squared distance (capped) from every colour of a 2^bits-per-channel RGB grid, in the
+    ``normalize_colors`` space, to its nearest palette centre."""
+    levels = 1 << bits
+    step = 256.0 / levels
+    knee = np.log1p(1.0 / INTENSITY_KNEE)
+    table = np.empty(levels * levels * levels, np.float32)
+    for r in range(levels):
+        red = (r + 0.5) * step - 0.5
+        for g in range(levels):
+            green = (g + 0.5) * step - 0.5
+            for b in range(levels):
+                blue = (b + 0.5) * step - 0.5
+                s = red + green + blue
+                f0 = (red + 1.0) / (s + 3.0)
+                f1 = (green + 1.0) / (s + 3.0)
+                f2 = INTENSITY_WEIGHT * np.log1p(s / 765.0 / INTENSITY_KNEE) / knee
+                like = np.exp(-cap / (2.0 * SIGMA * SIGMA))
+                for c in range(centres.shape[0]):
+                    d = (f0 - centres[c, 0]) ** 2 + (f1 - centres[c, 1]) ** 2 + (f2 - centres[c, 2]) ** 2
+                    like += np.exp(-d / (2.0 * SIGMA * SIGMA))
+                table[(r * levels + g) * levels + b] = max(0.0, -2.0 * SIGMA * SIGMA * np.log(like))
+    return table
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _lookup(table, bits, red, green, blue):  # pragma: no cover - jitted
+    shift = 8 - bits
+    levels = 1 << bits
+    r = min(255, int(red + 0.5)) >> shift
+    g = min(255, int(green + 0.5)) >> shift
+    b = min(255, int(blue + 0.5)) >> shift
+    return table[(r * levels + g) * levels + b]
+
+
+@numba.njit(cache=True, nogil=True)
+def _fit_error(pixels, log_r, log_b, log_s, table, bits, floor):  # pragma: no cover - jitted
+    """Mean capped squared distance of the corrected pixels to the palette (table lookups).
+
+    Each pixel takes the better of two corrections: the gains, or the gains no lower than
+    ``floor`` (a surface whose light term clamped at 1: its channels grew at most 1/floor).
+    Both are the same unless the light brightened a channel past 1/floor."""
+    g1 = np.array([np.exp(log_r + log_s), np.exp(log_s), np.exp(log_b + log_s)])
+    g2 = np.maximum(g1, floor)
+    two = np.any(g2 != g1)
+    total = 0.0
+    for i in range(pixels.shape[0]):
+        e = _lookup(table, bits, pixels[i, 0] * g1[0], pixels[i, 1] * g1[1], pixels[i, 2] * g1[2])
+        if two:
+            e = min(e, _lookup(table, bits, pixels[i, 0] * g2[0], pixels[i, 1] * g2[1], pixels[i, 2] * g2[2]))
+        total += e
+    return total / max(1, pixels.shape[0])
+
+
+@numba.njit(cache=True, nogil=True)
+def _apply(rgb, gains, floor, table, bits):  # pragma: no cover - jitted
+    """The corrected image: each pixel by the gains, or by the clamped surface's gains."""
+    g2 = np.maximum(gains, floor)
+    two = np.any(g2 != gains)
+    out = np.empty_like(rgb)
+    for i in range(rgb.shape[0]):
+        g = gains
+        if two and (_lookup(table, bits, rgb[i, 0] * g2[0], rgb[i, 1] * g2[1], rgb[i, 2] * g2[2])
+                    < _lookup(table, bits, rgb[i, 0] * gains[0], rgb[i, 1] * gains[1], rgb[i, 2] * gains[2])):
+            g = g2
+        for c in range(3):
+            out[i, c] = min(255, int(rgb[i, c] * g[c] + 0.5))
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _refine(pixels, table, bits, floor, start, steps):  # pragma: no cover - jitted
+    """Coordinate-free local search: 3x3x3 neighbourhoods at each step size in turn."""
+    br, bb, bs = start[0], start[1], start[2]
+    best = _fit_error(pixels, br, bb, bs, table, bits, floor)
+    for step in steps:
+        moved = True
+        rounds = 0
+        while moved and rounds < 4:
+            moved = False
+            rounds += 1
+            cr, cb, cs = br, bb, bs
+            for i in range(-1, 2):
+                for j in range(-1, 2):
+                    for k in range(-1, 2):
+                        if i == 0 and j == 0 and k == 0:
+                            continue
+                        e = _fit_error(pixels, cr + i * step, cb + j * step, cs + k * step, table, bits, floor)
+                        if e < best:
+                            best, br, bb, bs, moved = e, cr + i * step, cb + j * step, cs + k * step, True
+    return br, bb, bs, best
+
+
+@numba.njit(cache=True, nogil=True)
+def _search(pixels, table, bits, floor, chroma_range, b_low, b_high):  # pragma: no cover - jitted
+    """Coarse grid over the two chromatic ratios at four brightness levels, then a scan of
+    brightness; the same again, finer, around the result; then local refinement."""
+    best, br, bb, bs = _fit_error(pixels, 0.0, 0.0, 0.0, table, bits, floor), 0.0, 0.0, 0.0
+    n = int(round(chroma_range / 0.12))
+    for level in (-0.3, 0.0, 0.4, 0.8):
+        for i in range(-n, n + 1):
+            for j in range(-n, n + 1):
+                e = _fit_error(pixels, i * 0.12, j * 0.12, level, table, bits, floor)
+                if e < best:
+                    best, br, bb, bs = e, i * 0.12, j * 0.12, level
+    for step, width, b_step, b_lo, b_hi in ((0.0, 0, 0.05, b_low, b_high), (0.04, 3, 0.02, -0.2, 0.2)):
+        cr, cb = br, bb
+        for i in range(-width, width + 1):
+            for j in range(-width, width + 1):
+                e = _fit_error(pixels, cr + i * step, cb + j * step, bs, table, bits, floor)
+                if e < best:
+                    best, br, bb = e, cr + i * step, cb + j * step
+        base = 0.0 if b_lo == b_low else bs
+        k = b_lo
+        while k <= b_hi + 1e-9:
+            e = _fit_error(pixels, br, bb, base + k, table, bits, floor)
+            if e < best:
+                best, bs = e, base + k
+            k += b_step
+    return _refine(pixels, table, bits, floor, np.array([br, bb, bs]), np.array([0.02, 0.007]))
+
+
+class PaletteConstancy:
+    """Gains that map an image's colours back onto the palette's (see the module docstring)."""
+
+    def __init__(self, palette, mask: np.ndarray | None = None, method: str = DEFAULT_METHOD,
+                 headroom: float = 1.0, reference_rgb: np.ndarray | None = None):
+        if method not in METHODS:
+            raise ValueError(f"colour constancy must be one of {', '.join(METHODS)}, got {method!r}")
+        self.method = method
+        self.centres = np.ascontiguousarray(palette.centres, dtype=np.float64)
+        self.table = _error_table(self.centres, ERROR_CAP, TABLE_BITS) if method == "palette" else None
+        self.mask = mask
+        # the brightest surface's light term under the default light, h: a channel of it can
+        # grow at most 1/h before the renderer (or a sensor) clamps it, so its gain is >= h
+        self.floor = float(headroom)
+        # grey-world's target: the mean colour of the palette's fitting renders (the palette's
+        # colours weighted alike is close enough for a reference)
+        self.reference_rgb = (np.asarray(reference_rgb, np.float64) if reference_rgb is not None
+                              else np.asarray(palette.rgb_means, np.float64).mean(axis=0))
+        self._sample: np.ndarray | None = None
+
+    def _pixels(self, rgb: np.ndarray) -> np.ndarray:
+        if self._sample is None or self._sample.shape != rgb.shape[:2]:
+            sample = np.zeros(rgb.shape[:2], bool)
+            sample[::STRIDE, ::STRIDE] = True
+            if self.mask is not None and self.mask.shape == sample.shape:
+                sample &= self.mask
+            self._sample = sample
+        pixels = rgb[self._sample].astype(np.float64)
+        return pixels[pixels.max(axis=1) < 255]       # clipped pixels say nothing about the light
+
+    def estimate(self, rgb: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
+        """The correction for ``rgb``: (gain R, gain G, gain B, floor), ``IDENTITY`` for none.
+
+        ``floor`` > 0 says that the light brightened some channels past what the brightest
+        surfaces can show (their light term clamped at 1), so each pixel takes the better of
+        the gains and the gains no lower than ``floor`` (``_fit_error``). ``previous`` (the last
+        image's correction, e.g. within an episode) makes it a local refinement from there."""
+        if self.method == "none":
+            return IDENTITY.copy()
+        pixels = self._pixels(rgb)
+        if len(pixels) < 50:
+            return IDENTITY.copy()
+        if self.method == "grey-world":
+            return np.array([*(self.reference_rgb / np.maximum(pixels.mean(axis=0), 1.0)), 0.0])
+        identity = _fit_error(pixels, 0.0, 0.0, 0.0, self.table, TABLE_BITS, 0.0)
+        if identity < MIN_ERROR:
+            return IDENTITY.copy()       # the palette explains the image as it is
+        if previous is None or np.array_equal(previous, IDENTITY):
+            lr, lb, ls, error = _search(pixels, self.table, TABLE_BITS, 0.0, CHROMA_RANGE, *BRIGHTNESS_RANGE)
+            floor = 0.0
+            # the clamped-surface model has more freedom: take it only when it explains the image
+            # far better (a channel brightened past the clamp leaves two casts in one image) ...
+            clamped = _search(pixels, self.table, TABLE_BITS, self.floor, CHROMA_RANGE, *BRIGHTNESS_RANGE)
+            lr2, lb2, ls2 = clamped[:3]
+            gains = np.exp(np.array([lr2 + ls2, ls2, lb2 + ls2]))
+            # ... and only for a light that brightened some channels past the clamp, not all
+            if clamped[3] < CLAMPED_GAIN * error and gains.min() < self.floor <= gains.max():
+                (lr, lb, ls, error), floor = clamped, self.floor
+        else:
+            logs, floor = np.log(np.asarray(previous[:3], np.float64)), float(previous[3])
+            start = np.array([logs[0] - logs[1], logs[2] - logs[1], logs[1]])
+            lr, lb, ls, error = _refine(pixels, self.table, TABLE_BITS, floor, start, np.array([0.02, 0.007]))
+        if error >= MIN_GAIN * identity:
+            return IDENTITY.copy()
+        return np.array([np.exp(lr + ls), np.exp(ls), np.exp(lb + ls), floor])
+
+    def correct(self, rgb: np.ndarray, correction: np.ndarray) -> np.ndarray:
+        """The image as under the default light: each pixel times the gains (or, with a floor,
+        by the better of the two corrections), rounded and clipped to uint8; the image itself
+        for ``IDENTITY``."""
+        correction = np.asarray(correction, np.float64)
+        if np.array_equal(correction, IDENTITY):
+            return rgb
+        flat = np.ascontiguousarray(rgb).reshape(-1, 3)
+        if self.table is None:
+            return np.clip(np.rint(flat * correction[:3]), 0, 255).astype(np.uint8).reshape(rgb.shape)
+        return _apply(flat, correction[:3].copy(), correction[3], self.table, TABLE_BITS).reshape(rgb.shape)
