@@ -35,15 +35,20 @@ def describe(label: str, grid: np.ndarray, states: np.ndarray) -> str:
     """One line: how the views map onto states, and where the map peaks."""
     ids, counts = np.unique(states, return_counts=True)
     shared = np.isin(states, ids[counts > 1])
-    rows = {int(ANGLES[i]): int(len(np.unique(states[i]))) for i in (14, 16, 17, 18)}
-    i, j = np.unravel_index(np.argmax(grid), grid.shape)
+    per_row = [len(np.unique(row)) for row in states]
     goal_col = int(np.argmin(np.abs(ANGLES - OBJECT_ROLL)))
+    column = states[:, goal_col]
+    groups, start = [], 0                       # runs of elevations that share one state
+    for k in range(1, len(column) + 1):
+        if k == len(column) or column[k] != column[start]:
+            groups.append(f"{ANGLES[start]}" if k - 1 == start else f"{ANGLES[start]}-{ANGLES[k - 1]}")
+            start = k
+    i, j = np.unravel_index(np.argmax(grid), grid.shape)
     return (f"{label}: {len(ids)} distinct states for 361 views, {int(shared.sum())} views share one; "
-            "distinct states across the 19 rolls at elevation "
-            + ", ".join(f"{e}: {n}" for e, n in rows.items())
-            + f"; highest Q(action 3) {grid[i, j]:.3f} at elevation {ANGLES[i]}, roll {ANGLES[j]} "
-            f"(goal column roll {int(OBJECT_ROLL)}: top {grid[-1, goal_col]:.3f}, row max at 85 at roll "
-            f"{int(ANGLES[int(np.argmax(grid[-2]))])})")
+            f"distinct states per elevation row {min(per_row)}-{max(per_row)} of 19; goal column (roll "
+            f"{int(OBJECT_ROLL)}) states by elevation {' '.join(groups)}; Q(action 3) there "
+            + " ".join(f"{v:.2f}" for v in grid[:, goal_col])
+            + f"; highest Q(action 3) {grid[i, j]:.3f} at elevation {ANGLES[i]}, roll {ANGLES[j]}")
 
 
 def main() -> int:

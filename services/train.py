@@ -166,6 +166,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--episodes {episodes} gives some of the {args.actors} actors no episode")
     (out / "train.json").write_text(json.dumps({
         "run_id": run_id, "actors": args.actors, "algo": args.algo, "step_cost": step_cost, "episodes": episodes,
+        "epsilon_episodes": EPSILON_EPISODES_BY_ALGO[args.algo],
         "minutes": args.minutes, "seed": args.seed, "router": endpoint,
         "learner_args": args.learner_arg, "actor_args": args.actor_arg, "started": time.time()}, indent=2))
     print(f"train: run {run_id}, {args.actors} actors, algo {args.algo}, "

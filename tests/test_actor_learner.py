@@ -218,6 +218,16 @@ def test_dyna_planning_solves_the_learned_model():
     assert learner.q[0, 1] == 0.0                                          # never tried: untouched
 
 
+def test_each_rule_gets_its_defaults_and_the_checkpoint_says_them():
+    """Unset settings take the rule's ALGO_DEFAULTS; set ones stay; settings are in the checkpoint."""
+    assert LearnerSettings(algo="q").gamma == 0.9 and LearnerSettings(algo="dyna").gamma == 0.98
+    assert LearnerSettings(algo="mc").mc_alpha == 0.1 and LearnerSettings(algo="mc", mc_alpha=0).mc_alpha == 0
+    assert LearnerSettings(algo="q", gamma=0.98, inherit_q=False).model_dump()["gamma"] == 0.98
+    assert all(LearnerSettings(algo=a).inherit_q for a in ("dyna", "q", "mc"))
+    _, meta = TabularLearner(LearnerSettings(algo="q")).state_dict()
+    assert meta["settings"]["gamma"] == 0.9 and meta["settings"]["q_order"] == "online"
+
+
 def test_step_cost_defaults_keep_the_papers_rewards_for_the_baselines():
     from services.sim_actor.task import DEFAULT_STEP_COST, PAPER_REWARDS, Rewards, default_step_cost
     assert default_step_cost("dyna") == DEFAULT_STEP_COST == Rewards().step_cost == 0.03
@@ -420,6 +430,9 @@ def test_each_service_runs_as_a_module(module):
     (["learner", "--out", "x", "--inherit-q", "maybe"], "must be on or off"),
     (["learner", "--out", "x", "--state-metric", "l2"], "--state-metric: invalid choice"),
     (["train", "--step-cost", "2"], "--step-cost must lie in 0..1"),
+    (["learner", "--out", "x", "--q-order", "sideways"], "--q-order: invalid choice"),
+    (["learner", "--out", "x", "--gamma", "1.5"], "--gamma"),
+    (["learner", "--out", "x", "--mc-alpha", "-0.1"], "--mc-alpha"),
 ])
 def test_bad_flags_are_one_sentence(argv, message, tmp_path):
     """Every flag is checked at start-up: one sentence, exit status 2, no traceback."""

@@ -1,28 +1,36 @@
 """Colour constancy: the light's colour estimated against the palette, and divided out.
 
 The scene's light multiplies every pixel's channels (a diagonal, von Kries model: MuJoCo's
-lighting is ``texture * min(1, ambient + diffuse * cos)`` per channel, so it is exact as long
-as no face's light term clamps at 1). ``normalize_colors`` already removes brightness from the
-chromaticity, but not the light's colour: a warm cast moves every pixel's chromaticity, the
-palette labels change and every view matches the wrong state.
+lighting is ``texture * min(1, ambient + diffuse * cos)`` per channel). ``normalize_colors``
+already removes brightness from the chromaticity, but not the light's colour: a warm cast
+moves every pixel's chromaticity, the palette labels change and every view matches the wrong
+state.
 
-``PaletteConstancy`` estimates three channel gains ``g`` for an image so that the corrected
-pixels ``g * rgb`` sit as close to the palette's colours as possible: it minimises the mean
-squared distance (in the ``normalize_colors`` space, each pixel's term capped, so that a few
-pixels no gain explains do not decide) from a subsample of the camera's disk to the nearest
-palette centre. The palette was fitted on renders under the default light, so the default
-light needs no correction, and a cast is the gain that makes the colours look like the
-training colours again. Search: red/green and blue/green log ratios over +-0.6 (ratios up to
-1.8) and brightness over 0.35..1.6x, coarse to fine. The first image of an episode gets the
-full search (about 3 ms); the next ones refine the previous gains locally (``track``).
+``PaletteConstancy.estimate`` finds three channel gains ``g`` for an image so that the
+corrected pixels ``g * rgb`` sit as close to the palette's colours as possible: it minimises
+the mean soft squared distance (a Gaussian mixture's -2 sigma^2 log-likelihood, capped), in the
+``normalize_colors`` space, from about 1,250 pixels of the camera's disk to the palette centres,
+read from a 128^3 table built once. The palette was fitted on renders under the default light,
+so a cast is the gain that makes the colours look like the training colours again. Search:
+red/green and blue/green log ratios over +-0.6 (ratios up to 1.8) at four brightness levels,
+then brightness over 0.33..1.6x, again finer, then local refinement. The first image of an
+episode gets the full search (2-15 ms); later ones refine its gains (about 0.4 ms).
 
-The correction is applied only when it explains the image clearly better than no correction
-(``MIN_GAIN`` of the fit error: under the default light the best gain's fit is within a few
-per cent of the identity's, under a cast it is 2-50x better). So the default light's labels,
-and everything trained under it, stay exactly as they were.
+MuJoCo clamps each channel's light term at 1, and the scene's upward faces already sit at
+0.955 under the default light, so a channel brightened past 1/0.955 grows on the shaded faces
+only: one image holds two casts. A second model lets each pixel take the better of the gains
+and the gains no lower than 0.955 (``floor``); it is used when some gains lie below the floor
+and others not, and it fits at least twice as well.
 
-The alternative it was measured against (``bench/illumination.py``): grey-world, gains that
-give the image the training renders' mean colour.
+The light is taken to stay through an episode: its first image decides (the full search) and
+later images follow that correction, or go uncorrected when the first needed none. No
+correction when the best gains do not fit clearly better than none (``MIN_GAIN``: under the
+default light the best fit is 0.74-1.0 of the identity's, under 0.8x light 0.2-0.59, under casts
+0.01-0.03). So the default light's labels, and everything trained under it, are exactly what
+they were.
+
+The alternative measured against it (``bench/illumination.py``): per-image grey-world, gains
+that give the image's pixels the palette's mean colour.
 """
 
 from __future__ import annotations
@@ -37,9 +45,8 @@ IDENTITY = np.array([1.0, 1.0, 1.0, 0.0])   # gains R, G, B and floor: no correc
 DEFAULT_METHOD = "palette"
 STRIDE = 5            # every 5th pixel of the disk each way: about 1,250 pixels
 ERROR_CAP = 0.01      # a pixel's squared distance counts at most this much
-MIN_ERROR = 3e-4      # no correction while the palette fits the image this well (the default
-                      # light's views: at most 1.7e-4 over 150 random poses; a mild 1.1,1,0.9 cast: 6.5e-4)
-MIN_GAIN = 0.6        # correct only when the fit error falls below 0.6x the identity's
+MIN_GAIN = 0.6        # correct only when the fit error falls below 0.6x the identity's (120 noisy
+                      # views: default light 0.74-1.00, 0.8x light 0.20-0.59, casts 0.01-0.03)
 CLAMPED_GAIN = 0.5    # ... and the clamped-surface model only below 0.5x the plain model's
 CHROMA_RANGE = 0.6    # log ratio: up to 1.82x between channels
 BRIGHTNESS_RANGE = (-0.5, 1.1)   # log gain: 1/1.6 .. 1/0.33
@@ -181,7 +188,7 @@ class PaletteConstancy:
             raise ValueError(f"colour constancy must be one of {', '.join(METHODS)}, got {method!r}")
         self.method = method
         self.centres = np.ascontiguousarray(palette.centres, dtype=np.float64)
-        self.table = _error_table(self.centres, ERROR_CAP, TABLE_BITS) if method == "palette" else None
+        self._table: np.ndarray | None = None      # built on first need (about 0.4 s)
         self.mask = mask
         # the brightest surface's light term under the default light, h: a channel of it can
         # grow at most 1/h before the renderer (or a sensor) clamps it, so its gain is >= h
@@ -191,6 +198,14 @@ class PaletteConstancy:
         self.reference_rgb = (np.asarray(reference_rgb, np.float64) if reference_rgb is not None
                               else np.asarray(palette.rgb_means, np.float64).mean(axis=0))
         self._sample: np.ndarray | None = None
+
+    @property
+    def table(self) -> np.ndarray:
+        """The soft distance of every colour of a 128^3 grid to the palette (``_error_table``),
+        built on first use (about 0.4 s)."""
+        if self._table is None:
+            self._table = _error_table(self.centres, ERROR_CAP, TABLE_BITS)
+        return self._table
 
     def _pixels(self, rgb: np.ndarray) -> np.ndarray:
         if self._sample is None or self._sample.shape != rgb.shape[:2]:
@@ -216,27 +231,41 @@ class PaletteConstancy:
             return IDENTITY.copy()
         if self.method == "grey-world":
             return np.array([*(self.reference_rgb / np.maximum(pixels.mean(axis=0), 1.0)), 0.0])
-        identity = _fit_error(pixels, 0.0, 0.0, 0.0, self.table, TABLE_BITS, 0.0)
-        if identity < MIN_ERROR:
-            return IDENTITY.copy()       # the palette explains the image as it is
-        if previous is None or np.array_equal(previous, IDENTITY):
-            lr, lb, ls, error = _search(pixels, self.table, TABLE_BITS, 0.0, CHROMA_RANGE, *BRIGHTNESS_RANGE)
-            floor = 0.0
-            # the clamped-surface model has more freedom: take it only when it explains the image
-            # far better (a channel brightened past the clamp leaves two casts in one image) ...
-            clamped = _search(pixels, self.table, TABLE_BITS, self.floor, CHROMA_RANGE, *BRIGHTNESS_RANGE)
-            lr2, lb2, ls2 = clamped[:3]
-            gains = np.exp(np.array([lr2 + ls2, ls2, lb2 + ls2]))
-            # ... and only for a light that brightened some channels past the clamp, not all
-            if clamped[3] < CLAMPED_GAIN * error and gains.min() < self.floor <= gains.max():
-                (lr, lb, ls, error), floor = clamped, self.floor
-        else:
-            logs, floor = np.log(np.asarray(previous[:3], np.float64)), float(previous[3])
+        fine = np.array([0.02, 0.007])
+        if previous is not None:
+            # the light stays through an episode: what its first image needed, followed
+            if np.array_equal(previous, IDENTITY):
+                return IDENTITY.copy()
+            logs = np.log(np.asarray(previous[:3], np.float64))
             start = np.array([logs[0] - logs[1], logs[2] - logs[1], logs[1]])
-            lr, lb, ls, error = _refine(pixels, self.table, TABLE_BITS, floor, start, np.array([0.02, 0.007]))
-        if error >= MIN_GAIN * identity:
-            return IDENTITY.copy()
-        return np.array([np.exp(lr + ls), np.exp(ls), np.exp(lb + ls), floor])
+            floors = (0.0, self.floor) if self._straddles(previous[:3]) else (float(previous[3]),)
+            best = min((_refine(pixels, self.table, TABLE_BITS, f, start, fine) + (f,) for f in floors),
+                       key=lambda r: r[3])
+            if best[3] < _fit_error(pixels, 0.0, 0.0, 0.0, self.table, TABLE_BITS, 0.0):
+                return self._correction(*best)
+            return np.asarray(previous, np.float64).copy()
+        identity = _fit_error(pixels, 0.0, 0.0, 0.0, self.table, TABLE_BITS, 0.0)
+        plain = _search(pixels, self.table, TABLE_BITS, 0.0, CHROMA_RANGE, *BRIGHTNESS_RANGE) + (0.0,)
+        clamped = _search(pixels, self.table, TABLE_BITS, self.floor, CHROMA_RANGE, *BRIGHTNESS_RANGE) + (self.floor,)
+        best = plain
+        # the clamped-surface model, when the light brightened some channels past the clamp and
+        # not all: where the plain gains say so and it fits better, or where it alone says so
+        # and fits far better (the plain search can settle on another cast)
+        if self._straddles(self._correction(*clamped)[:3]) and (
+                (self._straddles(self._correction(*plain)[:3]) and clamped[3] < plain[3])
+                or clamped[3] < CLAMPED_GAIN * plain[3]):
+            best = clamped
+        if best[3] >= MIN_GAIN * identity:
+            return IDENTITY.copy()       # no gain explains the image clearly better than none
+        return self._correction(*best)
+
+    def _straddles(self, gains) -> bool:
+        """Some channels brightened past the clamp (gain below the floor), not all."""
+        return bool(np.min(gains) < self.floor <= np.max(gains))
+
+    @staticmethod
+    def _correction(log_r, log_b, log_s, _error, floor) -> np.ndarray:
+        return np.array([np.exp(log_r + log_s), np.exp(log_s), np.exp(log_b + log_s), floor])
 
     def correct(self, rgb: np.ndarray, correction: np.ndarray) -> np.ndarray:
         """The image as under the default light: each pixel times the gains (or, with a floor,
@@ -246,6 +275,6 @@ class PaletteConstancy:
         if np.array_equal(correction, IDENTITY):
             return rgb
         flat = np.ascontiguousarray(rgb).reshape(-1, 3)
-        if self.table is None:
+        if self.method != "palette":
             return np.clip(np.rint(flat * correction[:3]), 0, 255).astype(np.uint8).reshape(rgb.shape)
         return _apply(flat, correction[:3].copy(), correction[3], self.table, TABLE_BITS).reshape(rgb.shape)
