@@ -207,6 +207,15 @@ class PaletteConstancy:
             self._table = _error_table(self.centres, ERROR_CAP, TABLE_BITS)
         return self._table
 
+    def install_table(self, table: np.ndarray) -> None:
+        """Use a table built earlier for this palette (e.g. read from a cache); ValueError if it
+        does not fit."""
+        levels = 1 << TABLE_BITS
+        if (not isinstance(table, np.ndarray) or table.shape != (levels ** 3,) or table.dtype != np.float32
+                or not np.isfinite(table).all()):
+            raise ValueError("the colour-constancy table does not fit this palette")
+        self._table = table
+
     def _pixels(self, rgb: np.ndarray) -> np.ndarray:
         if self._sample is None or self._sample.shape != rgb.shape[:2]:
             sample = np.zeros(rgb.shape[:2], bool)

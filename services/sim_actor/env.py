@@ -42,7 +42,7 @@ from services.acch import (DEFAULT_RADIUS, acch, acch_length, cross_color_part, 
                            distance, rotation_deg)
 
 from .actions import ACTIONS_DEG, N_ACTIONS
-from .palette_cache import scene_palette
+from .palette_cache import install_constancy_table, scene_palette
 from .physics import DEFAULT_CAMERA_DISTANCE_M, DEFAULT_LIGHT, KatanaPhysics
 from .task import (DEFAULT_GOAL_TOLERANCE_DEG, DEFAULT_JOINT_NOISE_DEG, DEFAULT_MAX_STEPS,  # noqa: F401
                    GOAL_ELEVATION_DEG, GoalCheck, Rewards, roll_error_deg)
@@ -78,6 +78,7 @@ class AcchServoEnv(gym.Env):
         self.palette, self.palette_path = scene_palette(self.physics, n_colors)
         self.mask = disk_mask(self.physics.image_size)
         self.constancy = PaletteConstancy(self.palette, self.mask, color_constancy, self.physics.light_headroom())
+        install_constancy_table(self.constancy, self.palette_path)
         self._gains: np.ndarray | None = None   # this episode's colour correction so far
         self._goal_features: dict[float, np.ndarray] = {}
         self.set_light(light)

@@ -77,10 +77,28 @@ def scene_palette(physics: KatanaPhysics, n_colors: int = 20) -> tuple[Palette, 
         palette.save(tmp)
         os.replace(tmp, path)
         table_path.unlink(missing_ok=True)
+        path.with_suffix(".constancy.npy").unlink(missing_ok=True)
     try:
         palette.install_label_table(np.load(table_path, allow_pickle=False))
     except (OSError, ValueError, PaletteError):
-        tmp = table_path.with_name(f"{table_path.stem}.{_unique()}.npy")
-        np.save(tmp, palette.label_table())
-        os.replace(tmp, table_path)
+        _save(table_path, palette.label_table())
     return palette, path
+
+
+def _save(path: Path, array: np.ndarray) -> None:
+    """Write an array atomically under a private temporary name (see scene_palette)."""
+    tmp = path.with_name(f"{path.stem}.{_unique()}.npy")
+    np.save(tmp, array)
+    os.replace(tmp, path)
+
+
+def install_constancy_table(constancy, palette_path: Path) -> None:
+    """The colour-constancy table of the palette in ``palette_path``, cached beside it (about
+    0.4 s to build, which an actor would otherwise spend on its first episode)."""
+    if constancy.method != "palette":
+        return
+    path = palette_path.with_suffix(".constancy.npy")
+    try:
+        constancy.install_table(np.load(path, allow_pickle=False))
+    except (OSError, ValueError):
+        _save(path, constancy.table)
