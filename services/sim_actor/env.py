@@ -110,15 +110,17 @@ class AcchServoEnv(gym.Env):
         """The state: ACCH of the camera's disk of view, with this env's palette and settings."""
         return acch(self.labels(rgb, gains), self.n_colors, self.n_angle_bins, self.radius, self.mask)
 
-    def goal_features(self, rgb: np.ndarray) -> np.ndarray:
+    def goal_features(self, rgb: np.ndarray, gains: np.ndarray | None = None) -> np.ndarray:
         """What the goal check compares: a finer ACCH of the camera's disk."""
         check = self.goal_check
-        return acch(self.labels(rgb), self.n_colors, check.n_angle_bins, check.radius, self.mask)
+        return acch(self.labels(rgb, gains), self.n_colors, check.n_angle_bins, check.radius, self.mask)
 
     def goal_comparison(self, rgb: np.ndarray, object_roll_deg: float) -> tuple[float, float]:
         """(rotation in deg, cross-colour L1 distance) of an image against the goal image."""
         n, bins = self.n_colors, self.goal_check.n_angle_bins
-        mine, goal = self.goal_features(rgb), self._goal_of(object_roll_deg)
+        # the episode's own image keeps the episode's correction (estimated once, in _move)
+        mine = self.goal_features(rgb, self._gains if rgb is self._image else None)
+        goal = self._goal_of(object_roll_deg)
         return (rotation_deg(mine, goal, n, bins),
                 distance(cross_color_part(mine, n, bins), cross_color_part(goal, n, bins), "l1"))
 
