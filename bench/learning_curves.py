@@ -99,7 +99,7 @@ def plot(results: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.2))
-    colours = {"dyna": "tab:green", "q": "tab:blue", "mc": "tab:orange"}
+    colours = {"dyna": "tab:green", "q": "tab:blue", "mc": "tab:orange", "hindsight": "tab:red"}
     for r in results:
         xs = [p["env_steps"] for p in r["points"]]
         ys = [p["mean_error_deg"] for p in r["points"]]

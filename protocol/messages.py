@@ -35,6 +35,7 @@ MAX_MESSAGE_BYTES = 4 * 1024 * 1024   # no message the system sends is larger; l
 CHUNK_BYTES = 2 * 1024 * 1024         # what a chunked codebook or Q-table message carries at most
 MAX_BATCH = 4096
 MAX_NEW_ACCHS = 200                   # new ACCHs a transition batch may carry (200 x 8400 B = 1.7 MB)
+MAX_FINAL_VIEWS = 64                  # final views a transition batch may carry (64 x 30 KB = 1.9 MB)
 MAX_STATES = 1_000_000                # the largest codebook the learner accepts
 MAX_PARTS = 4096
 MAX_INT = 2**62                       # counters and versions stay far inside int64 and msgpack
@@ -151,6 +152,10 @@ class TransitionBatch(Message):
     counts gaps and duplicates. States are codebook ids (>= 0) from the actor's replica, or
     ``-(k + 1)`` for row k of ``new_acchs``: an ACCH farther than the threshold from every
     stored one, for the learner to add (or to match to a state it added meanwhile).
+
+    ``final_views``: for each terminated row, in order, the finer ACCH of its final image (the
+    goal check's: 36 angle bins), from which ``--algo hindsight`` reads how far the arm ended
+    from the goal roll; none (0 rows) or one per terminated row.
     """
     kind: Literal["transitions"] = "transitions"
     actor_id: str = Field(pattern=CHUNK_PATTERN)
@@ -168,6 +173,7 @@ class TransitionBatch(Message):
     truncated: Array
     policy_version: Array
     new_acchs: Array
+    final_views: Array = Field(default_factory=lambda: np.zeros((0, 0), np.float32))
 
     @model_validator(mode="after")
     def _check(self) -> "TransitionBatch":
@@ -191,6 +197,16 @@ class TransitionBatch(Message):
             raise reject("out_of_range", f"rewards must lie within +-{MAX_REWARD:g}")
         _finite("new_acchs", self.new_acchs)
         _histograms("new_acchs", self.new_acchs)
+        views = self.final_views
+        if views.ndim != 2 or views.dtype.kind != "f":
+            raise reject("type", "final_views must be a 2-D float array")
+        if views.shape[0] > MAX_FINAL_VIEWS:
+            raise reject("too_large", f"a batch carries at most {MAX_FINAL_VIEWS} final views")
+        if views.shape[0] not in (0, int(np.count_nonzero(self.terminated))):
+            raise reject("shape", f"{views.shape[0]} final views for {int(np.count_nonzero(self.terminated))} "
+                         "terminated rows (none, or one each)")
+        _finite("final_views", views)
+        _histograms("final_views", views)
         _within("action", self.action, 0, N_ACTIONS - 1)
         m = self.new_acchs.shape[0]
         for name in ("state", "next_state"):

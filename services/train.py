@@ -31,7 +31,7 @@ from services.sim_actor.task import default_step_cost
 
 # total episodes by learning rule: dyna about 7.5 minutes with 2 actors on 2 cores, q and mc
 # about 10 (README, reproduction table)
-DEFAULT_EPISODES = {"dyna": 5000, "q": 10000, "mc": 10000}
+DEFAULT_EPISODES = {"dyna": 5000, "q": 10000, "mc": 10000, "hindsight": 5000}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -43,6 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     budget = parser.add_mutually_exclusive_group()
     budget.add_argument("--episodes", type=int, default=None, help="total episodes over all actors (default "
                         + ", ".join(f"{n} for {a}" for a, n in DEFAULT_EPISODES.items()) + ")")
+    budget.add_argument("--steps", type=int, default=None, help="total env steps over all actors (each "
+                        "actor stops at its share, within an episode if need be): the trials a real arm "
+                        "would make, e.g. --algo hindsight --steps 5000")
     budget.add_argument("--minutes", type=float, default=None, help="wall-clock budget")
     parser.add_argument("--out", type=Path, default=None, help="run folder (default runs/<run-id>)")
     parser.add_argument("--run-id", default=None, help="default: train-<date>-<time>")
@@ -102,6 +105,10 @@ class Services:
         self.stop(list(self.procs), timeout=10.0)
 
 
+def _budget(episodes, steps, minutes) -> str:
+    return f"{episodes} episodes" if episodes else (f"{steps} env steps" if steps else f"{minutes:g} min")
+
+
 def _split(total: int, parts: int) -> list[int]:
     return [total // parts + (1 if k < total % parts else 0) for k in range(parts)]
 
@@ -136,6 +143,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--actors must be >= 1, got {args.actors}")
     if args.episodes is not None and args.episodes < 1:
         raise UsageError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.steps is not None and not 1 <= args.steps <= 10**12:
+        raise UsageError(f"--steps must be >= 1, got {args.steps}")
     if args.minutes is not None and not (math.isfinite(args.minutes) and args.minutes > 0):
         raise UsageError(f"--minutes must be > 0, got {args.minutes}")
     step_cost = default_step_cost(args.algo) if args.step_cost is None else args.step_cost
@@ -160,17 +169,21 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"{out} already holds a trained checkpoint; give another --out or --run-id "
                          "(to continue it, run the learner with --resume)")
     session_flags = ["-e", endpoint, "--run-id", run_id]
-    episodes = args.episodes if args.episodes is not None else (None if args.minutes else DEFAULT_EPISODES[args.algo])
+    episodes = args.episodes if args.episodes is not None else (
+        None if args.minutes or args.steps else DEFAULT_EPISODES[args.algo])
     shares = _split(episodes, args.actors) if episodes is not None else [None] * args.actors
     if any(s == 0 for s in (shares if episodes is not None else [])):
         raise UsageError(f"--episodes {episodes} gives some of the {args.actors} actors no episode")
+    step_shares = _split(args.steps, args.actors) if args.steps is not None else [None] * args.actors
+    if any(s == 0 for s in step_shares):
+        raise UsageError(f"--steps {args.steps} gives some of the {args.actors} actors no step")
     (out / "train.json").write_text(json.dumps({
         "run_id": run_id, "actors": args.actors, "algo": args.algo, "step_cost": step_cost, "episodes": episodes,
-        "epsilon_episodes": EPSILON_EPISODES_BY_ALGO[args.algo],
+        "steps": args.steps, "epsilon_episodes": EPSILON_EPISODES_BY_ALGO[args.algo],
         "minutes": args.minutes, "seed": args.seed, "router": endpoint,
         "learner_args": args.learner_arg, "actor_args": args.actor_arg, "started": time.time()}, indent=2))
     print(f"train: run {run_id}, {args.actors} actors, algo {args.algo}, "
-          f"budget {f'{episodes} episodes' if episodes else f'{args.minutes:g} min'}, router {endpoint}, "
+          f"budget {_budget(episodes, args.steps, args.minutes)}, router {endpoint}, "
           f"out {out}", flush=True)
 
     services = Services(out)
@@ -190,6 +203,8 @@ def run(args: argparse.Namespace) -> int:
                     *session_flags, *args.actor_arg]
             if shares[k] is not None:
                 argv += ["--episodes", str(shares[k])]
+            if step_shares[k] is not None:
+                argv += ["--steps", str(step_shares[k])]
             services.start(f"actor-{k}", argv)
             actor_names.append(f"actor-{k}")
         status = _supervise(args, endpoint, run_id, services, actor_names, progress)

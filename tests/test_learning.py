@@ -11,29 +11,33 @@ from services.in_process import connect
 from services.learner import Trained
 from services.learner.core import LearnerSettings, TabularLearner
 from services.sim_actor.actor import Actor
-from services.sim_actor.config import ActorConfig
+from services.sim_actor.config import EPSILON_EPISODES_BY_ALGO, ActorConfig
 from services.sim_actor.env import AcchServoEnv
+from services.sim_actor.task import default_step_cost
 
 STEPS = 10_000
 HELD_OUT = [15.0 * k + 0.5 + (k % 5) for k in range(24)]    # never trained on (actors take whole degrees)
 BOUND_DEG = 10.0
 
 
-def train_and_evaluate(seed: int, learner: TabularLearner | None = None, steps: int = STEPS) -> float:
+def train_and_evaluate(seed: int, learner: TabularLearner | None = None, steps: int = STEPS,
+                       every: bool = False):
+    """Train on exactly ``steps`` env steps; the mean error on HELD_OUT (``every``: each one)."""
     learner = learner or TabularLearner(LearnerSettings(algo="dyna", seed=seed))
-    actor = Actor(ActorConfig(seed=seed), "learning-test")
+    algo = learner.settings.algo
+    actor = Actor(ActorConfig(seed=seed, step_cost=default_step_cost(algo),
+                              epsilon_episodes=EPSILON_EPISODES_BY_ALGO[algo]), "learning-test")
     connect(learner, actor)
     rng, episode = np.random.default_rng(seed), 0
-    done = 0
-    while done < steps:
-        done += actor.episode(episode, float(rng.integers(360)), lambda: None).steps
+    while actor.steps_done < steps:
+        actor.episode(episode, float(rng.integers(360)), lambda: None, steps - actor.steps_done)
         episode += 1
     actor.env.close()
     env = AcchServoEnv()
     policy = GreedyPolicy(Trained(learner.codebook, learner.q, {}))
     errors = [rollout(env, policy, roll, 1000 + i)["error_deg"] for i, roll in enumerate(HELD_OUT)]
     env.close()
-    return float(np.mean(errors))
+    return errors if every else float(np.mean(errors))
 
 
 @pytest.mark.timeout(400)
@@ -46,8 +50,8 @@ def test_the_default_algorithm_learns_to_grasp():
 class SignFlipped(TabularLearner):
     """A broken update rule: the reward's sign flipped in what is learned (update and model)."""
 
-    def learn(self, actor, episode_ids, states, actions, rewards, next_states, terminated, truncated):
-        super().learn(actor, episode_ids, states, actions, -rewards, next_states, terminated, truncated)
+    def learn(self, actor, episode_ids, states, actions, rewards, next_states, terminated, truncated, *rest):
+        super().learn(actor, episode_ids, states, actions, -rewards, next_states, terminated, truncated, *rest)
 
 
 @pytest.mark.timeout(400)

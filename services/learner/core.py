@@ -36,6 +36,7 @@ from protocol.messages import (MAX_ACTORS, MAX_SEQ_JUMP, N_ACTIONS, LearnerCount
 from services.acch import DEFAULT_STATE_BUDGET, DEFAULT_STATE_METRIC, DEFAULT_STATE_THRESHOLD, Codebook
 from services.acch.codebook import METRICS
 
+from .hindsight import HindsightLabels
 from .model import TransitionModel
 
 
@@ -49,14 +50,18 @@ ALGO_DEFAULTS = {
     "dyna": {"q_order": "online", "gamma": 0.98, "mc_alpha": 0.0, "inherit_q": True},
     "q": {"q_order": "online", "gamma": 0.9, "mc_alpha": 0.0, "inherit_q": True},
     "mc": {"q_order": "online", "gamma": 0.98, "mc_alpha": 0.1, "inherit_q": True},
+    "hindsight": {"q_order": "online", "gamma": 0.98, "mc_alpha": 0.0, "inherit_q": True},
 }
+PLANNING = ("dyna", "hindsight")   # the rules with a model to plan on
 
 
 class LearnerSettings(BaseModel):
     """The learning rule's settings (written into every checkpoint)."""
     model_config = ConfigDict(extra="forbid")
-    algo: Literal["dyna", "q", "mc"] = Field("dyna", description="dyna: Q-learning plus planning on a "
-                                             "learned model; q: Q-learning, mc: Monte Carlo (the paper's)")
+    algo: Literal["dyna", "q", "mc", "hindsight"] = Field(
+        "dyna", description="dyna: Q-learning plus planning on a learned model; q: Q-learning, mc: Monte "
+        "Carlo (the paper's); hindsight: dyna plus every action's value at each view of an episode that "
+        "reached the goal, from the arm's own poses (few trials, hindsight.py)")
     alpha: float = Field(0.2, gt=0, le=1, description="Q-learning step size")
     q_order: Literal["online", "backward"] | None = Field(
         None, description="q: apply each transition's update as it arrives (online), or each episode's, "
@@ -99,7 +104,8 @@ class TabularLearner:
                                  budget=settings.state_budget)
         self._q = np.zeros((64, N_ACTIONS), dtype=np.float64)        # grown by doubling
         self._visits = np.zeros((64, N_ACTIONS), dtype=np.int64)
-        self.model = TransitionModel() if settings.algo == "dyna" else None
+        self.model = TransitionModel() if settings.algo in PLANNING else None
+        self.hindsight = HindsightLabels() if settings.algo == "hindsight" else None
         self.rng = np.random.default_rng(settings.seed)
         self.counters = LearnerCounters()
         self.expected_seq: dict[str, tuple[str, int]] = {}  # actor -> (incarnation, next seq)
@@ -134,6 +140,8 @@ class TabularLearner:
                 grow = self._q.shape[0]
                 self._q = np.vstack([self._q, np.zeros((grow, N_ACTIONS))])
                 self._visits = np.vstack([self._visits, np.zeros((grow, N_ACTIONS), np.int64)])
+                if self.hindsight is not None:
+                    self.hindsight.grow(self._q.shape[0])
             scale = self.settings.q_init_scale
             prior = self._q[nearest] if nearest >= 0 and self.settings.inherits_q else 0.0
             self._q[state] = prior + self.rng.uniform(-scale, scale, N_ACTIONS)
@@ -161,7 +169,8 @@ class TabularLearner:
         rows = slice(skip, n)
         self.learn(actor, batch.episode_id[rows], states, batch.action[rows].astype(np.int64),
                    batch.reward[rows].astype(np.float64), next_states,
-                   batch.terminated[rows].astype(bool), batch.truncated[rows].astype(bool))
+                   batch.terminated[rows].astype(bool), batch.truncated[rows].astype(bool),
+                   batch.step[rows].astype(np.int64), self._final_views(batch, skip))
         applied = n - skip
         counters = self.counters
         counters.gaps += max(0, batch.first_seq - expected)
@@ -183,6 +192,10 @@ class TabularLearner:
         if self.step_cost is not None and batch.step_cost != self.step_cost:
             raise ProtocolError("task_mismatch", f"rewards with step cost {batch.step_cost}, "
                                 f"this learner's have {self.step_cost}")
+        if self.hindsight is not None and batch.final_views.shape[0]:
+            problem = self.hindsight.unfit_width(batch.final_views.shape[1])
+            if problem:
+                raise ProtocolError("bins", problem)
         known = self.expected_seq.get(batch.actor_id)
         if known is None and len(self.expected_seq) >= MAX_ACTORS:
             raise ProtocolError("too_many_actors", f"this learner keeps {MAX_ACTORS} actors apart already")
@@ -196,6 +209,19 @@ class TabularLearner:
                 raise ProtocolError("state_out_of_range", f"state id {int(refs.max())} >= {self.codebook.size} states")
         return skip, expected
 
+    def _final_views(self, batch: TransitionBatch, skip: int) -> list | None:
+        """The final views of the rows from ``skip`` on, one per row (None where not terminated),
+        or None when the batch has none."""
+        views = batch.final_views
+        if not views.shape[0]:
+            return None
+        k = int(np.count_nonzero(batch.terminated[:skip]))
+        out = []
+        for done in batch.terminated[skip:].tolist():
+            out.append(views[k] if done else None)
+            k += done
+        return out
+
     def _resolve(self, batch: TransitionBatch, refs: np.ndarray, new_ids: dict) -> np.ndarray:
         """State ids of a batch's references: ids as they are, new ACCHs matched or added."""
         out = np.empty(refs.shape[0], dtype=np.int64)
@@ -206,9 +232,18 @@ class TabularLearner:
         return out
 
     # -- the learning rules ---------------------------------------------------------------
-    def learn(self, actor, episode_ids, states, actions, rewards, next_states, terminated, truncated) -> None:
-        """One actor's consecutive transitions, through the configured rule."""
+    def learn(self, actor, episode_ids, states, actions, rewards, next_states, terminated, truncated,
+              steps=None, final_views=None) -> None:
+        """One actor's consecutive transitions, through the configured rule (hindsight also
+        needs ``steps``, each row's step in its episode, and ``final_views``, the terminated
+        rows' final views)."""
         ended = terminated | truncated
+        if self.hindsight is not None:
+            steps = np.arange(len(states)) if steps is None else steps
+            views = [None] * len(states) if final_views is None else final_views
+            rows = zip(states, actions, rewards, terminated, steps, views)
+            for episode in self._complete_episodes(actor, episode_ids, rows, ended):
+                self._label(episode)
         if self.settings.algo == "mc":
             for episode in self._complete_episodes(actor, episode_ids, zip(states, actions, rewards), ended):
                 self._mc_update(episode)
@@ -253,12 +288,34 @@ class TabularLearner:
             visits[s, a] += 1
             q[s, a] += (g - q[s, a]) * (alpha if alpha > 0 else 1.0 / visits[s, a])
 
+    def _label(self, episode: list) -> None:
+        """Hindsight: an episode seen whole from its first step that ended at the top labels
+        its views (hindsight.py; a timeout, or one with rows missing, does not)."""
+        states, actions, rewards, terminated, steps, views = zip(*episode)
+        if not (terminated[-1] and list(steps) == list(range(len(steps)))):
+            return
+        cost = self.step_cost or 0.0
+        self.hindsight.episode(np.array(states), np.array(actions), rewards[-1] + cost > 0, views[-1],
+                               cost, self.settings.gamma)
+
+    @property
+    def labelled(self) -> np.ndarray:
+        """hindsight: the states with labels (a boolean per state)."""
+        if self.hindsight is None:
+            return np.zeros(self.codebook.size, bool)
+        return self.hindsight.label_n[:self.codebook.size] > 0
+
     def plan(self) -> int:
         """Dyna: sweep the model's backups over Q (a no-op for q and mc); returns the sweeps run."""
         if self.model is None or not self.changed:
             return 0
+        fixed = None
+        if self.hindsight is not None:   # labelled states hold their labels' mean; the sweeps leave them be
+            labels = self.hindsight
+            fixed = labels.label_n[:self._q.shape[0]] > 0
+            self._q[fixed] = labels.label_sum[fixed] / labels.label_n[fixed, None]
         sweeps, _ = self.model.plan(self._q, self._visits, self.settings.gamma,
-                                    self.settings.plan_sweeps, self.settings.plan_tol)
+                                    self.settings.plan_sweeps, self.settings.plan_tol, fixed)
         return sweeps
 
     def drop_actor_episode(self, actor: str) -> None:
@@ -274,6 +331,8 @@ class TabularLearner:
                   "visits": self.visits.copy()}
         if self.model is not None:
             arrays.update(self.model.arrays())
+        if self.hindsight is not None:
+            arrays.update(self.hindsight.arrays(self.codebook.size))
         meta = {"settings": self.settings.model_dump(), "counters": self.counters.model_dump(),
                 "expected_seq": {a: list(v) for a, v in self.expected_seq.items()},
                 "palette": self.palette, "step_cost": self.step_cost}
@@ -294,6 +353,9 @@ class TabularLearner:
         self._q = np.zeros((max(64, 2 * n), N_ACTIONS), np.float64)
         self._visits = np.zeros_like(self._q, dtype=np.int64)
         self._q[:n], self._visits[:n] = q, visits
+        if self.hindsight is not None:
+            self.hindsight = HindsightLabels(self._q.shape[0])
+            self.hindsight.load(arrays)
         if self.model is not None:
             self.model.load(arrays)
         self.counters = LearnerCounters.model_validate(meta["counters"])

@@ -22,13 +22,17 @@ from protocol.messages import N_ACTIONS
 
 
 @numba.njit(cache=True, nogil=True)
-def _sweeps(q, visits, order, starts, sa, nxt, term, count, rsum, gamma, max_sweeps, tol):  # pragma: no cover
+def _sweeps(q, visits, fixed, order, starts, sa, nxt, term, count, rsum, gamma, max_sweeps, tol):  # pragma: no cover
     n_actions = q.shape[1]
     done = 0
     delta = 0.0
     for _ in range(max_sweeps):
         delta = 0.0
         for g in range(starts.shape[0] - 1):
+            e0 = order[starts[g]]
+            s, a = sa[e0] // n_actions, sa[e0] % n_actions
+            if fixed[s]:
+                continue
             total, value = 0.0, 0.0
             for k in range(starts[g], starts[g + 1]):
                 e = order[k]
@@ -37,7 +41,7 @@ def _sweeps(q, visits, order, starts, sa, nxt, term, count, rsum, gamma, max_swe
                     s2 = nxt[e]
                     best, tried = -np.inf, False     # the value of s': its best *tried* action
                     for b in range(n_actions):
-                        if visits[s2, b] > 0 and q[s2, b] > best:
+                        if (visits[s2, b] > 0 or fixed[s2]) and q[s2, b] > best:
                             best, tried = q[s2, b], True
                     if not tried:
                         best = q[s2, 0]
@@ -47,8 +51,6 @@ def _sweeps(q, visits, order, starts, sa, nxt, term, count, rsum, gamma, max_swe
                     target += gamma * best
                 value += count[e] * target
                 total += count[e]
-            e0 = order[starts[g]]
-            s, a = sa[e0] // n_actions, sa[e0] % n_actions
             new = value / total
             change = abs(new - q[s, a])
             if change > delta:
@@ -102,11 +104,12 @@ class TransitionModel:
             self.reward_sum[e] += r
 
     def plan(self, q: np.ndarray, visits: np.ndarray, gamma: float, max_sweeps: int,
-             tol: float) -> tuple[int, float]:
+             tol: float, fixed: np.ndarray | None = None) -> tuple[int, float]:
         """Sweep the model's backups over ``q`` in place; (sweeps run, last largest change).
 
         A next state's value is the best Q among the actions tried there (``visits > 0``), or
-        among all when none was tried: an untried action's Q is a guess (the initialisation,
+        among all when none was tried (a ``fixed`` state's, whose values are all known and which
+        the sweeps leave as they are, counts as tried): an untried action's Q is a guess (the initialisation,
         or the nearest state's values when the state was made), and letting guesses back up
         through the model spread phantom values that made the greedy controller worse the
         longer it trained."""
@@ -119,7 +122,9 @@ class TransitionModel:
             starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1], True]).astype(np.int64)
             self._groups = (order.astype(np.int64), starts)
         order, starts = self._groups
-        return _sweeps(q, visits, order, starts, self.sa, self.next_state, self.terminated, self.count,
+        if fixed is None:
+            fixed = np.zeros(q.shape[0], np.bool_)
+        return _sweeps(q, visits, fixed, order, starts, self.sa, self.next_state, self.terminated, self.count,
                        self.reward_sum, float(gamma), int(max_sweeps), float(tol))
 
     # -- checkpoints ----------------------------------------------------------------------

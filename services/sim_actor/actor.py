@@ -53,6 +53,7 @@ class Actor:
                                     self.env.palette.digest, self.env.rewards.step_cost)
         self.transitions_sent = 0
         self.episodes_done = 0
+        self.steps_done = 0       # env steps taken (the --steps budget counts them)
         self.stop_requested = False
         self.publish = None   # set by run(): callable(batch bytes)
         Codebook.compile_search(self.replica.codebook.n_bins)   # now, not in the first step
@@ -72,8 +73,10 @@ class Actor:
             self.publish(encode(batch))
             self.transitions_sent += len(batch)
 
-    def episode(self, episode_id: int, object_roll: float, poll) -> EpisodeSummary | None:
-        """One episode; None when a stop cut it short (its transitions are still sent)."""
+    def episode(self, episode_id: int, object_roll: float, poll,
+                step_limit: int | None = None) -> EpisodeSummary | None:
+        """One episode of at most ``step_limit`` env steps; None when a stop or the limit cut it
+        short (its transitions are still sent)."""
         env, replica, batches = self.env, self.replica, self.batches
         epsilon = self.config.epsilon(episode_id)
         obs, info = env.reset(seed=int(self.rng.integers(2**31)), options={"object_roll_deg": object_roll})
@@ -82,7 +85,8 @@ class Actor:
         total, t0, steps = 0.0, time.perf_counter(), 0
         terminated = truncated = False
         turns = 0
-        while not (terminated or truncated) and not self.stop_requested:
+        while not (terminated or truncated) and not self.stop_requested and \
+                (step_limit is None or steps < step_limit):
             poll()
             if state < 0 and replica.codebook.size > looked_up_at:
                 state, nearest = replica.state_id(obs)    # the learner added states meanwhile
@@ -94,10 +98,12 @@ class Actor:
             next_state, next_nearest = replica.state_id(next_obs)
             looked_up_at = replica.codebook.size
             batches.add(episode_id, steps, batches.ref(state, obs), action, reward,
-                        batches.ref(next_state, next_obs), terminated, truncated, version)
+                        batches.ref(next_state, next_obs), terminated, truncated, version,
+                        env.final_view if terminated else None)
             obs, state, nearest = next_obs, next_state, next_nearest
             total += reward
             steps += 1
+            self.steps_done += 1
             if batches.due(self.config.batch_size):
                 self.flush()
         self.flush()
@@ -154,18 +160,19 @@ class Actor:
                       f"({replica.codebook.size} of {replica.codebook_total} states); going on", flush=True)
             joined = (replica.learner_incarnation, replica.version)
             episode_id = 0
-            while not self.stop_requested and (cfg.episodes is None or episode_id < cfg.episodes):
+            while not self.stop_requested and not self.budget_spent(episode_id):
                 self._refresh_shard(session)
                 rolls = self.shard.rolls()
                 order = self.rng.permutation(len(rolls))
                 for i in order:
-                    if self.stop_requested or (cfg.episodes is not None and episode_id >= cfg.episodes):
+                    if self.stop_requested or self.budget_spent(episode_id):
                         break
                     if i != order[0] and self._refresh_shard(session):
                         break   # replicas came or went: start a pass over the new share
                     if episode_id == 1:
                         self._wait_for_learning(poll, joined)
-                    summary = self.episode(episode_id, float(rolls[i]), poll)
+                    left = None if cfg.steps is None else cfg.steps - self.steps_done
+                    summary = self.episode(episode_id, float(rolls[i]), poll, left)
                     if summary is None:
                         break
                     put(pub_episodes, summary)
@@ -176,6 +183,11 @@ class Actor:
             inbox.close()
             for entity in (*subs, token):
                 entity.undeclare()
+
+    def budget_spent(self, episodes_done: int) -> bool:
+        cfg = self.config
+        return ((cfg.episodes is not None and episodes_done >= cfg.episodes)
+                or (cfg.steps is not None and self.steps_done >= cfg.steps))
 
     def _refresh_shard(self, session) -> bool:
         changed = self.shard.refresh(session, self.run_id)

@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from protocol.messages import MAX_NEW_ACCHS, TransitionBatch
+from protocol.messages import MAX_FINAL_VIEWS, MAX_NEW_ACCHS, TransitionBatch
 
 FLUSH_SECONDS = 0.05
 
@@ -18,6 +18,7 @@ class BatchBuilder:
         self.next_seq = 0
         self.rows: list[tuple] = []
         self.new_acchs: list[np.ndarray] = []
+        self.final_views: list[np.ndarray] = []   # one per terminated row, when given
         self._new_ref: dict[int, int] = {}
         self.first_time = 0.0
 
@@ -31,15 +32,20 @@ class BatchBuilder:
             self._new_ref[key] = -len(self.new_acchs)
         return self._new_ref[key]
 
-    def add(self, episode_id, step, state, action, reward, next_state, terminated, truncated, version):
+    def add(self, episode_id, step, state, action, reward, next_state, terminated, truncated, version,
+            final_view: np.ndarray | None = None):
+        """One transition; ``final_view``: the finer ACCH of a terminated row's final image."""
         if not self.rows:
             self.first_time = time.monotonic()
         self.rows.append((episode_id, step, state, action, reward, next_state, terminated, truncated, version))
+        if terminated and final_view is not None:
+            self.final_views.append(final_view)
 
     def due(self, batch_size: int) -> bool:
         """Time to publish: enough rows, 50 ms since the first, or as many new ACCHs as a batch
         may carry less the two that one more step can bring."""
         return bool(self.rows) and (len(self.rows) >= batch_size or len(self.new_acchs) >= MAX_NEW_ACCHS - 2
+                                    or len(self.final_views) >= MAX_FINAL_VIEWS
                                     or time.monotonic() - self.first_time >= FLUSH_SECONDS)
 
     def take(self) -> TransitionBatch | None:
@@ -47,6 +53,8 @@ class BatchBuilder:
             return None
         cols = list(zip(*self.rows))
         n_bins = self.new_acchs[0].shape[0] if self.new_acchs else 0
+        n_terminated = sum(bool(row[6]) for row in self.rows)
+        views = self.final_views if len(self.final_views) == n_terminated else []   # all or none
         batch = TransitionBatch(
             run_id=self.run_id, actor_id=self.actor_id, incarnation=self.incarnation,
             palette=self.palette, step_cost=self.step_cost, first_seq=self.next_seq,
@@ -55,7 +63,8 @@ class BatchBuilder:
             reward=np.array(cols[4], np.float32), next_state=np.array(cols[5], np.int32),
             terminated=np.array(cols[6], bool), truncated=np.array(cols[7], bool),
             policy_version=np.array(cols[8], np.int64),
-            new_acchs=np.array(self.new_acchs, np.float32).reshape(len(self.new_acchs), n_bins))
+            new_acchs=np.array(self.new_acchs, np.float32).reshape(len(self.new_acchs), n_bins),
+            final_views=np.array(views, np.float32).reshape(len(views), views[0].shape[0] if views else 0))
         self.next_seq += len(self.rows)
-        self.rows, self.new_acchs, self._new_ref = [], [], {}
+        self.rows, self.new_acchs, self.final_views, self._new_ref = [], [], [], {}
         return batch

@@ -16,9 +16,9 @@ from .task import DEFAULT_JOINT_NOISE_DEG, DEFAULT_STEP_COST
 
 # Exploration by learning rule: the one-step rules need more of it than Dyna-Q, whose model
 # plans over what it has seen (README, reproduction table). train passes it to every actor.
-EPSILON_EPISODES_BY_ALGO = {"dyna": 200, "q": 1000, "mc": 1000}
+EPSILON_EPISODES_BY_ALGO = {"dyna": 200, "q": 1000, "mc": 1000, "hindsight": 50}
 
-FLAGS = ("episodes", "seed", "epsilon_start", "epsilon_end", "epsilon_episodes", "batch_size",
+FLAGS = ("episodes", "steps", "seed", "epsilon_start", "epsilon_end", "epsilon_episodes", "batch_size",
          "joint_noise_deg", "step_cost")
 
 
@@ -28,6 +28,8 @@ class ActorConfig(BaseModel):
     n_actors: int = Field(1, ge=1)
     actor_id: str = "0"
     episodes: int | None = Field(None, ge=1, description="stop after this many episodes (default: run until stopped)")
+    steps: int | None = Field(None, ge=1, le=10**12, description="stop after this many env steps, within an "
+                              "episode if need be (default: no limit)")
     seed: int = Field(0, ge=0, lt=2**63, description="seed of the episodes and the exploration")
     epsilon_start: float = Field(1.0, ge=0, le=1, description="exploration at the first episode")
     epsilon_end: float = Field(0.05, ge=0, le=1, description="exploration after --epsilon-episodes")

@@ -86,6 +86,7 @@ class AcchServoEnv(gym.Env):
         self.observation_space = gym.spaces.Box(0.0, 1.0, shape=(n_bins,), dtype=np.float32)
         self.action_space = gym.spaces.Discrete(N_ACTIONS)
         self._image: np.ndarray | None = None
+        self.final_view: np.ndarray | None = None   # the goal check's ACCH of the last episode's end
         self._started = False
         self.object_roll_deg = 0.0
         self.elevation_deg = 0.0  # commanded
@@ -120,6 +121,8 @@ class AcchServoEnv(gym.Env):
         n, bins = self.n_colors, self.goal_check.n_angle_bins
         # the episode's own image keeps the episode's correction (estimated once, in _move)
         mine = self.goal_features(rgb, self._gains if rgb is self._image else None)
+        if rgb is self._image:
+            self.final_view = mine     # what an actor sends with the episode's last transition
         goal = self._goal_of(object_roll_deg)
         return (rotation_deg(mine, goal, n, bins),
                 distance(cross_color_part(mine, n, bins), cross_color_part(goal, n, bins), "l1"))
@@ -172,6 +175,7 @@ class AcchServoEnv(gym.Env):
         self._started = True
         self.elevation_deg, self.roll_deg, self.steps = 0.0, 0.0, 0
         self._gains = None
+        self.final_view = None
         obs = self._move()
         return obs, self._info(None, None)
 

@@ -40,7 +40,7 @@ PAPER_REWARDS = Rewards(step_cost=0.0)
 
 def default_step_cost(algo: str) -> float:
     """The step cost each learning rule is trained with: the paper's rewards for its own methods."""
-    return DEFAULT_STEP_COST if algo == "dyna" else PAPER_REWARDS.step_cost
+    return DEFAULT_STEP_COST if algo in ("dyna", "hindsight") else PAPER_REWARDS.step_cost
 
 
 @dataclass(frozen=True)

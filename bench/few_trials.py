@@ -1,0 +1,176 @@
+"""Few trials (issue 18): env steps each learning rule needs to meet every quality target.
+
+    python bench/few_trials.py [--algos dyna,hindsight] [--seeds 3] [--steps 5000]
+                               [--every 1000] [--rolls 0.5:360:1] [--workers 2] [--out DIR]
+
+Each (algo, seed) run is the actor's own episode loop with the learner in-process (no Zenoh:
+the same code paths, ``services/in_process.py``), stopped at exactly ``--steps`` env steps
+(every step it learned from counts; the evaluation's do not). At the first episode end past
+every ``--every`` steps, and at the end, the
+greedy controller is evaluated on the held-out rolls (``--rolls``, noise seed 1, as
+``acch-servo eval --rolls 0.5:360:1 --seed 1``); at the end also on the 360 training rolls
+(0:360:1, seed 0, as ``acch-servo eval``). Targets: mean <= 2 deg, p95 <= 5, max <= 10, every
+episode at the top. Prints one line: per algo, the steps each seed needed to meet the targets on
+the held-out rolls (- when it did not), and the final figures on both roll sets; writes
+DIR/few_trials.json, DIR/few_trials.png and each run's checkpoint DIR/<algo>-seed<k>/.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+TARGETS = {"mean_error_deg": 2.0, "p95_error_deg": 5.0, "max_error_deg": 10.0}
+
+
+def meets(figures: dict) -> bool:
+    return all(figures[k] <= v for k, v in TARGETS.items()) and figures["reached_top_rate"] == 1.0
+
+
+def evaluate(env, learner, rolls: list[float], seed: int) -> dict:
+    from services.evaluation.policy import GreedyPolicy, rollout
+    from services.evaluation.run_eval import summarise
+    from services.learner import Trained
+
+    policy = GreedyPolicy(Trained(learner.codebook, learner.q, {}))
+    seeds = [int(np.random.SeedSequence([seed, i]).generate_state(1)[0]) for i in range(len(rolls))]
+    ends = [rollout(env, policy, r, s) for r, s in zip(rolls, seeds)]
+    figures = summarise(ends)
+    figures["worst_rolls"] = [e["object_roll_deg"] for e in sorted(ends, key=lambda e: -e["error_deg"])[:5]]
+    return figures
+
+
+def run_one(job: tuple) -> dict:
+    algo, seed, total_steps, every, held_out, out = job
+    from services.evaluation.run_eval import parse_rolls
+    from services.in_process import connect
+    from services.learner import checkpoint
+    from services.learner.core import LearnerSettings, TabularLearner
+    from services.sim_actor.actor import Actor
+    from services.sim_actor.config import EPSILON_EPISODES_BY_ALGO, ActorConfig
+    from services.sim_actor.env import AcchServoEnv
+    from services.sim_actor.task import default_step_cost
+
+    learner = TabularLearner(LearnerSettings(algo=algo, seed=seed))
+    actor = Actor(ActorConfig(seed=seed, step_cost=default_step_cost(algo),
+                              epsilon_episodes=EPSILON_EPISODES_BY_ALGO[algo]), f"few-{algo}-{seed}")
+    connect(learner, actor)
+    env = AcchServoEnv()
+    rolls = parse_rolls(held_out)
+    rng = np.random.default_rng(seed)
+    points, episodes, goals, first_goal, t0 = [], 0, 0, None, time.perf_counter()
+    next_eval = every
+    while actor.steps_done < total_steps:
+        # the whole budget caps the steps (the last episode may be cut); the evaluations come at
+        # the first episode end past each multiple of --every
+        summary = actor.episode(episodes, float(rng.integers(360)), lambda: None, total_steps - actor.steps_done)
+        episodes += 1
+        goals += summary is not None and summary.outcome == "goal"
+        if goals and first_goal is None:
+            first_goal = {"episode": episodes, "env_steps": actor.steps_done}
+        if actor.steps_done < next_eval:
+            continue
+        next_eval += every
+        figures = evaluate(env, learner, rolls, 1)
+        points.append({"env_steps": actor.steps_done, "episodes": episodes, "goals": goals,
+                       "states": learner.n_states, **figures})
+        print(f"  {algo} seed {seed}: {actor.steps_done} steps, {episodes} episodes ({goals} goals), held-out "
+              f"mean {figures['mean_error_deg']:.2f} p95 {figures['p95_error_deg']:.2f} "
+              f"max {figures['max_error_deg']:.2f} deg", file=sys.stderr, flush=True)
+    train_rolls = evaluate(env, learner, parse_rolls("0:360:1"), 0)
+    folder = Path(out) / f"{algo}-seed{seed}"
+    folder.mkdir(parents=True, exist_ok=True)
+    arrays, meta = learner.state_dict()
+    checkpoint.save(folder / checkpoint.CHECKPOINT_NAME, arrays,
+                    {**meta, "version": actor.replica.version, "env_steps": actor.steps_done})
+    env.close()
+    actor.env.close()
+    labels = learner.hindsight
+    return {"algo": algo, "seed": seed, "points": points, "train_rolls": train_rolls, "first_goal": first_goal,
+            "goal_views": labels.n_goals if labels else None,
+            "labelled_states": int(learner.labelled.sum()), "states": learner.n_states,
+            "wall_s": time.perf_counter() - t0}
+
+
+def steps_to_targets(run: dict) -> int | None:
+    for p in run["points"]:
+        if meets(p):
+            return p["env_steps"]
+    return None
+
+
+def plot(results: list[dict], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    colours = {"dyna": "tab:green", "hindsight": "tab:red", "q": "tab:blue", "mc": "tab:orange"}
+    for r in results:
+        xs = [p["env_steps"] for p in r["points"]]
+        for ax, key in zip(axes, ("mean_error_deg", "max_error_deg")):
+            ax.plot(xs, [p[key] for p in r["points"]], marker="o", ms=3, color=colours.get(r["algo"]),
+                    alpha=0.8, label=f"{r['algo']} seed {r['seed']}")
+    for ax, key, title in zip(axes, ("mean_error_deg", "max_error_deg"), ("mean", "max")):
+        ax.axhline(TARGETS[key], color="black", ls="--", lw=1, label=f"target ({TARGETS[key]:g} deg)")
+        ax.set_yscale("log")
+        ax.set_xlabel("environment steps of training")
+        ax.set_ylabel(f"{title} grasp error, held-out rolls (deg)")
+        ax.grid(alpha=0.3, which="both")
+    axes[0].legend(fontsize=7, ncol=2)
+    fig.suptitle("Few trials: greedy controller on 360 held-out object rolls")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--algos", default="dyna,hindsight")
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=5000)
+    parser.add_argument("--every", type=int, default=1000, help="evaluate at the first episode end past "
+                        "each multiple of this many steps, and at the end")
+    parser.add_argument("--rolls", default="0.5:360:1", help="held-out rolls START:STOP:STEP")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=Path("runs/few_trials"))
+    args = parser.parse_args()
+    algos = [a for a in args.algos.split(",") if a]
+    args.out.mkdir(parents=True, exist_ok=True)
+    jobs = [(a, s, args.steps, args.every, args.rolls, str(args.out)) for a in algos for s in range(args.seeds)]
+    with mp.get_context("spawn").Pool(args.workers) as pool:
+        results = list(pool.imap_unordered(run_one, jobs))
+    results.sort(key=lambda r: (algos.index(r["algo"]), r["seed"]))
+    (args.out / "few_trials.json").write_text(json.dumps(results, indent=1))
+    plot(results, args.out / "few_trials.png")
+    parts = []
+    for a in algos:
+        runs = [r for r in results if r["algo"] == a]
+        needed = [steps_to_targets(r) for r in runs]
+        held = [r["points"][-1] for r in runs]
+        train = [r["train_rolls"] for r in runs]
+        all_met = all(n is not None for n in needed) and all(meets(t) for t in train)
+
+        def fig(rows, key):
+            return "/".join(f"{r[key]:.2f}" for r in rows)
+        parts.append(f"{a}: steps to targets {[n if n is not None else '-' for n in needed]}, at {args.steps} "
+                     f"held-out mean {fig(held, 'mean_error_deg')} max {fig(held, 'max_error_deg')}, 0:360:1 "
+                     f"mean {fig(train, 'mean_error_deg')} max {fig(train, 'max_error_deg')} deg"
+                     f"{' (all targets, every seed)' if all_met else ''}")
+    median_wall = statistics.median(r["wall_s"] for r in results)
+    print(f"few trials ({args.seeds} seeds, {args.steps} env steps, held-out {args.rolls}): " + "; ".join(parts)
+          + f"; median run {median_wall:.0f} s; plot {args.out / 'few_trials.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
