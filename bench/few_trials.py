@@ -11,7 +11,8 @@ greedy controller is evaluated on the held-out rolls (``--rolls``, noise seed 1,
 ``acch-servo eval --rolls 0.5:360:1 --seed 1``); at the end also on the 360 training rolls
 (0:360:1, seed 0, as ``acch-servo eval``). Targets: mean <= 2 deg, p95 <= 5, max <= 10, every
 episode at the top. Prints one line: per algo, the steps each seed needed to meet the targets on
-the held-out rolls (- when it did not), and the final figures on both roll sets; writes
+the held-out rolls, first and for good (every later evaluation meets them too; - when it did
+not), and the final figures on both roll sets (``--replot`` again from the JSON); writes
 DIR/few_trials.json, DIR/few_trials.png and each run's checkpoint DIR/<algo>-seed<k>/.
 """
 
@@ -101,11 +102,17 @@ def run_one(job: tuple) -> dict:
             "wall_s": time.perf_counter() - t0}
 
 
-def steps_to_targets(run: dict) -> int | None:
-    for p in run["points"]:
-        if meets(p):
-            return p["env_steps"]
-    return None
+def steps_to_targets(run: dict) -> tuple[int | None, int | None]:
+    """(steps at the first evaluation meeting every target, steps from which every later
+    evaluation meets them); None where there is none."""
+    points = run["points"]
+    first = next((p["env_steps"] for p in points if meets(p)), None)
+    stays = None
+    for p in reversed(points):
+        if not meets(p):
+            break
+        stays = p["env_steps"]
+    return first, stays
 
 
 def plot(results: list[dict], path: Path) -> None:
@@ -143,14 +150,20 @@ def main() -> int:
     parser.add_argument("--rolls", default="0.5:360:1", help="held-out rolls START:STOP:STEP")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("runs/few_trials"))
+    parser.add_argument("--replot", action="store_true", help="only print the line and redraw the plot "
+                        "from DIR/few_trials.json")
     args = parser.parse_args()
     algos = [a for a in args.algos.split(",") if a]
     args.out.mkdir(parents=True, exist_ok=True)
-    jobs = [(a, s, args.steps, args.every, args.rolls, str(args.out)) for a in algos for s in range(args.seeds)]
-    with mp.get_context("spawn").Pool(args.workers) as pool:
-        results = list(pool.imap_unordered(run_one, jobs))
-    results.sort(key=lambda r: (algos.index(r["algo"]), r["seed"]))
-    (args.out / "few_trials.json").write_text(json.dumps(results, indent=1))
+    if args.replot:
+        results = [r for r in json.loads((args.out / "few_trials.json").read_text()) if r["algo"] in algos]
+        args.seeds, args.steps = len({r["seed"] for r in results}), max(r["points"][-1]["env_steps"] for r in results)
+    else:
+        jobs = [(a, s, args.steps, args.every, args.rolls, str(args.out)) for a in algos for s in range(args.seeds)]
+        with mp.get_context("spawn").Pool(args.workers) as pool:
+            results = list(pool.imap_unordered(run_one, jobs))
+        results.sort(key=lambda r: (algos.index(r["algo"]), r["seed"]))
+        (args.out / "few_trials.json").write_text(json.dumps(results, indent=1))
     plot(results, args.out / "few_trials.png")
     parts = []
     for a in algos:
@@ -158,11 +171,12 @@ def main() -> int:
         needed = [steps_to_targets(r) for r in runs]
         held = [r["points"][-1] for r in runs]
         train = [r["train_rolls"] for r in runs]
-        all_met = all(n is not None for n in needed) and all(meets(t) for t in train)
+        all_met = all(n[1] is not None for n in needed) and all(meets(t) for t in train)
 
         def fig(rows, key):
             return "/".join(f"{r[key]:.2f}" for r in rows)
-        parts.append(f"{a}: steps to targets {[n if n is not None else '-' for n in needed]}, at {args.steps} "
+        shown = ", ".join("/".join("-" if v is None else str(v) for v in n) for n in needed)
+        parts.append(f"{a}: steps to targets (first/for good) [{shown}], at {args.steps} "
                      f"held-out mean {fig(held, 'mean_error_deg')} max {fig(held, 'max_error_deg')}, 0:360:1 "
                      f"mean {fig(train, 'mean_error_deg')} max {fig(train, 'max_error_deg')} deg"
                      f"{' (all targets, every seed)' if all_met else ''}")

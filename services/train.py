@@ -27,6 +27,7 @@ from services.learner.core import LearnerSettings
 from services.processes import port_open
 from services.session import DEFAULT_ROUTER, Inbox, Item, check_endpoint, open_session, session_args
 from services.sim_actor.config import EPSILON_EPISODES_BY_ALGO
+from services.sim_actor.physics import LightRandomizer
 from services.sim_actor.task import default_step_cost
 
 # total episodes by learning rule: dyna about 7.5 minutes with 2 actors on 2 cores, q and mc
@@ -47,6 +48,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "actor stops at its share, within an episode if need be): the trials a real arm "
                         "would make, e.g. --algo hindsight --steps 5000")
     budget.add_argument("--minutes", type=float, default=None, help="wall-clock budget")
+    parser.add_argument("--light-randomize", default=None, metavar="LOW:HIGH:RATIO",
+                        help="train under a random light each episode (each channel's multiplier in "
+                             "LOW..HIGH, at most RATIO between channels, e.g. 0.35:1.6:1.8); default: the "
+                             "scene's light")
     parser.add_argument("--out", type=Path, default=None, help="run folder (default runs/<run-id>)")
     parser.add_argument("--run-id", default=None, help="default: train-<date>-<time>")
     parser.add_argument("-l", "--listen", metavar="ENDPOINT", default=DEFAULT_ROUTER,
@@ -147,6 +152,11 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--steps must be >= 1, got {args.steps}")
     if args.minutes is not None and not (math.isfinite(args.minutes) and args.minutes > 0):
         raise UsageError(f"--minutes must be > 0, got {args.minutes}")
+    if args.light_randomize is not None:
+        try:
+            LightRandomizer.parse(args.light_randomize)
+        except ValueError as exc:
+            raise UsageError(f"--light-randomize: {exc}") from None
     step_cost = default_step_cost(args.algo) if args.step_cost is None else args.step_cost
     if not (math.isfinite(step_cost) and 0 <= step_cost <= 1):
         raise UsageError(f"--step-cost must lie in 0..1, got {step_cost}")
@@ -179,7 +189,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--steps {args.steps} gives some of the {args.actors} actors no step")
     (out / "train.json").write_text(json.dumps({
         "run_id": run_id, "actors": args.actors, "algo": args.algo, "step_cost": step_cost, "episodes": episodes,
-        "steps": args.steps, "epsilon_episodes": EPSILON_EPISODES_BY_ALGO[args.algo],
+        "steps": args.steps, "light_randomize": args.light_randomize, "epsilon_episodes": EPSILON_EPISODES_BY_ALGO[args.algo],
         "minutes": args.minutes, "seed": args.seed, "router": endpoint,
         "learner_args": args.learner_arg, "actor_args": args.actor_arg, "started": time.time()}, indent=2))
     print(f"train: run {run_id}, {args.actors} actors, algo {args.algo}, "
@@ -205,6 +215,8 @@ def run(args: argparse.Namespace) -> int:
                 argv += ["--episodes", str(shares[k])]
             if step_shares[k] is not None:
                 argv += ["--steps", str(step_shares[k])]
+            if args.light_randomize is not None:
+                argv += ["--light-randomize", args.light_randomize]
             services.start(f"actor-{k}", argv)
             actor_names.append(f"actor-{k}")
         status = _supervise(args, endpoint, run_id, services, actor_names, progress)

@@ -11,7 +11,7 @@ import pytest
 from conftest import ROOT, free_port
 from protocol.messages import ProtocolError, decode, encode
 from services.learner.core import LearnerSettings, TabularLearner
-from services.learner.hindsight import HindsightLabels, action_values, episode_labels, poses
+from services.learner.hindsight import TURN_EARLY, HindsightLabels, action_values, episode_labels, poses
 from services.sim_actor.task import DEFAULT_STEP_COST
 from test_actor_learner import recorded_stream
 
@@ -39,7 +39,8 @@ def test_poses_are_the_sums_of_the_actions():
     (10, 0, 80, {3}),         # 80 deg to turn, 80 deg to rise: every rise must turn, the shorter way
     (10, 0, 100, {4}),        # 100 = -80 modulo a half turn
     (10, 0, 260, {3}),        # 260 = 80 modulo a half turn
-    (0, 0, 30, {2, 3, 4}),    # time enough: any rise now costs nothing, a turn in place a step
+    (0, 0, 30, {3}),          # time enough: rising straight costs no step, but turning early wins the tie
+    (0, 0, 150, {4}),
 ])
 def test_every_actions_value_follows_from_the_action_table(elevation, roll, goal, best):
     q = action_values(elevation, roll, goal, DEFAULT_STEP_COST, GAMMA)
@@ -54,9 +55,11 @@ def test_a_goal_episode_labels_its_own_path_as_the_best():
     actions = np.array(path_to(40))
     labels = episode_labels(actions, DEFAULT_STEP_COST, GAMMA, None)
     assert labels.shape == (18, 5)
-    assert all(np.isclose(row[a], row.max()) for row, a in zip(labels, actions))   # on a best path
+    assert (labels.argmax(axis=1) == actions).all()      # turn first, then rise: the best path
     assert labels[-1, 2] == pytest.approx(1 - DEFAULT_STEP_COST)     # the last rise: the goal's reward
-    assert labels[0].max() == pytest.approx(-DEFAULT_STEP_COST * (1 - GAMMA ** 18) / (1 - GAMMA) + GAMMA ** 17)
+    # 18 steps to the goal from the start, 7 turns left after the first
+    assert labels[0].max() == pytest.approx(-DEFAULT_STEP_COST - GAMMA * (
+        DEFAULT_STEP_COST * (1 - GAMMA ** 17) / (1 - GAMMA) - GAMMA ** 16 + TURN_EARLY * 7))
 
 
 @pytest.fixture(scope="module")
@@ -146,6 +149,33 @@ def test_final_views_that_do_not_fit_are_refused_and_change_nothing():
         learner.apply(other)           # 21 colours: an ACCH, but not this run's
 
 
+def test_a_random_light_each_episode_stays_in_its_range():
+    from services.sim_actor.physics import LightRandomizer
+    lights = LightRandomizer.parse("0.35:1.6:1.8")
+    rng = np.random.default_rng(0)
+    drawn = np.array([lights.sample(rng) for _ in range(2000)])
+    assert drawn.min() >= 0.35 and drawn.max() <= 1.6
+    assert (drawn.max(axis=1) / drawn.min(axis=1)).max() <= 1.8 + 1e-9
+    assert np.percentile(drawn.mean(axis=1), 5) < 0.45 and np.percentile(drawn.mean(axis=1), 95) > 1.3
+    assert LightRandomizer.parse("0.5:0.5:1").sample(rng) == (0.5, 0.5, 0.5)     # a single light
+    for bad in ("0.35:1.6", "a:b:c", "0.01:1:1.5", "1.2:0.8:1.5", "0.5:1:0.9"):
+        with pytest.raises(ValueError):
+            LightRandomizer.parse(bad)
+
+
+def test_an_actor_trains_under_a_new_light_each_episode():
+    from services.sim_actor.actor import Actor
+    from services.sim_actor.config import ActorConfig
+    actor = Actor(ActorConfig(light_randomize="0.35:1.6:1.8"), "t-light")
+    actor.publish = lambda payload: None
+    seen = []
+    for episode in range(3):
+        actor.episode(episode, 10.0 * episode, lambda: None, step_limit=2)
+        seen.append(actor.env.light)
+    actor.env.close()
+    assert len(set(seen)) == 3 and all(0.35 <= v <= 1.6 for light in seen for v in light)
+
+
 @pytest.mark.parametrize("change,reason", [
     (lambda v: np.zeros((0, 7560), np.float32), None),                # none at all: fine
     (lambda v: np.vstack([v, v]), "shape"),                           # two for one terminated row
@@ -181,10 +211,14 @@ def test_train_stops_at_its_step_budget_exactly(tmp_path):
 
 @pytest.mark.parametrize("argv,message", [
     (["train", "--steps", "0"], "--steps must be >= 1"),
+    (["train", "--light-randomize", "0.35:1.6"], "--light-randomize: the light range must be LOW:HIGH:RATIO"),
+    (["train", "--light-randomize", "0.01:1:1.5"], "--light-randomize: the light range needs"),
+    (["actor", "--light-randomize", "2:1:1", "--run-id", "x"], "--light-randomize"),
     (["train", "--steps", "100", "--episodes", "5"], "not allowed with argument"),
 ])
 def test_step_budget_flags_are_one_sentence(argv, message, tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "services.cli", *argv, "--out", str(tmp_path / "r")],
+    out = ["--out", str(tmp_path / "r")] if argv[0] == "train" else []
+    proc = subprocess.run([sys.executable, "-m", "services.cli", *argv, *out],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode != 0 and message in proc.stderr and "Traceback" not in proc.stderr
 

@@ -15,6 +15,12 @@ was for each of its views: the goal roll is ``g_f`` modulo a half turn. From a v
     (a goal m steps away), or the crash's -1 when the goal cannot be reached any more;
     a rise to 90 ends the episode: +1 - c at the goal roll, -1 - c elsewhere.
 
+With time to spare, rising straight now and turning later costs no more steps than turning
+now, so ``V`` takes off ``TURN_EARLY`` (0.002, far below a step's cost) per turn still to make:
+the tie goes to turning early, and a low view's label says which way to turn. (Without it the
+controller rose straight and turned near the top; one run of ``train --steps 5000`` ended 12.3
+deg off at one roll, 10.5 on the held-out rolls; with it, 4.5 and 4.7.)
+
 The views themselves carry no pose: what is learned is still a Q-table over the codebook's
 ACCH states, acted on greedily from the camera's ACCH alone. A state's label is the mean of
 the labels of the views that fell into it. This is the goal-conditioned relabelling of
@@ -34,6 +40,7 @@ from services.sim_actor.actions import ACTIONS_DEG, MAX_TURNS_IN_PLACE, RISE_DEG
 from services.sim_actor.task import GOAL_ELEVATION_DEG
 
 ROLL_STEP_DEG = 5.0
+TURN_EARLY = 0.002   # of value per turn still to make: breaks the ties between turning now and later
 HALF_TURN = 180.0
 
 
@@ -61,7 +68,7 @@ def _value(elevation: float, roll: float, goal_roll: float, step_cost: float, ga
     geometric = (lambda m: m) if gamma == 1.0 else (lambda m: (1.0 - gamma ** m) / (1.0 - gamma))
     if k <= n * (1 + MAX_TURNS_IN_PLACE):
         m = max(n, k)
-        return -step_cost * geometric(m) + gamma ** (m - 1)
+        return -step_cost * geometric(m) + gamma ** (m - 1) - TURN_EARLY * k
     return -step_cost * geometric(n) - gamma ** (n - 1)
 
 
@@ -89,6 +96,7 @@ def episode_labels(actions: np.ndarray, step_cost: float, gamma: float,
 
 GOAL_VIEW_BINS = 36          # the goal check's angle bins: what an actor's final views hold
 FREEZE_AFTER_GOALS = 16      # goal views averaged into the reference before it stops changing
+MAX_PENDING = 1000           # crashes kept for reading (30 KB each); past it the oldest unread go
 
 
 def _n_colors(view_length: int) -> int:
@@ -168,6 +176,9 @@ class HindsightLabels:
             return
         entry = [states, actions, np.asarray(view, np.float32), None]
         self.pending.append(entry)
+        if len(self.pending) > MAX_PENDING:     # a run that reaches no goal: keep the newest
+            unread = next((i for i, e in enumerate(self.pending) if e[3] is None), 0)
+            del self.pending[unread]
         self._relabel(step_cost, gamma, [entry])
 
     def _relabel(self, step_cost: float, gamma: float, entries=None) -> None:

@@ -29,6 +29,7 @@ from services.session import Inbox, open_session, put, query_payloads, zenoh_enc
 from .actions import greedy_action, must_rise, turns_after
 from .batches import BatchBuilder
 from .config import ActorConfig, add_arguments, config_from_args  # noqa: F401 (the CLI's entry points)
+from .physics import LightRandomizer
 from .replica import Replica
 from .shard import Shard
 from .task import Rewards
@@ -54,6 +55,7 @@ class Actor:
         self.transitions_sent = 0
         self.episodes_done = 0
         self.steps_done = 0       # env steps taken (the --steps budget counts them)
+        self.lights = LightRandomizer.parse(config.light_randomize) if config.light_randomize else None
         self.stop_requested = False
         self.publish = None   # set by run(): callable(batch bytes)
         Codebook.compile_search(self.replica.codebook.n_bins)   # now, not in the first step
@@ -79,6 +81,8 @@ class Actor:
         short (its transitions are still sent)."""
         env, replica, batches = self.env, self.replica, self.batches
         epsilon = self.config.epsilon(episode_id)
+        if self.lights is not None:
+            env.set_light(self.lights.sample(self.rng))
         obs, info = env.reset(seed=int(self.rng.integers(2**31)), options={"object_roll_deg": object_roll})
         state, nearest = replica.state_id(obs)
         looked_up_at = replica.codebook.size   # the codebook size that lookup searched

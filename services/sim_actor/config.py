@@ -5,20 +5,21 @@ from __future__ import annotations
 import argparse
 import uuid
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from protocol import keys
 from services.config import add_field_flag, picked
 from services.errors import from_validation
 from services.session import add_session_arguments
 
+from .physics import LightRandomizer
 from .task import DEFAULT_JOINT_NOISE_DEG, DEFAULT_STEP_COST
 
 # Exploration by learning rule: the one-step rules need more of it than Dyna-Q, whose model
 # plans over what it has seen (README, reproduction table). train passes it to every actor.
 EPSILON_EPISODES_BY_ALGO = {"dyna": 200, "q": 1000, "mc": 1000, "hindsight": 50}
 
-FLAGS = ("episodes", "steps", "seed", "epsilon_start", "epsilon_end", "epsilon_episodes", "batch_size",
+FLAGS = ("episodes", "steps", "light_randomize", "seed", "epsilon_start", "epsilon_end", "epsilon_episodes", "batch_size",
          "joint_noise_deg", "step_cost")
 
 
@@ -39,6 +40,9 @@ class ActorConfig(BaseModel):
                                    description="joint noise sigma, deg")
     step_cost: float = Field(DEFAULT_STEP_COST, ge=0, le=1, description="the task's cost per step, "
                              "subtracted from every reward (0: the paper's rewards)")
+    light_randomize: str | None = Field(None, description="a random light each episode: each channel's "
+                                        "multiplier log-uniform in LOW..HIGH, at most RATIO between two "
+                                        "channels, LOW:HIGH:RATIO (e.g. 0.35:1.6:1.8; default: the scene's light)")
     snapshot_timeout_s: float = Field(5.0, gt=0)
 
     @model_validator(mode="after")
@@ -47,6 +51,13 @@ class ActorConfig(BaseModel):
             raise ValueError(f"actor index {self.actor_index} must be below the actor count {self.n_actors}")
         keys.check_chunk("actor id", self.actor_id)
         return self
+
+    @field_validator("light_randomize")
+    @classmethod
+    def _light_range(cls, value: str | None) -> str | None:
+        if value is not None:
+            LightRandomizer.parse(value)
+        return value
 
     def epsilon(self, episode: int) -> float:
         frac = min(1.0, episode / self.epsilon_episodes)

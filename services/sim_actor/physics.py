@@ -60,6 +60,39 @@ def parse_light(text: str) -> tuple[float, float, float]:
                          f"{low:g}..{high:g}, e.g. --light 1.1,0.85,0.6") from None
 
 
+class LightRandomizer:
+    """A random light per training episode (``--light-randomize LOW:HIGH:RATIO``): each channel's
+    multiplier in LOW..HIGH, the largest at most RATIO times the smallest (e.g. 0.35:1.6:1.8,
+    the range issue 19 asks a controller to stand)."""
+
+    def __init__(self, low: float, high: float, ratio: float):
+        lo, hi = LIGHT_RANGE
+        if not (all(math.isfinite(v) for v in (low, high, ratio)) and lo <= low <= high <= hi and ratio >= 1):
+            raise ValueError(f"the light range needs {lo:g} <= LOW <= HIGH <= {hi:g} and RATIO >= 1, "
+                             f"got {low:g}:{high:g}:{ratio:g}")
+        self.low, self.high, self.ratio = float(low), float(high), float(ratio)
+
+    @classmethod
+    def parse(cls, text: str) -> "LightRandomizer":
+        """LOW:HIGH:RATIO; ValueError otherwise."""
+        try:
+            low, high, ratio = (float(v) for v in str(text).split(":"))
+        except ValueError:
+            raise ValueError(f"the light range must be LOW:HIGH:RATIO, e.g. 0.35:1.6:1.8, got {text!r}") from None
+        return cls(low, high, ratio)
+
+    def sample(self, rng) -> tuple[float, float, float]:
+        """A brightness log-uniform in LOW..HIGH, each channel spread around it by at most half
+        of log RATIO either way, then kept inside LOW..HIGH (which only narrows the spread)."""
+        low, high, spread = math.log(self.low), math.log(self.high), math.log(self.ratio) / 2
+        base = rng.uniform(low, high)
+        light = np.clip(np.exp(base + rng.uniform(-spread, spread, 3)), self.low, self.high)
+        return tuple(float(v) for v in light)
+
+    def __str__(self) -> str:
+        return f"{self.low:g}:{self.high:g}:{self.ratio:g}"
+
+
 GL_BACKENDS = ("egl", "osmesa", "glfw")
 
 
