@@ -103,7 +103,7 @@ class Actor:
             looked_up_at = replica.codebook.size
             batches.add(episode_id, steps, batches.ref(state, obs), action, reward,
                         batches.ref(next_state, next_obs), terminated, truncated, version,
-                        env.final_view if terminated else None)
+                        getattr(env, "final_view", None) if terminated else None)
             obs, state, nearest = next_obs, next_state, next_nearest
             total += reward
             steps += 1
