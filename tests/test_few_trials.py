@@ -11,7 +11,8 @@ import pytest
 from conftest import ROOT, free_port
 from protocol.messages import ProtocolError, decode, encode
 from services.learner.core import LearnerSettings, TabularLearner
-from services.learner.hindsight import TURN_EARLY, HindsightLabels, action_values, episode_labels, poses
+from services.learner.hindsight import (TURN_EARLY, HindsightLabels, action_values, episode_labels, final_roll,
+                                        poses)
 from services.sim_actor.task import DEFAULT_STEP_COST
 from test_actor_learner import recorded_stream
 
@@ -86,10 +87,10 @@ def test_a_crash_reads_where_the_goal_was_from_its_final_view(renders):
         labels.episode(np.zeros(len(actions), np.int64), actions, True, renders(goal, goal + 1.0),
                        DEFAULT_STEP_COST, GAMMA)
     assert labels.n_goals == 3 and labels.reference is not None
-    for object_roll, final_roll in ((70, 80), (70, 45), (12, 95), (133, 50), (88, 5), (101, 130)):
-        actions = np.array(path_to(final_roll))
-        read = labels.goal_roll_of_crash(actions, renders(final_roll, object_roll))
-        assert (read - round(object_roll / 5) * 5) % 180 == 0, (object_roll, final_roll, read)
+    for object_roll, end_roll in ((70, 80), (70, 45), (12, 95), (133, 50), (88, 5), (101, 130)):
+        actions = np.array(path_to(end_roll))
+        read = labels.goal_roll_of_crash(actions, renders(end_roll, object_roll))
+        assert (read - round(object_roll / 5) * 5) % 180 == 0, (object_roll, end_roll, read)
 
 
 def test_crashes_before_the_first_goal_wait_and_are_labelled_when_it_comes(renders):
@@ -132,6 +133,30 @@ def test_hindsight_checkpoint_continues_exactly():
     np.testing.assert_array_equal(restored.q, original.q)
     np.testing.assert_array_equal(restored.hindsight.label_sum, original.hindsight.label_sum)
     assert len(restored.hindsight.pending) == len(original.hindsight.pending)
+
+
+def halves(batch):
+    """A batch of one episode as two consecutive batches (the final view goes with the end)."""
+    n = len(batch) // 2
+    columns = ("episode_id", "step", "state", "action", "reward", "next_state", "terminated", "truncated",
+               "policy_version")
+    first = batch.model_copy(update={c: getattr(batch, c)[:n] for c in columns}
+                             | {"final_views": batch.final_views[:0]})
+    second = batch.model_copy(update={c: getattr(batch, c)[n:] for c in columns}
+                              | {"first_seq": batch.first_seq + n})
+    return first, second
+
+
+def test_hindsight_with_backward_q_learning_keeps_each_episode_whole():
+    """Both collect whole episodes: from one buffer, each episode once (they once shared it and
+    mixed their rows)."""
+    learner = TabularLearner(LearnerSettings(algo="hindsight", q_order="backward", seed=1))
+    for batch in stream_with_views():       # each episode over two batches
+        learner.apply(halves(batch)[0])
+        learner.apply(halves(batch)[1])
+    assert learner.counters.episodes_dropped == 0 and learner.counters.transitions_applied == 6 * 16
+    assert learner.hindsight.n_goals + len(learner.hindsight.pending) > 0
+    assert final_roll(np.array(path_to(40))) == 40.0 and final_roll(np.array([1])) == 355.0
 
 
 def test_final_views_that_do_not_fit_are_refused_and_change_nothing():

@@ -111,7 +111,7 @@ class TabularLearner:
         self.expected_seq: dict[str, tuple[str, int]] = {}  # actor -> (incarnation, next seq)
         self.palette: str | None = None      # what the first batch named (None: no batch yet)
         self.step_cost: float | None = None
-        self._episodes: dict[str, tuple[int, list]] = {}     # MC: actor -> (episode id, rows)
+        self._episodes: dict[str, tuple[int, list]] = {}     # actor -> (episode id, rows) of whole-episode rules
         self.changed = False
 
     # -- states ---------------------------------------------------------------------------
@@ -237,21 +237,23 @@ class TabularLearner:
         """One actor's consecutive transitions, through the configured rule (hindsight also
         needs ``steps``, each row's step in its episode, and ``final_views``, the terminated
         rows' final views)."""
-        ended = terminated | truncated
-        if self.hindsight is not None:
+        episodes = []    # the episodes this batch completed, as columns, for the rules that need them
+        if self.settings.algo == "mc" or self.settings.q_order == "backward" or self.hindsight is not None:
             steps = np.arange(len(states)) if steps is None else steps
             views = [None] * len(states) if final_views is None else final_views
-            rows = zip(states, actions, rewards, terminated, steps, views)
-            for episode in self._complete_episodes(actor, episode_ids, rows, ended):
-                self._label(episode)
+            rows = zip(states, actions, rewards, next_states, terminated, steps, views)
+            episodes = [list(zip(*e)) for e in self._complete_episodes(actor, episode_ids, rows,
+                                                                       terminated | truncated)]
+        if self.hindsight is not None:
+            for episode in episodes:
+                self._label(*episode)
         if self.settings.algo == "mc":
-            for episode in self._complete_episodes(actor, episode_ids, zip(states, actions, rewards), ended):
-                self._mc_update(episode)
+            for s, a, r, *_ in episodes:
+                self._mc_update(s, a, r)
             return
         if self.settings.q_order == "backward":
-            rows = zip(states, actions, rewards, next_states, terminated)
-            for episode in self._complete_episodes(actor, episode_ids, rows, ended):
-                self._q_learning(*(np.array(column)[::-1] for column in zip(*episode)))
+            for episode in episodes:
+                self._q_learning(*(np.array(column)[::-1] for column in episode[:5]))
         else:
             self._q_learning(states, actions, rewards, next_states, terminated)
         if self.model is not None:
@@ -281,17 +283,16 @@ class TabularLearner:
                 del self._episodes[actor]
         return done
 
-    def _mc_update(self, episode: list) -> None:
+    def _mc_update(self, states, actions, rewards) -> None:
         g, gamma, q, visits, alpha = 0.0, self.settings.gamma, self._q, self._visits, self.settings.mc_alpha
-        for s, a, r in reversed(episode):          # every visit
+        for s, a, r in reversed(list(zip(states, actions, rewards))):          # every visit
             g = r + gamma * g
             visits[s, a] += 1
             q[s, a] += (g - q[s, a]) * (alpha if alpha > 0 else 1.0 / visits[s, a])
 
-    def _label(self, episode: list) -> None:
+    def _label(self, states, actions, rewards, next_states, terminated, steps, views) -> None:
         """Hindsight: an episode seen whole from its first step that ended at the top labels
         its views (hindsight.py; a timeout, or one with rows missing, does not)."""
-        states, actions, rewards, terminated, steps, views = zip(*episode)
         if not (terminated[-1] and list(steps) == list(range(len(steps)))):
             return
         cost = self.step_cost or 0.0

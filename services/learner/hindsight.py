@@ -55,6 +55,11 @@ def poses(actions: np.ndarray) -> np.ndarray:
     return out
 
 
+def final_roll(actions: np.ndarray) -> float:
+    """The commanded gripper roll in deg after all of an episode's actions, from roll 0."""
+    return float(sum(ACTIONS_DEG[a][1] for a in np.asarray(actions).tolist()) % 360.0)
+
+
 def _turns(goal_roll: float, roll: float) -> int:
     """Roll steps between two rolls, the shorter way modulo a half turn."""
     d = (goal_roll - roll) % HALF_TURN
@@ -88,10 +93,8 @@ def episode_labels(actions: np.ndarray, step_cost: float, gamma: float,
                    goal_roll: float | None) -> np.ndarray:
     """Q* of every action at every view of an episode (rows: steps) whose goal was at
     ``goal_roll``; by default the roll it ended at (an episode that reached the goal)."""
-    pose = poses(actions)
-    if goal_roll is None:
-        goal_roll = (pose[-1][1] + ACTIONS_DEG[int(actions[-1])][1]) % 360.0
-    return np.stack([action_values(e, g, goal_roll, step_cost, gamma) for e, g in pose])
+    goal_roll = final_roll(actions) if goal_roll is None else goal_roll
+    return np.stack([action_values(e, g, goal_roll, step_cost, gamma) for e, g in poses(actions)])
 
 
 GOAL_VIEW_BINS = 36          # the goal check's angle bins: what an actor's final views hold
@@ -156,11 +159,10 @@ class HindsightLabels:
         """Where the goal was for a crash ending in ``view`` (None before any goal view)."""
         if self.reference is None:
             return None
-        final_roll = (poses(actions)[-1][1] + ACTIONS_DEG[int(actions[-1])][1]) % 360.0
         mean = self.reference / self.n_goals
         turned = rotation_deg(view, mean, _n_colors(view.shape[0]), GOAL_VIEW_BINS)   # ~ final - goal
         k = int(round(turned / ROLL_STEP_DEG)) or (1 if turned >= 0 else -1)   # a crash: not this roll
-        return (final_roll - ROLL_STEP_DEG * k) % 360.0
+        return (final_roll(actions) - ROLL_STEP_DEG * k) % 360.0
 
     def episode(self, states, actions, goal: bool, view: np.ndarray | None, step_cost: float,
                 gamma: float) -> None:
