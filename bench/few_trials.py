@@ -39,12 +39,11 @@ def meets(figures: dict) -> bool:
 
 def evaluate(env, learner, rolls: list[float], seed: int) -> dict:
     from services.evaluation.policy import GreedyPolicy, rollout
-    from services.evaluation.run_eval import summarise
+    from services.evaluation.run_eval import episode_seeds, summarise
     from services.learner import Trained
 
     policy = GreedyPolicy(Trained(learner.codebook, learner.q, {}))
-    seeds = [int(np.random.SeedSequence([seed, i]).generate_state(1)[0]) for i in range(len(rolls))]
-    ends = [rollout(env, policy, r, s) for r, s in zip(rolls, seeds)]
+    ends = [rollout(env, policy, r, s) for r, s in zip(rolls, episode_seeds(seed, len(rolls)))]
     figures = summarise(ends)
     figures["worst_rolls"] = [e["object_roll_deg"] for e in sorted(ends, key=lambda e: -e["error_deg"])[:5]]
     return figures
@@ -53,18 +52,13 @@ def evaluate(env, learner, rolls: list[float], seed: int) -> dict:
 def run_one(job: tuple) -> dict:
     algo, seed, total_steps, every, held_out, out = job
     from services.evaluation.run_eval import parse_rolls
-    from services.in_process import connect
+    from services.in_process import connected_actor
     from services.learner import checkpoint
     from services.learner.core import LearnerSettings, TabularLearner
-    from services.sim_actor.actor import Actor
-    from services.sim_actor.config import EPSILON_EPISODES_BY_ALGO, ActorConfig
     from services.sim_actor.env import AcchServoEnv
-    from services.sim_actor.task import default_step_cost
 
     learner = TabularLearner(LearnerSettings(algo=algo, seed=seed))
-    actor = Actor(ActorConfig(seed=seed, step_cost=default_step_cost(algo),
-                              epsilon_episodes=EPSILON_EPISODES_BY_ALGO[algo]), f"few-{algo}-{seed}")
-    connect(learner, actor)
+    actor = connected_actor(learner, f"few-{algo}-{seed}", seed)
     env = AcchServoEnv()
     rolls = parse_rolls(held_out)
     rng = np.random.default_rng(seed)

@@ -30,23 +30,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def run_one(job: tuple[str, int, int, int, int]) -> dict:
     algo, seed, total_steps, every, n_rolls, extra, actor_extra, out = job
-    from services.in_process import connect
+    from services.in_process import connected_actor
     from services.evaluation.policy import GreedyPolicy, rollout
     from services.evaluation.run_eval import by_turning
     from services.learner.core import LearnerSettings, TabularLearner
-    from services.sim_actor.actor import Actor
-    from services.sim_actor.config import EPSILON_EPISODES_BY_ALGO, ActorConfig
     from services.learner import Trained
     from services.sim_actor.env import AcchServoEnv
-    from services.sim_actor.task import default_step_cost
 
-    settings = LearnerSettings(algo=algo, seed=seed, **extra)
-    learner = TabularLearner(settings)
-    actor_settings = {"step_cost": default_step_cost(algo), "epsilon_episodes": EPSILON_EPISODES_BY_ALGO[algo],
-                      **actor_extra}
-    actor = Actor(ActorConfig(seed=seed, **actor_settings), f"curve-{algo}-{seed}")
+    learner = TabularLearner(LearnerSettings(algo=algo, seed=seed, **extra))
+    actor = connected_actor(learner, f"curve-{algo}-{seed}", seed, **actor_extra)
     replica = actor.replica
-    connect(learner, actor)
 
     eval_env = AcchServoEnv()
     # held out (never trained on: actors train on whole degrees), spread over 0..360 and over

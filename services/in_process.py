@@ -28,3 +28,17 @@ def connect(learner, actor) -> None:
                                       np.arange(table.shape[0]), -1, time.time(), table.shape[0] + 1):
             replica.table.offer(message)
     actor.publish = publish
+
+
+def connected_actor(learner, run_id: str, seed: int, **settings):
+    """An actor with what ``acch-servo train`` gives the learner's rule (its step cost and
+    exploration; ``settings`` override), connected to ``learner``."""
+    from services.sim_actor.actor import Actor
+    from services.sim_actor.config import EPSILON_EPISODES_BY_ALGO, ActorConfig
+    from services.sim_actor.task import default_step_cost
+
+    algo = learner.settings.algo
+    settings = {"step_cost": default_step_cost(algo), "epsilon_episodes": EPSILON_EPISODES_BY_ALGO[algo], **settings}
+    actor = Actor(ActorConfig(seed=seed, **settings), run_id)
+    connect(learner, actor)
+    return actor

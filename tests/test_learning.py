@@ -7,13 +7,10 @@ import numpy as np
 import pytest
 
 from services.evaluation.policy import GreedyPolicy, rollout
-from services.in_process import connect
+from services.in_process import connected_actor
 from services.learner import Trained
 from services.learner.core import LearnerSettings, TabularLearner
-from services.sim_actor.actor import Actor
-from services.sim_actor.config import EPSILON_EPISODES_BY_ALGO, ActorConfig
 from services.sim_actor.env import AcchServoEnv
-from services.sim_actor.task import default_step_cost
 
 STEPS = 10_000
 HELD_OUT = [15.0 * k + 0.5 + (k % 5) for k in range(24)]    # never trained on (actors take whole degrees)
@@ -24,10 +21,7 @@ def train_and_evaluate(seed: int, learner: TabularLearner | None = None, steps: 
                        every: bool = False):
     """Train on exactly ``steps`` env steps; the mean error on HELD_OUT (``every``: each one)."""
     learner = learner or TabularLearner(LearnerSettings(algo="dyna", seed=seed))
-    algo = learner.settings.algo
-    actor = Actor(ActorConfig(seed=seed, step_cost=default_step_cost(algo),
-                              epsilon_episodes=EPSILON_EPISODES_BY_ALGO[algo]), "learning-test")
-    connect(learner, actor)
+    actor = connected_actor(learner, "learning-test", seed)
     rng, episode = np.random.default_rng(seed), 0
     while actor.steps_done < steps:
         actor.episode(episode, float(rng.integers(360)), lambda: None, steps - actor.steps_done)

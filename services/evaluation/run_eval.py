@@ -77,9 +77,14 @@ def _episode(job: tuple[int, float, int]) -> dict:
     return {"index": index, **rollout(_worker["env"], _worker["policy"], roll, seed)}
 
 
+def episode_seeds(seed: int, n: int) -> list[int]:
+    """The noise seed of each of ``n`` evaluation episodes under ``--seed``."""
+    return [int(np.random.SeedSequence([seed, i]).generate_state(1)[0]) for i in range(n)]
+
+
 def evaluate(checkpoint_path: Path, rolls: list[float], workers: int, noise_deg: float, seed: int,
              progress=None, light=DEFAULT_LIGHT, color_constancy: str = DEFAULT_METHOD) -> list[dict]:
-    jobs = [(i, r, int(np.random.SeedSequence([seed, i]).generate_state(1)[0])) for i, r in enumerate(rolls)]
+    jobs = [(i, r, s) for i, (r, s) in enumerate(zip(rolls, episode_seeds(seed, len(rolls))))]
     results = []
     ctx = mp.get_context("spawn")   # GL contexts do not survive fork
     with ctx.Pool(workers, initializer=_init,
