@@ -41,7 +41,7 @@ class ActorConfig(BaseModel):
     step_cost: float = Field(DEFAULT_STEP_COST, ge=0, le=1, description="the task's cost per step, "
                              "subtracted from every reward (0: the paper's rewards)")
     light_randomize: str | None = Field(None, description="a random light each episode: each channel's "
-                                        "multiplier log-uniform in LOW..HIGH, at most RATIO between two "
+                                        "multiplier in LOW..HIGH, at most RATIO between two "
                                         "channels, LOW:HIGH:RATIO (e.g. 0.35:1.6:1.8; default: the scene's light)")
     snapshot_timeout_s: float = Field(5.0, gt=0)
 

@@ -89,9 +89,6 @@ class LightRandomizer:
         light = np.clip(np.exp(base + rng.uniform(-spread, spread, 3)), self.low, self.high)
         return tuple(float(v) for v in light)
 
-    def __str__(self) -> str:
-        return f"{self.low:g}:{self.high:g}:{self.ratio:g}"
-
 
 GL_BACKENDS = ("egl", "osmesa", "glfw")
 
