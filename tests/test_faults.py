@@ -102,9 +102,9 @@ def test_kill_actor_mid_episode(tmp_path, endpoint, observe):
             wait_for(mid_episode, 30, interval=0.0005, message="actor a mid-episode")
             a.kill()
             killed = time.time()
-            sent_a = obs.sent("a")
             wait_for(lambda: "a" not in obs.monitor.actors_alive, 5, interval=0.01, message="monitor drops a")
             detected = time.time() - killed
+            sent_a = obs.sent("a")    # now, not at the kill: a batch may still have been on its way
             # what a sent stays applied; its unfinished Monte-Carlo episode is dropped
             wait_for(lambda: obs.applied("a") == sent_a, 5, message="a's transitions applied")
             wait_for(lambda: obs.learner.episodes_dropped > dropped_before, 5, message="a's episode dropped")
