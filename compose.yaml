@@ -15,10 +15,12 @@ x-settings: &settings
   ACCH_RUN_ID: ${ACCH_RUN_ID:-compose}              # every zenoh key lives under acchservo/<run id>/
   ACCH_ROUTER: ${ACCH_ROUTER:-tcp/127.0.0.1:7447}   # where the learner, actors and monitor connect
   ACCH_ROUTER_LISTEN: ${ACCH_ROUTER_LISTEN:-tcp/127.0.0.1:7447}   # where the router listens
-  ACCH_ALGO: ${ACCH_ALGO:-dyna}                     # dyna | q | mc
+  ACCH_ALGO: ${ACCH_ALGO:-hindsight}                # hindsight | dyna | q | mc (services/recipes.py)
   ACCH_SEED: ${ACCH_SEED:-0}
   ACCH_NOISE_DEG: ${ACCH_NOISE_DEG:-0.5}            # joint noise sigma of the actors
   ACCH_STEP_COST: ${ACCH_STEP_COST:-0.03}           # the task's cost per step; 0 (the paper's rewards) for q and mc
+  ACCH_LIGHT_RANDOMIZE: ${ACCH_LIGHT_RANDOMIZE:-0.35:1.6:1.8}   # a random light each episode, LOW:HIGH:RATIO, or off
+  ACCH_EPSILON_EPISODES: ${ACCH_EPSILON_EPISODES:-50}   # episodes of falling exploration per replica: 200 dyna, 1000 q and mc
   ACCH_ACTOR_EPISODES: ${ACCH_ACTOR_EPISODES:-}     # episodes per actor replica; empty: until stopped
   ACCH_CHECKPOINT_EVERY: ${ACCH_CHECKPOINT_EVERY:-30}   # seconds between learner checkpoints
   ACCH_LEARNER_ARGS: ${ACCH_LEARNER_ARGS:-}         # extra learner flags, e.g. --alpha 0.3
@@ -60,7 +62,8 @@ services:
     command:
       - >-
         exec acch-servo actor --actor-index auto --seed "$$ACCH_SEED" --noise-deg "$$ACCH_NOISE_DEG"
-        --step-cost "$$ACCH_STEP_COST"
+        --step-cost "$$ACCH_STEP_COST" --light-randomize "$$ACCH_LIGHT_RANDOMIZE"
+        --epsilon-episodes "$$ACCH_EPSILON_EPISODES"
         $${ACCH_ACTOR_EPISODES:+--episodes "$$ACCH_ACTOR_EPISODES"}
         -e "$$ACCH_ROUTER" --run-id "$$ACCH_RUN_ID"
 

@@ -30,11 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-TARGETS = {"mean_error_deg": 2.0, "p95_error_deg": 5.0, "max_error_deg": 10.0}
-
-
-def meets(figures: dict) -> bool:
-    return all(figures[k] <= v for k, v in TARGETS.items()) and figures["reached_top_rate"] == 1.0
+from services.evaluation.targets import QUALITY as TARGETS, meets  # noqa: E402
 
 
 def evaluate(env, learner, rolls: list[float], seed: int) -> dict:

@@ -24,6 +24,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from services.evaluation import targets  # noqa: E402
 from services.evaluation.run_eval import evaluate_checkpoint  # noqa: E402
 
 LIGHTS = {
@@ -39,11 +40,10 @@ LIGHTS = {
     "warm and bright": (1.6, 1.2, 0.9),
     "cool and dim": (0.35, 0.45, 0.63),
 }
-TARGETS = {"mean_error_deg": 2.5, "p95_error_deg": 5.0, "max_error_deg": 10.0}
 
 
 def meets(report: dict) -> bool:
-    return all(report[k] <= v for k, v in TARGETS.items()) and report["reached_top_rate"] == 1.0
+    return targets.meets(report, targets.UNDER_LIGHT)
 
 
 def picture(path: Path) -> None:

@@ -13,8 +13,12 @@ from protocol.qtable import table_messages
 
 
 def connect(learner, actor) -> None:
-    """Make ``actor.publish`` feed ``learner`` directly and keep the actor's replica current."""
+    """Make ``actor.publish`` feed ``learner`` directly and keep the actor's replica current.
+
+    Batches end on counts, not on the actor's 50 ms clock (and each episode's end flushes), so
+    the learner plans at the same points every time: a seed gives the same Q-table, bit for bit."""
     replica, book = actor.replica, learner.codebook
+    actor.batches.flush_seconds = None
     replica.codebook.set_rule(book.metric, book.threshold, book.budget)
     replica.learner_incarnation = replica.table.incarnation = "in-process"
 
@@ -31,14 +35,17 @@ def connect(learner, actor) -> None:
 
 
 def connected_actor(learner, run_id: str, seed: int, **settings):
-    """An actor with what ``acch-servo train`` gives the learner's rule (its step cost and
-    exploration; ``settings`` override), connected to ``learner``."""
+    """An actor with what ``acch-servo train`` gives the learner's rule (its step cost,
+    exploration and training light; ``settings`` override), connected to ``learner``."""
     from services.sim_actor.actor import Actor
-    from services.sim_actor.config import EPSILON_EPISODES_BY_ALGO, ActorConfig
+    from services.recipes import RECIPES
+    from services.sim_actor.config import ActorConfig
     from services.sim_actor.task import default_step_cost
 
     algo = learner.settings.algo
-    settings = {"step_cost": default_step_cost(algo), "epsilon_episodes": EPSILON_EPISODES_BY_ALGO[algo], **settings}
+    recipe = RECIPES[algo]
+    settings = {"step_cost": default_step_cost(algo), "epsilon_episodes": recipe.epsilon_episodes,
+                "light_randomize": recipe.light_randomize, **settings}
     actor = Actor(ActorConfig(seed=seed, **settings), run_id)
     connect(learner, actor)
     return actor

@@ -26,13 +26,9 @@ from services.learner import checkpoint
 from services.learner.core import LearnerSettings
 from services.processes import port_open
 from services.session import DEFAULT_ROUTER, Inbox, Item, check_endpoint, open_session, session_args
-from services.sim_actor.config import EPSILON_EPISODES_BY_ALGO
+from services.recipes import DEFAULT_ALGO, RECIPES, light_setting
 from services.sim_actor.physics import LightRandomizer
 from services.sim_actor.task import default_step_cost
-
-# total episodes by learning rule: dyna about 7.5 minutes with 2 actors on 2 cores, q and mc
-# about 10 (README, reproduction table)
-DEFAULT_EPISODES = {"dyna": 5000, "q": 10000, "mc": 10000, "hindsight": 5000}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -40,18 +36,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_field_flag(parser, LearnerSettings, "algo")
     parser.add_argument("--step-cost", type=float, default=None,
                         help="the task's cost per step, subtracted from every reward the actors "
-                             "publish (default 0.03 for dyna, 0 for q and mc: the paper's rewards)")
+                             "publish (default 0.03 for hindsight and dyna, 0 for q and mc: the paper's rewards)")
     budget = parser.add_mutually_exclusive_group()
-    budget.add_argument("--episodes", type=int, default=None, help="total episodes over all actors (default "
-                        + ", ".join(f"{n} for {a}" for a, n in DEFAULT_EPISODES.items()) + ")")
+    budget.add_argument("--episodes", type=int, default=None, help="total episodes over all actors (default: "
+                        + ", ".join(f"{r.budget()} for {a}" for a, r in RECIPES.items()) + ")")
     budget.add_argument("--steps", type=int, default=None, help="total env steps over all actors (each "
                         "actor stops at its share, within an episode if need be): the trials a real arm "
                         "would make, e.g. --algo hindsight --steps 5000")
     budget.add_argument("--minutes", type=float, default=None, help="wall-clock budget")
-    parser.add_argument("--light-randomize", default=None, metavar="LOW:HIGH:RATIO",
+    parser.add_argument("--light-randomize", default=None, metavar="LOW:HIGH:RATIO|off",
                         help="train under a random light each episode (each channel's multiplier in "
-                             "LOW..HIGH, at most RATIO between channels, e.g. 0.35:1.6:1.8); default: the "
-                             "scene's light")
+                             "LOW..HIGH, at most RATIO between channels, e.g. 0.35:1.6:1.8), or off: the "
+                             "scene's light (default: " + ", ".join(
+                                 f"{r.light_randomize or 'off'} for {a}" for a, r in RECIPES.items()) + ")")
     parser.add_argument("--out", type=Path, default=None, help="run folder (default runs/<run-id>)")
     parser.add_argument("--run-id", default=None, help="default: train-<date>-<time>")
     parser.add_argument("-l", "--listen", metavar="ENDPOINT", default=DEFAULT_ROUTER,
@@ -114,6 +111,16 @@ def _budget(episodes, steps, minutes) -> str:
     return f"{episodes} episodes" if episodes else (f"{steps} env steps" if steps else f"{minutes:g} min")
 
 
+def _defaults_taken(args) -> list[str]:
+    """The settings this run took from its algo's recipe (services/recipes.py), not from a flag."""
+    taken = []
+    if args.episodes is None and args.steps is None and args.minutes is None:
+        taken.append("budget")
+    if args.light_randomize is None:
+        taken.append("light_randomize")
+    return taken
+
+
 def _split(total: int, parts: int) -> list[int]:
     return [total // parts + (1 if k < total % parts else 0) for k in range(parts)]
 
@@ -152,11 +159,13 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--steps must be >= 1, got {args.steps}")
     if args.minutes is not None and not (math.isfinite(args.minutes) and args.minutes > 0):
         raise UsageError(f"--minutes must be > 0, got {args.minutes}")
-    if args.light_randomize is not None:
+    recipe = RECIPES[args.algo]
+    light_randomize = light_setting(recipe.light_randomize if args.light_randomize is None else args.light_randomize)
+    if light_randomize is not None:
         try:
-            LightRandomizer.parse(args.light_randomize)
+            LightRandomizer.parse(light_randomize)
         except ValueError as exc:
-            raise UsageError(f"--light-randomize: {exc}") from None
+            raise UsageError(f"--light-randomize: {exc} (or off)") from None
     step_cost = default_step_cost(args.algo) if args.step_cost is None else args.step_cost
     if not (math.isfinite(step_cost) and 0 <= step_cost <= 1):
         raise UsageError(f"--step-cost must lie in 0..1, got {step_cost}")
@@ -179,22 +188,26 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"{out} already holds a trained checkpoint; give another --out or --run-id "
                          "(to continue it, run the learner with --resume)")
     session_flags = ["-e", endpoint, "--run-id", run_id]
-    episodes = args.episodes if args.episodes is not None else (
-        None if args.minutes or args.steps else DEFAULT_EPISODES[args.algo])
+    budget_given = args.episodes is not None or args.steps is not None or args.minutes is not None
+    episodes = args.episodes if budget_given else recipe.episodes
+    steps = args.steps if budget_given else recipe.steps
     shares = _split(episodes, args.actors) if episodes is not None else [None] * args.actors
     if any(s == 0 for s in (shares if episodes is not None else [])):
         raise UsageError(f"--episodes {episodes} gives some of the {args.actors} actors no episode")
-    step_shares = _split(args.steps, args.actors) if args.steps is not None else [None] * args.actors
+    step_shares = _split(steps, args.actors) if steps is not None else [None] * args.actors
     if any(s == 0 for s in step_shares):
-        raise UsageError(f"--steps {args.steps} gives some of the {args.actors} actors no step")
+        raise UsageError(f"--steps {steps} gives some of the {args.actors} actors no step")
     (out / "train.json").write_text(json.dumps({
         "run_id": run_id, "actors": args.actors, "algo": args.algo, "step_cost": step_cost, "episodes": episodes,
-        "steps": args.steps, "light_randomize": args.light_randomize, "epsilon_episodes": EPSILON_EPISODES_BY_ALGO[args.algo],
+        "steps": steps, "light_randomize": light_randomize, "epsilon_episodes": recipe.epsilon_episodes,
+        "from_recipe": _defaults_taken(args), "default_algo": DEFAULT_ALGO,
         "minutes": args.minutes, "seed": args.seed, "router": endpoint,
         "learner_args": args.learner_arg, "actor_args": args.actor_arg, "started": time.time()}, indent=2))
-    print(f"train: run {run_id}, {args.actors} actors, algo {args.algo}, "
-          f"budget {_budget(episodes, args.steps, args.minutes)}, router {endpoint}, "
-          f"out {out}", flush=True)
+    print(f"train: run {run_id}, {args.actors} actors, algo {args.algo}"
+          f"{' (the default: the best measured, bench/repeatability.py)' if args.algo == DEFAULT_ALGO else ''}, "
+          f"budget {_budget(episodes, steps, args.minutes)}, light "
+          f"{'randomised ' + light_randomize if light_randomize else 'the scene' + chr(39) + 's'}, "
+          f"router {endpoint}, out {out}", flush=True)
 
     services = Services(out)
     progress = Progress(episodes)
@@ -209,14 +222,14 @@ def run(args: argparse.Namespace) -> int:
         actor_names = []
         for k in range(args.actors):
             argv = ["actor", "--actor-index", str(k), "--actors", str(args.actors), "--seed", str(args.seed),
-                    "--step-cost", str(step_cost), "--epsilon-episodes", str(EPSILON_EPISODES_BY_ALGO[args.algo]),
+                    "--step-cost", str(step_cost), "--epsilon-episodes", str(recipe.epsilon_episodes),
                     *session_flags, *args.actor_arg]
             if shares[k] is not None:
                 argv += ["--episodes", str(shares[k])]
             if step_shares[k] is not None:
                 argv += ["--steps", str(step_shares[k])]
-            if args.light_randomize is not None:
-                argv += ["--light-randomize", args.light_randomize]
+            if light_randomize is not None:
+                argv += ["--light-randomize", light_randomize]
             services.start(f"actor-{k}", argv)
             actor_names.append(f"actor-{k}")
         status = _supervise(args, endpoint, run_id, services, actor_names, progress)

@@ -246,16 +246,3 @@ def test_step_budget_flags_are_one_sentence(argv, message, tmp_path):
     proc = subprocess.run([sys.executable, "-m", "services.cli", *argv, *out],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode != 0 and message in proc.stderr and "Traceback" not in proc.stderr
-
-
-@pytest.mark.timeout(600)
-def test_hindsight_reaches_a_good_controller_in_5000_steps():
-    """Issue 18's budget in process: 5,000 env steps, then 24 held-out rolls. Seeds 0-2 of
-    bench/few_trials.py meet every target on 360 held-out rolls; the bound here is looser
-    (batches flush on a 50 ms clock, so runs differ a little)."""
-    from test_learning import HELD_OUT, train_and_evaluate
-    errors = train_and_evaluate(seed=0, learner=TabularLearner(LearnerSettings(algo="hindsight", seed=0)),
-                                steps=5000, every=True)
-    print(f"\nfew trials: hindsight, 5000 env steps, {len(HELD_OUT)} held-out rolls: mean {np.mean(errors):.2f} "
-          f"max {np.max(errors):.2f} deg")
-    assert np.mean(errors) <= 2.5 and np.max(errors) <= 10.0

@@ -1,6 +1,8 @@
-"""Learning quality, a regression test that can fail: the default algorithm trained in process
-(the services' own code, no network) on a short budget, then its greedy controller on held-out
-object rolls. Today's code ends near 1.5 deg here (bound 10); a broken update rule does not
+"""Learning quality, a regression test that can fail: the default recipe (``acch-servo
+train``'s algo, exploration and training light, services/recipes.py) trained in process (the
+services' own code, no network) on a short budget, then its greedy controller on held-out object
+rolls. In process a seed gives the same Q-table every time (batches end on counts), so the
+figures below are this code's, not a lucky run's; a broken update rule misses them
 (test_a_broken_rule_fails: the reward's sign flipped in what is learned)."""
 
 import numpy as np
@@ -12,33 +14,48 @@ from services.learner import Trained
 from services.learner.core import LearnerSettings, TabularLearner
 from services.sim_actor.env import AcchServoEnv
 
-STEPS = 10_000
+STEPS = 5_000
 HELD_OUT = [15.0 * k + 0.5 + (k % 5) for k in range(24)]    # never trained on (actors take whole degrees)
-BOUND_DEG = 10.0
+MEAN_BOUND_DEG, MAX_BOUND_DEG = 2.5, 10.0
 
 
-def train_and_evaluate(seed: int, learner: TabularLearner | None = None, steps: int = STEPS,
-                       every: bool = False):
-    """Train on exactly ``steps`` env steps; the mean error on HELD_OUT (``every``: each one)."""
-    learner = learner or TabularLearner(LearnerSettings(algo="dyna", seed=seed))
+def train(seed: int, learner: TabularLearner | None = None, steps: int = STEPS) -> TabularLearner:
+    """The default rule (or ``learner``) in process on exactly ``steps`` env steps."""
+    learner = learner or TabularLearner(LearnerSettings(seed=seed))
     actor = connected_actor(learner, "learning-test", seed)
     rng, episode = np.random.default_rng(seed), 0
     while actor.steps_done < steps:
         actor.episode(episode, float(rng.integers(360)), lambda: None, steps - actor.steps_done)
         episode += 1
     actor.env.close()
+    return learner
+
+
+def held_out_errors(learner: TabularLearner) -> list[float]:
     env = AcchServoEnv()
     policy = GreedyPolicy(Trained(learner.codebook, learner.q, {}))
     errors = [rollout(env, policy, roll, 1000 + i)["error_deg"] for i, roll in enumerate(HELD_OUT)]
     env.close()
-    return errors if every else float(np.mean(errors))
+    return errors
 
 
-@pytest.mark.timeout(400)
-def test_the_default_algorithm_learns_to_grasp():
-    mean = train_and_evaluate(seed=0)
-    print(f"\nlearning: dyna, {STEPS} env steps in process, {len(HELD_OUT)} held-out rolls: mean grasp error {mean:.2f} deg")
-    assert mean <= BOUND_DEG
+@pytest.mark.timeout(600)
+def test_the_default_recipe_learns_to_grasp():
+    learner = train(seed=0)
+    errors = held_out_errors(learner)
+    print(f"\nlearning: {learner.settings.algo}, {STEPS} env steps in process, {len(HELD_OUT)} held-out rolls: "
+          f"mean {np.mean(errors):.2f} max {np.max(errors):.2f} deg")
+    assert learner.settings.algo == "hindsight"
+    assert np.mean(errors) <= MEAN_BOUND_DEG and np.max(errors) <= MAX_BOUND_DEG
+
+
+def test_in_process_training_is_bit_reproducible():
+    """The same seed twice: the same codebook and Q-table, bit for bit (different seeds differ)."""
+    a, b, c = train(seed=3, steps=800), train(seed=3, steps=800), train(seed=4, steps=800)
+    assert a.n_states == b.n_states and np.array_equal(a.codebook.acchs, b.codebook.acchs)
+    assert a.q.tobytes() == b.q.tobytes()
+    assert a.counters.transitions_applied == b.counters.transitions_applied == 800
+    assert a.n_states != c.n_states or a.q.tobytes() != c.q.tobytes()
 
 
 class SignFlipped(TabularLearner):
@@ -48,10 +65,10 @@ class SignFlipped(TabularLearner):
         super().learn(actor, episode_ids, states, actions, -rewards, next_states, terminated, truncated, *rest)
 
 
-@pytest.mark.timeout(400)
+@pytest.mark.timeout(600)
 def test_a_broken_rule_fails():
-    """The bound above is one a broken rule misses (so the regression test can fail); half the
-    budget is enough to show it."""
-    mean = train_and_evaluate(seed=0, learner=SignFlipped(LearnerSettings(algo="dyna", seed=0)), steps=STEPS // 2)
-    print(f"\nlearning: the reward's sign flipped in the update: mean grasp error {mean:.2f} deg")
-    assert mean > BOUND_DEG
+    """The bounds above are ones a broken rule misses (so the regression test can fail)."""
+    errors = held_out_errors(train(seed=0, learner=SignFlipped(LearnerSettings(seed=0))))
+    print(f"\nlearning: the reward's sign flipped in the update: mean {np.mean(errors):.2f} "
+          f"max {np.max(errors):.2f} deg")
+    assert np.mean(errors) > MEAN_BOUND_DEG or np.max(errors) > MAX_BOUND_DEG

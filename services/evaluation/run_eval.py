@@ -204,7 +204,9 @@ def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:3
 
 
 def summary_line(report: dict, out: Path) -> str:
-    """The paper-style result in one line."""
+    """The paper-style result in one line, and which quality targets it meets (targets.py)."""
+    from .targets import verdict
+
     return (f"eval: {len(report['per_roll'])} rolls, mean grasp error {report['mean_error_deg']:.2f} deg "
             f"(median {report['median_error_deg']:.2f}, p95 {report['p95_error_deg']:.2f}, "
             f"max {report['max_error_deg']:.2f}), mean error mod 360 {report['mean_error_360_deg']:.2f} deg, "
@@ -212,7 +214,7 @@ def summary_line(report: dict, out: Path) -> str:
             f"mean steps {report['mean_steps']:.1f}; by turning from the start "
             + ", ".join(f"{k} deg {v['mean_error_deg']:.2f}" for k, v in report["by_turning"].items()
                         if v["mean_error_deg"] is not None)
-            + f"; wrote {out / 'eval.json'}"
+            + f"; {verdict(report)}; wrote {out / 'eval.json'}"
             + (f" and {', '.join(str(f.name) for f in report['figures'])}" if report["figures"] else ""))
 
 

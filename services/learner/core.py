@@ -14,7 +14,7 @@ Monte Carlo (5.2.1), every visit, from complete episodes, ``_mc_update``:
     G_t = r_t + gamma * G_{t+1};  N(s,a) += 1;  Q(s,a) <- Q(s,a) + (G_t - Q(s,a)) / N(s,a)
     (or a constant step, ``mc_alpha`` > 0, instead of 1/N: the textbook's constant-alpha MC)
 
-Dyna-Q (ours, the default of ``acch-servo train``): the Q-learning update, plus a learned
+Dyna-Q (ours): the Q-learning update, plus a learned
 tabular model of every transition seen (``model.py``) whose expected backups are swept over all
 (s, a) before each broadcast (``plan``).
 
@@ -35,6 +35,7 @@ from protocol.messages import (MAX_ACTORS, MAX_SEQ_JUMP, N_ACTIONS, LearnerCount
                                TransitionBatch)
 from services.acch import DEFAULT_STATE_BUDGET, DEFAULT_STATE_METRIC, DEFAULT_STATE_THRESHOLD, Codebook
 from services.acch.codebook import METRICS
+from services.recipes import DEFAULT_ALGO
 
 from .hindsight import HindsightLabels
 from .model import TransitionModel
@@ -59,9 +60,9 @@ class LearnerSettings(BaseModel):
     """The learning rule's settings (written into every checkpoint)."""
     model_config = ConfigDict(extra="forbid")
     algo: Literal["dyna", "q", "mc", "hindsight"] = Field(
-        "dyna", description="dyna: Q-learning plus planning on a learned model; q: Q-learning, mc: Monte "
+        DEFAULT_ALGO, description="dyna: Q-learning plus planning on a learned model; q: Q-learning, mc: Monte "
         "Carlo (the paper's); hindsight: dyna plus every action's value at each view of an episode that "
-        "reached the goal, from the arm's own poses (few trials, hindsight.py)")
+        "reached the goal, from the arm's own poses (few trials, hindsight.py; the default)")
     alpha: float = Field(0.2, gt=0, le=1, description="Q-learning step size")
     q_order: Literal["online", "backward"] | None = Field(
         None, description="q: apply each transition's update as it arrives (online), or each episode's, "

@@ -8,11 +8,15 @@ import numpy as np
 
 from protocol.messages import MAX_FINAL_VIEWS, MAX_NEW_ACCHS, TransitionBatch
 
-FLUSH_SECONDS = 0.05
+FLUSH_SECONDS = 0.05   # a service's actor publishes within this of a batch's first row
 
 
 class BatchBuilder:
-    def __init__(self, run_id: str, actor_id: str, incarnation: str, palette: str, step_cost: float):
+    def __init__(self, run_id: str, actor_id: str, incarnation: str, palette: str, step_cost: float,
+                 flush_seconds: float | None = FLUSH_SECONDS):
+        """``flush_seconds`` None: batches end on counts alone (in process, so that a seed gives the
+        same batches, the same planning points and so the same Q-table every time)."""
+        self.flush_seconds = flush_seconds
         self.run_id, self.actor_id, self.incarnation = run_id, actor_id, incarnation
         self.palette, self.step_cost = palette, step_cost
         self.next_seq = 0
@@ -42,11 +46,12 @@ class BatchBuilder:
             self.final_views.append(final_view)
 
     def due(self, batch_size: int) -> bool:
-        """Time to publish: enough rows, 50 ms since the first, or as many new ACCHs as a batch
-        may carry less the two that one more step can bring."""
+        """Time to publish: enough rows, ``flush_seconds`` since the first, or as many new ACCHs as
+        a batch may carry less the two that one more step can bring."""
         return bool(self.rows) and (len(self.rows) >= batch_size or len(self.new_acchs) >= MAX_NEW_ACCHS - 2
                                     or len(self.final_views) >= MAX_FINAL_VIEWS
-                                    or time.monotonic() - self.first_time >= FLUSH_SECONDS)
+                                    or (self.flush_seconds is not None
+                                        and time.monotonic() - self.first_time >= self.flush_seconds))
 
     def take(self) -> TransitionBatch | None:
         if not self.rows:

@@ -10,14 +10,14 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from protocol import keys
 from services.config import add_field_flag, picked
 from services.errors import from_validation
+from services.recipes import DEFAULT_ALGO, EPSILON_EPISODES_BY_ALGO, light_setting
 from services.session import add_session_arguments
 
 from .physics import LightRandomizer
 from .task import DEFAULT_JOINT_NOISE_DEG, DEFAULT_STEP_COST
 
-# Exploration by learning rule: the one-step rules need more of it than Dyna-Q, whose model
-# plans over what it has seen (README, reproduction table). train passes it to every actor.
-EPSILON_EPISODES_BY_ALGO = {"dyna": 200, "q": 1000, "mc": 1000, "hindsight": 50}
+# Exploration by learning rule (services/recipes.py): the one-step rules need more of it than
+# the planning ones. train passes it to every actor; an actor alone takes the default rule's.
 
 FLAGS = ("episodes", "steps", "light_randomize", "seed", "epsilon_start", "epsilon_end", "epsilon_episodes", "batch_size",
          "joint_noise_deg", "step_cost")
@@ -34,7 +34,8 @@ class ActorConfig(BaseModel):
     seed: int = Field(0, ge=0, lt=2**63, description="seed of the episodes and the exploration")
     epsilon_start: float = Field(1.0, ge=0, le=1, description="exploration at the first episode")
     epsilon_end: float = Field(0.05, ge=0, le=1, description="exploration after --epsilon-episodes")
-    epsilon_episodes: int = Field(200, ge=1, description="episodes over which epsilon falls linearly")
+    epsilon_episodes: int = Field(EPSILON_EPISODES_BY_ALGO[DEFAULT_ALGO], ge=1,
+                                  description="episodes over which epsilon falls linearly")
     batch_size: int = Field(64, ge=1, le=4096, description="transitions per message (flushed within 50 ms anyway)")
     joint_noise_deg: float = Field(DEFAULT_JOINT_NOISE_DEG, ge=0, le=10, allow_inf_nan=False,
                                    description="joint noise sigma, deg")
@@ -42,7 +43,7 @@ class ActorConfig(BaseModel):
                              "subtracted from every reward (0: the paper's rewards)")
     light_randomize: str | None = Field(None, description="a random light each episode: each channel's "
                                         "multiplier in LOW..HIGH, at most RATIO between two "
-                                        "channels, LOW:HIGH:RATIO (e.g. 0.35:1.6:1.8; default: the scene's light)")
+                                        "channels, LOW:HIGH:RATIO (e.g. 0.35:1.6:1.8), or off (default: the scene's light)")
     snapshot_timeout_s: float = Field(5.0, gt=0)
 
     @model_validator(mode="after")
@@ -55,6 +56,7 @@ class ActorConfig(BaseModel):
     @field_validator("light_randomize")
     @classmethod
     def _light_range(cls, value: str | None) -> str | None:
+        value = light_setting(value)
         if value is not None:
             LightRandomizer.parse(value)
         return value

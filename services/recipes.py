@@ -1,0 +1,50 @@
+"""What each learning rule is trained with by default: one table for ``acch-servo train``, the
+learner's and the actors' own defaults and compose.
+
+``DEFAULT_ALGO`` is the rule the project has measured to be its best on every target at once
+(quality on the 360 rolls and on held-out rolls, robustness to light, few trials, training
+time; docs and ``bench/repeatability.py``): hindsight, 20,000 env steps under a random light
+each episode. The others keep the budgets and exploration they were measured with.
+
+No imports from the services: every service may read this table.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+ALGOS = ("hindsight", "dyna", "q", "mc")
+DEFAULT_ALGO = "hindsight"
+TRAINING_LIGHTS = "0.35:1.6:1.8"     # LOW:HIGH:RATIO of --light-randomize
+LIGHT_OFF = ("off", "none")          # what turns --light-randomize off
+
+
+@dataclass(frozen=True)
+class Recipe:
+    epsilon_episodes: int               # each actor's epsilon falls from 1 to 0.05 over these episodes
+    episodes: int | None = None         # train's budget: episodes over all actors, or
+    steps: int | None = None            # env steps over all actors
+    light_randomize: str | None = None  # LOW:HIGH:RATIO, or None: the scene's light
+
+    def budget(self) -> str:
+        return f"{self.steps} env steps" if self.steps else f"{self.episodes} episodes"
+
+
+RECIPES = {
+    # few trials and every light: run-to-run figures in bench/repeatability.py
+    "hindsight": Recipe(epsilon_episodes=50, steps=20_000, light_randomize=TRAINING_LIGHTS),
+    # dyna about 7.5 minutes with 2 actors on 2 cores, q and mc about 10
+    "dyna": Recipe(epsilon_episodes=200, episodes=5000),
+    "q": Recipe(epsilon_episodes=1000, episodes=10_000),
+    "mc": Recipe(epsilon_episodes=1000, episodes=10_000),
+}
+assert set(RECIPES) == set(ALGOS)
+
+EPSILON_EPISODES_BY_ALGO = {algo: recipe.epsilon_episodes for algo, recipe in RECIPES.items()}
+
+
+def light_setting(text: str | None) -> str | None:
+    """A --light-randomize value as given: None for off/none (any case), else the text."""
+    if text is None or text.strip().lower() in LIGHT_OFF:
+        return None
+    return text.strip()
