@@ -228,17 +228,43 @@ def test_render_command_writes_png(tmp_path):
 
 
 def test_greedy_controller_rules():
-    from services.sim_actor.actions import MAX_TURNS_IN_PLACE, greedy_action, must_rise, turns_after
+    from services.sim_actor.actions import MAX_TURNS_IN_PLACE, InPlace, greedy_action, must_rise
+
+    def after(*actions):
+        in_place = InPlace()
+        for action in actions:
+            in_place = in_place.after(action)
+        return in_place
 
     q = [1.0, 0.9, 0.1, 0.0, 0.2]
-    assert greedy_action(q) == 0                        # turning back and forth is allowed
-    assert greedy_action(q, MAX_TURNS_IN_PLACE) == 4     # enough turning in place: rise
-    assert greedy_action(q, 0, rise=True) == 4           # the steps left are needed for rising
+    assert greedy_action(q) == 0
+    assert greedy_action(q, after(*[0] * MAX_TURNS_IN_PLACE)) == 4   # enough turning in place: rise
+    assert greedy_action(q, rise=True) == 4              # the steps left are needed for rising
     assert must_rise(82, 100, 0.0) and not must_rise(81, 100, 0.0) and must_rise(99, 100, 85.0)
-    turns = 0
-    for action in (0, 0, 3, 1):
-        turns = turns_after(turns, action)
-    assert turns == 1
+    assert after(0, 0, 3, 1) == InPlace(1, -1, False)    # a rise starts a new count
+    # turning back once is allowed (an overshoot's correction), a second time is not
+    assert greedy_action(q, after(0, 0)) == 0 and greedy_action([0.9, 1.0, 0, 0, 0], after(0, 0)) == 1
+    assert after(0, 1).turned_back and greedy_action(q, after(0, 1)) == 4   # not back to +5 again: rise
+    assert greedy_action([1.0, 0.5, 0.1, 0.0, 0.2], after(1, 0)) == 0      # on in the corrected way
+    assert greedy_action([0.1, 1.0, 0.1, 0.3, 0.2], after(1, 0)) == 3      # never -5 again: the best rise
+    assert after(0, 1, 2) == InPlace()                   # each elevation may correct once
+
+
+def test_the_greedy_controller_visits_no_pose_three_times():
+    """Whatever the Q-values say, at one elevation no commanded roll is visited a third time."""
+    from services.sim_actor.actions import ACTIONS_DEG, InPlace, greedy_action
+
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        q_by_roll = {}
+        in_place, elevation, roll, visits = InPlace(), 0.0, 0.0, {(0.0, 0.0): 1}
+        for _ in range(60):
+            q = q_by_roll.setdefault((elevation, roll), rng.normal(size=5))   # one view per pose
+            action = greedy_action(q, in_place)
+            in_place = in_place.after(action)
+            elevation, roll = elevation + ACTIONS_DEG[action][0], roll + ACTIONS_DEG[action][1]
+            visits[(elevation, roll)] = visits.get((elevation, roll), 0) + 1
+            assert visits[(elevation, roll)] <= 2
 
 
 VECTOR_ROLLOUT = """

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from services.learner import Trained, load_trained
-from services.sim_actor.actions import greedy_action, must_rise, turns_after
+from services.sim_actor.actions import InPlace, greedy_action, must_rise
 
 
 class GreedyPolicy:
@@ -24,9 +24,9 @@ class GreedyPolicy:
         """The closest stored ACCH, however far (the paper's rule for acting)."""
         return self.codebook.match(acch)[0]
 
-    def action(self, acch: np.ndarray, turns_in_place: int = 0, rise: bool = False) -> int:
+    def action(self, acch: np.ndarray, in_place: InPlace = InPlace(), rise: bool = False) -> int:
         """argmax Q of the nearest state over the allowed actions (actions.greedy_action)."""
-        return greedy_action(self.q[self.state(acch)], turns_in_place, rise)
+        return greedy_action(self.q[self.state(acch)], in_place, rise)
 
     def q_values(self, acch: np.ndarray) -> np.ndarray:
         return self.q[self.state(acch)]
@@ -35,11 +35,11 @@ class GreedyPolicy:
 def rollout(env, policy: GreedyPolicy, roll: float, seed: int) -> dict:
     """One greedy episode from elevation 0, roll 0; its end as a dict (eval.json's rows)."""
     obs, info = env.reset(seed=seed, options={"object_roll_deg": roll})
-    steps, turns = 0, 0
+    steps, in_place = 0, InPlace()
     while True:
         rise = must_rise(steps, env.max_steps, info["commanded_elevation_deg"])
-        action = policy.action(obs, turns, rise)
-        turns = turns_after(turns, action)
+        action = policy.action(obs, in_place, rise)
+        in_place = in_place.after(action)
         obs, _, terminated, truncated, info = env.step(action)
         steps += 1
         if terminated or truncated:

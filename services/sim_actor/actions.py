@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -31,27 +32,54 @@ def must_rise(steps_taken: int, max_steps: int, elevation_deg: float, goal_eleva
     return max_steps - steps_taken <= rises_needed
 
 
-def greedy_action(q_values: np.ndarray, turns_in_place: int = 0, rise: bool = False) -> int:
+@dataclass(frozen=True)
+class InPlace:
+    """The arm's own turns in place since its last rise (its joint state's recent history): how
+    many, the last one's direction (+1, -1; 0 for none) and whether they turned back already."""
+    turns: int = 0
+    last: int = 0
+    turned_back: bool = False
+
+    def after(self, action: int) -> "InPlace":
+        direction = TURN_DIRECTION.get(int(action), 0)
+        if direction == 0:
+            return InPlace()        # a rise: a new elevation, a new count
+        back = self.last != 0 and direction != self.last
+        return InPlace(self.turns + 1, direction, self.turned_back or back)
+
+    def turns_back_again(self, action: int) -> bool:
+        """True when ``action`` would turn back a second time at this elevation."""
+        return self.turned_back and TURN_DIRECTION.get(int(action), 0) == -self.last
+
+
+TURN_DIRECTION = {0: +1, 1: -1}    # the actions that turn in place, and which way
+
+
+def greedy_action(q_values: np.ndarray, in_place: InPlace = InPlace(), rise: bool = False) -> int:
     """argmax Q over the actions the greedy controller allows.
 
-    Two rules, both about turning in place (actions 0 and 1):
+    Three rules, all about turning in place (actions 0 and 1), from the arm's own poses:
 
     * at most ``MAX_TURNS_IN_PLACE`` (8, 40 deg) in a row, then rise. A tabular learner over
       aliased views believes that turning again draws a fresh view, so "turn until a confident
       view shows up" looks worth any number of steps; it is not (the views follow the pose);
+    * turning back is allowed once at each elevation (how an overshoot near the top is
+      corrected); wanting to turn back a second time means two views disagree about which way
+      the goal lies (view A says +5, the view after it says -5): the controller rises there
+      instead. Without this rule it went back and forth between the two poses until the count
+      above ran out (one controller did 8 turns at each of elevations 75, 80 and 85 before it
+      rose), and where it then rose was the parity of the count; forbidding only the second
+      turn back (so that it turned on the other way) sent it away from the goal (mean 14.1 deg
+      against 1.8 on the 360 rolls). With it no pose is visited more than twice: the
+      controller cannot loop;
     * none when ``rise`` (``must_rise``: the steps left are all needed for the rises left), so
       every episode reaches elevation 90 within the step limit.
-
-    Turning straight back is allowed: it is how an overshoot near the top is corrected. (A
-    third rule that forbade it, against dithering between two aliased states, made the tail
-    of the errors: at elevation 85 a controller one step past the goal roll could only turn on,
-    8 times, and rose 40-45 deg off; 37 of 360 rolls in run d8.)    """
+    """
     q = np.array(q_values, dtype=np.float64)
-    if rise or turns_in_place >= MAX_TURNS_IN_PLACE:
+    if rise or in_place.turns >= MAX_TURNS_IN_PLACE:
         q[0] = q[1] = -np.inf
-    return int(np.argmax(q))
-
-
-def turns_after(turns_in_place: int, action: int) -> int:
-    """The count of in-place turns in a row after taking ``action``."""
-    return turns_in_place + 1 if int(action) in (0, 1) else 0
+    action = int(np.argmax(q))
+    if in_place.turns_back_again(action):
+        q[0] = q[1] = -np.inf
+        action = int(np.argmax(q))
+    return action

@@ -26,7 +26,7 @@ from services.acch import Codebook
 from services.lifecycle import stop_on_signals
 from services.session import Inbox, open_session, put, query_payloads, zenoh_encoding
 
-from .actions import greedy_action, must_rise, turns_after
+from .actions import InPlace, greedy_action, must_rise
 from .batches import BatchBuilder
 from .config import ActorConfig, add_arguments, config_from_args  # noqa: F401 (the CLI's entry points)
 from .physics import LightRandomizer
@@ -61,13 +61,13 @@ class Actor:
         Codebook.compile_search(self.replica.codebook.n_bins)   # now, not in the first step
 
     # -- the loop -------------------------------------------------------------------------
-    def choose(self, state: int, epsilon: float, turns_in_place: int = 0, rise: bool = False) -> int:
+    def choose(self, state: int, epsilon: float, in_place: InPlace = InPlace(), rise: bool = False) -> int:
         """Epsilon-greedy on the Q-values of ``state`` (for a new state: of its nearest one);
         the greedy choice follows the controller's rules (actions.greedy_action)."""
         q = self.replica.q_values(state)
         if q is None or self.rng.random() < epsilon:
             return int(self.rng.integers(N_ACTIONS))
-        return greedy_action(q, turns_in_place, rise)
+        return greedy_action(q, in_place, rise)
 
     def flush(self) -> None:
         batch = self.batches.take()
@@ -88,15 +88,15 @@ class Actor:
         looked_up_at = replica.codebook.size   # the codebook size that lookup searched
         total, t0, steps = 0.0, time.perf_counter(), 0
         terminated = truncated = False
-        turns = 0
+        in_place = InPlace()
         while not (terminated or truncated) and not self.stop_requested and \
                 (step_limit is None or steps < step_limit):
             poll()
             if state < 0 and replica.codebook.size > looked_up_at:
                 state, nearest = replica.state_id(obs)    # the learner added states meanwhile
             rise = must_rise(steps, env.max_steps, info["commanded_elevation_deg"])
-            action = self.choose(state if state >= 0 else nearest, epsilon, turns, rise)
-            turns = turns_after(turns, action)
+            action = self.choose(state if state >= 0 else nearest, epsilon, in_place, rise)
+            in_place = in_place.after(action)
             version = replica.version
             next_obs, reward, terminated, truncated, info = env.step(action)
             next_state, next_nearest = replica.state_id(next_obs)
