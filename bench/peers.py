@@ -7,8 +7,8 @@
 Each (method, budget) trains in its own process (one core, ``torch.set_num_threads(1)``) with
 SB3's default hyperparameters and its ``MlpPolicy`` on the ACCH observation (2100 bins), in the
 Gymnasium environment as it is (the scene's light, the env's own rewards, step cost 0.03, a
-random object roll each episode), for exactly BUDGET env steps: the project's default trains on
-20,000, so the budgets are 1x, 10x and 30x that. Then the greedy policy (``deterministic=True``,
+random object roll each episode), for BUDGET env steps (PPO rounds up to whole rollouts of
+2,048): the project's default trains on 20,000, so the budgets are 1x, 10x and 30x that. Then the greedy policy (``deterministic=True``,
 none of the project controller's rules) over the same rolls and noise seeds as ``acch-servo eval
 --rolls ROLLS --seed SEED``. One line per method and budget: steps, wall time, mean / p95 / max
 grasp error, % at the top; OUT/peers.json holds them all.
@@ -61,12 +61,12 @@ def run_one(job: tuple) -> dict:
     ends = [rollout(eval_env, policy, r, s) for r, s in zip(rolls, episode_seeds(seed, len(rolls)))]
     env.close()
     eval_env.close()
-    return {"method": method, "steps": budget, "train_s": train_s, "rolls": rolls_spec, "seed": seed,
+    return {"method": method, "steps": budget, "steps_taken": int(model.num_timesteps), "train_s": train_s, "rolls": rolls_spec, "seed": seed,
             **{k: v for k, v in summarise(ends).items() if k != "by_turning"}}
 
 
 def line(row: dict) -> str:
-    return (f"{row['method']} {row['steps']} steps: train {row['train_s']:.0f} s, mean {row['mean_error_deg']:.2f} "
+    return (f"{row['method']} {row['steps']} steps ({row['steps_taken']} taken): train {row['train_s']:.0f} s, mean {row['mean_error_deg']:.2f} "
             f"/ p95 {row['p95_error_deg']:.2f} / max {row['max_error_deg']:.2f} deg, at the top "
             f"{row['reached_top_rate']:.0%}, goal {row['success_rate']:.0%}")
 

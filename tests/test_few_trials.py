@@ -2,6 +2,7 @@
 final view (real renders), the protocol's final views, the step budget, and a short training
 in process that must reach a good controller in 5,000 env steps."""
 
+import json
 import subprocess
 import sys
 
@@ -232,6 +233,34 @@ def test_train_stops_at_its_step_budget_exactly(tmp_path):
     meta = load_trained(out / "checkpoint.msgpack").meta
     assert meta["counters"]["transitions_applied"] == 150
     assert meta["settings"]["algo"] == "hindsight"
+    first = proc.stdout.splitlines()[0]
+    assert "algo hindsight (the default" in first and "light randomised 0.35:1.6:1.8" in first
+    settings = json.loads((out / "train.json").read_text())
+    assert settings["light_randomize"] == "0.35:1.6:1.8" and settings["from_recipe"] == ["light_randomize"]
+    assert "light randomised 0.35:1.6:1.8" in (out / "logs" / "actor-0.log").read_text()
+
+
+def test_light_randomize_off_trains_under_the_scene_light(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "train", "--steps", "60", "--light-randomize", "OFF",
+                           "--no-eval", "--out", str(out), "-l", f"tcp/127.0.0.1:{free_port()}",
+                           "--run-id", "t-off"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "light the scene's" in proc.stdout.splitlines()[0]
+    assert json.loads((out / "train.json").read_text())["light_randomize"] is None
+    assert "light fixed" in (out / "logs" / "actor-0.log").read_text()
+
+
+def test_the_recipes_name_the_default():
+    """The default algo is the learner's, the actors' exploration is its recipe's, and every
+    other algo keeps what it was measured with."""
+    from services.recipes import DEFAULT_ALGO, RECIPES
+    from services.sim_actor.config import ActorConfig
+    assert DEFAULT_ALGO == LearnerSettings().algo == "hindsight"
+    assert ActorConfig().epsilon_episodes == RECIPES["hindsight"].epsilon_episodes == 50
+    assert RECIPES["hindsight"].steps == 20000 and RECIPES["hindsight"].light_randomize == "0.35:1.6:1.8"
+    assert RECIPES["dyna"].episodes == 5000 and RECIPES["dyna"].light_randomize is None
+    assert ActorConfig(light_randomize="off").light_randomize is None
 
 
 @pytest.mark.parametrize("argv,message", [
@@ -240,6 +269,8 @@ def test_train_stops_at_its_step_budget_exactly(tmp_path):
     (["train", "--light-randomize", "0.01:1:1.5"], "--light-randomize: the light range needs"),
     (["actor", "--light-randomize", "2:1:1", "--run-id", "x"], "--light-randomize"),
     (["train", "--steps", "100", "--episodes", "5"], "not allowed with argument"),
+    (["train", "--light-randomize", "sometimes"], "--light-randomize: the light range must be LOW:HIGH:RATIO"),
+    (["actor", "--camera-randomize", "always", "--run-id", "x"], "--camera-randomize"),
 ])
 def test_step_budget_flags_are_one_sentence(argv, message, tmp_path):
     out = ["--out", str(tmp_path / "r")] if argv[0] == "train" else []
