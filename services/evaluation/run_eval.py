@@ -21,6 +21,10 @@ import numpy as np
 from services.errors import UsageError
 from services.events import EventLog
 from services.acch.constancy import DEFAULT_METHOD, METHODS
+from services.sim_actor.camera import IDEAL as IDEAL_CAMERA
+from services.sim_actor.camera import CameraSettings, check_placement, describe
+from services.sim_actor.camera import add_arguments as camera_flags
+from services.sim_actor.camera import from_args as camera_from_args
 from services.sim_actor.physics import DEFAULT_LIGHT, parse_light
 from services.sim_actor.task import DEFAULT_JOINT_NOISE_DEG
 
@@ -59,15 +63,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"how the camera corrects the light's colour (default {DEFAULT_METHOD}; "
                              "services/acch/constancy.py)")
     parser.add_argument("--no-figures", action="store_true", help="write eval.json only")
+    camera_flags(parser)
 
 
-def _init(checkpoint_path: str, noise_deg: float, light, color_constancy: str) -> None:
+def _init(checkpoint_path: str, noise_deg: float, light, color_constancy: str, camera: dict, placement) -> None:
     from services.sim_actor.env import AcchServoEnv
 
     from .policy import GreedyPolicy
 
     _worker["policy"] = GreedyPolicy.load(Path(checkpoint_path))
-    _worker["env"] = AcchServoEnv(joint_noise_deg=noise_deg, light=light, color_constancy=color_constancy)
+    _worker["env"] = AcchServoEnv(joint_noise_deg=noise_deg, light=light, color_constancy=color_constancy,
+                                  camera=camera, placement_offset_mm=placement)
 
 
 def _episode(job: tuple[int, float, int]) -> dict:
@@ -83,12 +89,14 @@ def episode_seeds(seed: int, n: int) -> list[int]:
 
 
 def evaluate(checkpoint_path: Path, rolls: list[float], workers: int, noise_deg: float, seed: int,
-             progress=None, light=DEFAULT_LIGHT, color_constancy: str = DEFAULT_METHOD) -> list[dict]:
+             progress=None, light=DEFAULT_LIGHT, color_constancy: str = DEFAULT_METHOD,
+             camera: CameraSettings = IDEAL_CAMERA, placement=(0.0, 0.0)) -> list[dict]:
     jobs = [(i, r, s) for i, (r, s) in enumerate(zip(rolls, episode_seeds(seed, len(rolls))))]
     results = []
     ctx = mp.get_context("spawn")   # GL contexts do not survive fork
     with ctx.Pool(workers, initializer=_init,
-                  initargs=(str(checkpoint_path), noise_deg, tuple(light), color_constancy)) as pool:
+                  initargs=(str(checkpoint_path), noise_deg, tuple(light), color_constancy,
+                            camera.model_dump(), tuple(placement))) as pool:
         for result in pool.imap_unordered(_episode, jobs, chunksize=4):
             results.append(result)
             if progress:
@@ -137,7 +145,8 @@ def check_palette(policy, env) -> None:
 
 def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:360:1", workers: int = 2,
                         noise_deg: float = DEFAULT_JOINT_NOISE_DEG, seed: int = 0, figures: bool = True,
-                        light=DEFAULT_LIGHT, color_constancy: str = DEFAULT_METHOD) -> dict:
+                        light=DEFAULT_LIGHT, color_constancy: str = DEFAULT_METHOD,
+                        camera: CameraSettings = IDEAL_CAMERA, placement=(0.0, 0.0)) -> dict:
     """The whole evaluation (``acch-servo eval``, and the end of ``acch-servo train``): the greedy
     controller over the rolls, ``OUT/eval.json`` and the figures; returns the report."""
     from services.learner import CheckpointError
@@ -151,6 +160,7 @@ def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:3
     if not (math.isfinite(noise_deg) and noise_deg >= 0):
         raise UsageError(f"--noise-deg must be a number >= 0, got {noise_deg}")
     light = parse_light(light) if isinstance(light, str) else parse_light(",".join(map(str, light)))
+    placement = check_placement(placement)
     if color_constancy not in METHODS:
         raise UsageError(f"--color-constancy must be one of {', '.join(METHODS)}, got {color_constancy!r}")
     try:
@@ -174,13 +184,15 @@ def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:3
             rate = done / max(time.time() - started, 1e-9)
             print(f"\reval [{bar:<{width}}] {done}/{total} rolls, {rate:.1f}/s", end="" if tty else "\n",
                   file=sys.stderr, flush=True)
-    results = evaluate(checkpoint_path, rolls, workers, noise_deg, seed, progress, light, color_constancy)
+    results = evaluate(checkpoint_path, rolls, workers, noise_deg, seed, progress, light, color_constancy,
+                       camera, placement)
     if tty:
         print(file=sys.stderr)
     report = {**summarise(results),
               "config": {"rolls": rolls_spec, "workers": workers, "noise_deg": noise_deg,
                          "seed": seed, "max_steps": env.max_steps, "palette": env.palette.digest,
-                         "light": list(light), "color_constancy": color_constancy},
+                         "light": list(light), "color_constancy": color_constancy,
+                         "camera": camera.changed(), "placement_offset_mm": list(placement)},
               "checkpoint": {"path": str(checkpoint_path), "version": policy.meta.get("version"),
                              "n_states": int(len(policy.q)), "settings": policy.meta.get("settings"),
                              "counters": policy.meta.get("counters"), "palette": policy.trained.palette,
@@ -207,7 +219,9 @@ def summary_line(report: dict, out: Path) -> str:
     """The paper-style result in one line, and which quality targets it meets (targets.py)."""
     from .targets import verdict
 
-    return (f"eval: {len(report['per_roll'])} rolls, mean grasp error {report['mean_error_deg']:.2f} deg "
+    config = report["config"]
+    cell = describe(CameraSettings(**config.get("camera", {})), config.get("placement_offset_mm", (0.0, 0.0)))
+    return (f"eval: {len(report['per_roll'])} rolls{'' if cell == 'ideal' else ' (' + cell + ')'}, mean grasp error {report['mean_error_deg']:.2f} deg "
             f"(median {report['median_error_deg']:.2f}, p95 {report['p95_error_deg']:.2f}, "
             f"max {report['max_error_deg']:.2f}), mean error mod 360 {report['mean_error_360_deg']:.2f} deg, "
             f"success {report['success_rate']:.0%}, reached the top {report['reached_top_rate']:.0%}, "
@@ -219,7 +233,8 @@ def summary_line(report: dict, out: Path) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    camera, placement = camera_from_args(args)
     report = evaluate_checkpoint(args.checkpoint, args.out, args.rolls, args.workers, args.noise_deg, args.seed,
-                                 not args.no_figures, args.light, args.color_constancy)
+                                 not args.no_figures, args.light, args.color_constancy, camera, placement)
     print(summary_line(report, args.out))
     return 0

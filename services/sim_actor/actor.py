@@ -29,6 +29,7 @@ from services.session import Inbox, open_session, put, query_payloads, zenoh_enc
 from .actions import InPlace, greedy_action, must_rise
 from .batches import BatchBuilder
 from .config import ActorConfig, add_arguments, config_from_args  # noqa: F401 (the CLI's entry points)
+from .camera import CameraRandomizer
 from .physics import LightRandomizer
 from .replica import Replica
 from .shard import Shard
@@ -56,6 +57,7 @@ class Actor:
         self.episodes_done = 0
         self.steps_done = 0       # env steps taken (the --steps budget counts them)
         self.lights = LightRandomizer.parse(config.light_randomize) if config.light_randomize else None
+        self.cameras = CameraRandomizer.parse(config.camera_randomize) if config.camera_randomize else None
         self.stop_requested = False
         self.publish = None   # set by run(): callable(batch bytes)
         Codebook.compile_search(self.replica.codebook.n_bins)   # now, not in the first step
@@ -83,6 +85,10 @@ class Actor:
         epsilon = self.config.epsilon(episode_id)
         if self.lights is not None:
             env.set_light(self.lights.sample(self.rng))
+        if self.cameras is not None:
+            camera, placement = self.cameras.sample(self.rng)
+            env.set_camera(camera)
+            env.set_placement(placement)
         obs, info = env.reset(seed=int(self.rng.integers(2**31)), options={"object_roll_deg": object_roll})
         state, nearest = replica.state_id(obs)
         looked_up_at = replica.codebook.size   # the codebook size that lookup searched
@@ -261,6 +267,8 @@ def run(args: argparse.Namespace) -> int:
             rolls = actor.shard.rolls()
             share = f"{len(rolls)} object rolls ({rolls[0]}, {rolls[1] if len(rolls) > 1 else ''}...)"
         print(f"actor {config.actor_id}: run {args.run_id}, {share}, step cost {config.step_cost:g}, "
+              f"light {'randomised ' + config.light_randomize if config.light_randomize else 'fixed'}, camera "
+              f"{'randomised ' + config.camera_randomize if config.camera_randomize else 'ideal'}, "
               f"publishing {keys.transitions(args.run_id, config.actor_id)}", flush=True)
         actor.run(session)
     print(f"actor {config.actor_id}: stopped after {actor.episodes_done} episodes, "

@@ -13,13 +13,14 @@ from services.errors import from_validation
 from services.recipes import DEFAULT_ALGO, EPSILON_EPISODES_BY_ALGO, light_setting
 from services.session import add_session_arguments
 
+from .camera import CameraRandomizer
 from .physics import LightRandomizer
 from .task import DEFAULT_JOINT_NOISE_DEG, DEFAULT_STEP_COST
 
 # Exploration by learning rule (services/recipes.py): the one-step rules need more of it than
 # the planning ones. train passes it to every actor; an actor alone takes the default rule's.
 
-FLAGS = ("episodes", "steps", "light_randomize", "seed", "epsilon_start", "epsilon_end", "epsilon_episodes", "batch_size",
+FLAGS = ("episodes", "steps", "light_randomize", "camera_randomize", "seed", "epsilon_start", "epsilon_end", "epsilon_episodes", "batch_size",
          "joint_noise_deg", "step_cost")
 
 
@@ -44,6 +45,10 @@ class ActorConfig(BaseModel):
     light_randomize: str | None = Field(None, description="a random light each episode: each channel's "
                                         "multiplier in LOW..HIGH, at most RATIO between two "
                                         "channels, LOW:HIGH:RATIO (e.g. 0.35:1.6:1.8), or off (default: the scene's light)")
+    camera_randomize: str | None = Field(None, description="a random camera and placement each episode: "
+                                         "real (sensor noise, blur, JPEG, tone, white balance, vignetting, "
+                                         "mount and placement up to a real cell's levels, camera.py), or off "
+                                         "(default: the ideal camera)")
     snapshot_timeout_s: float = Field(5.0, gt=0)
 
     @model_validator(mode="after")
@@ -59,6 +64,14 @@ class ActorConfig(BaseModel):
         value = light_setting(value)
         if value is not None:
             LightRandomizer.parse(value)
+        return value
+
+    @field_validator("camera_randomize")
+    @classmethod
+    def _camera_range(cls, value: str | None) -> str | None:
+        value = light_setting(value)
+        if value is not None:
+            CameraRandomizer.parse(value)
         return value
 
     def epsilon(self, episode: int) -> float:

@@ -42,6 +42,9 @@ from services.acch import (DEFAULT_RADIUS, acch, acch_length, cross_color_part, 
                            distance, rotation_deg)
 
 from .actions import ACTIONS_DEG, N_ACTIONS
+from .camera import IDEAL as IDEAL_CAMERA
+from .camera import CameraSettings
+from .camera import apply as camera_image
 from .palette_cache import install_constancy_table, scene_palette
 from .physics import DEFAULT_CAMERA_DISTANCE_M, DEFAULT_LIGHT, KatanaPhysics
 from .task import (DEFAULT_GOAL_TOLERANCE_DEG, DEFAULT_JOINT_NOISE_DEG, DEFAULT_MAX_STEPS,  # noqa: F401
@@ -59,7 +62,8 @@ class AcchServoEnv(gym.Env):
                  rewards: Rewards | None = None,
                  camera_distance_m: float = DEFAULT_CAMERA_DISTANCE_M,
                  n_colors: int = 20, n_angle_bins: int = 10, radius: float = DEFAULT_RADIUS,
-                 light=DEFAULT_LIGHT, color_constancy: str = DEFAULT_CONSTANCY):
+                 light=DEFAULT_LIGHT, color_constancy: str = DEFAULT_CONSTANCY,
+                 camera: CameraSettings | dict | None = None, placement_offset_mm=(0.0, 0.0)):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if not (math.isfinite(joint_noise_deg) and joint_noise_deg >= 0):
@@ -82,6 +86,8 @@ class AcchServoEnv(gym.Env):
         self._gains: np.ndarray | None = None   # this episode's colour correction so far
         self._goal_features: dict[float, np.ndarray] = {}
         self.set_light(light)
+        self.set_camera(camera)
+        self.set_placement(placement_offset_mm)
         n_bins = acch_length(n_colors, n_angle_bins)
         self.observation_space = gym.spaces.Box(0.0, 1.0, shape=(n_bins,), dtype=np.float32)
         self.action_space = gym.spaces.Discrete(N_ACTIONS)
@@ -99,6 +105,19 @@ class AcchServoEnv(gym.Env):
         self.physics.set_light(light)
         self.light = self.physics.light
         self._goal_features.clear()
+
+    def set_camera(self, camera: CameraSettings | dict | None = None) -> None:
+        """The camera's image effects and mount (``camera.py``; None: the ideal camera);
+        ValueError for anything out of range."""
+        if isinstance(camera, dict):
+            camera = CameraSettings(**camera)
+        self.camera = camera or IDEAL_CAMERA
+        self.physics.set_mount(self.camera.mount_tilt_deg, self.camera.mount_offset_mm)
+
+    def set_placement(self, offset_mm=(0.0, 0.0)) -> None:
+        """Stand the pack ``offset_mm`` (x, y, mm) off its nominal place; the arm still aims at
+        the nominal centre."""
+        self.physics.set_placement(offset_mm)
 
     def labels(self, rgb: np.ndarray, gains: np.ndarray | None = None) -> np.ndarray:
         """Palette labels of an image after colour constancy (``gains``: a correction already
@@ -129,21 +148,28 @@ class AcchServoEnv(gym.Env):
 
     def _move(self) -> np.ndarray:
         self.physics.move_to(self.elevation_deg, self.roll_deg, self.joint_noise_deg, self.np_random)
-        self._image = self.physics.render()
+        self._image = camera_image(self.physics.render(), self.camera, self.np_random)
         # the light stays through an episode: its first image gets the full search, later ones
         # refine the correction from there
         self._gains = self.constancy.estimate(self._image, self._gains)
         return self.observe(self._image, self._gains)
 
     def goal_image(self, object_roll_deg: float) -> np.ndarray:
-        """The goal view: noise-free, elevation 90, gripper roll = object roll.
+        """The goal view: the reference a cell records once, with the ideal camera on its
+        mount and the pack at its nominal place; noise-free, elevation 90, gripper roll =
+        object roll.
 
-        Leaves the arm where it was (the joints are restored afterwards)."""
-        joints = self.physics.joints()
-        self.physics.set_object_roll(object_roll_deg)
-        self.physics.set_joints(self.physics.inverse_kinematics(GOAL_ELEVATION_DEG, object_roll_deg))
-        image = self.physics.render()
-        self.physics.set_joints(joints)
+        Leaves the arm, the mount and the placement as they were."""
+        physics = self.physics
+        joints, mount, placement = physics.joints(), physics.mount, physics.placement_offset_mm
+        physics.set_mount(0.0, 0.0)
+        physics.set_placement((0.0, 0.0))
+        physics.set_object_roll(object_roll_deg)
+        physics.set_joints(physics.inverse_kinematics(GOAL_ELEVATION_DEG, object_roll_deg))
+        image = physics.render()
+        physics.set_mount(*mount)
+        physics.set_placement(placement)
+        physics.set_joints(joints)
         return image
 
     def _goal_of(self, object_roll_deg: float) -> np.ndarray:

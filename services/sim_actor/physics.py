@@ -194,7 +194,15 @@ class KatanaPhysics:
         self.upper_arm_m = float(body("forearm").pos[0])
         self.forearm_m = float(body("wrist").pos[0])
         self.wrist_to_camera_m = float(body("gripper").pos[0] + self.model.cam_pos[self._cam_id][0])
-        self.pack_centre = self.data.geom("pack").xpos.copy()
+        self.pack_centre = self.data.geom("pack").xpos.copy()      # nominal: where the IK aims
+        self._gripper_id = self.model.body("gripper").id
+        self._turntable_id = self.model.body("turntable").id
+        self._turntable_nominal = self.model.body_pos[self._turntable_id].copy()
+        self._cam_nominal = (self.model.cam_pos[self._cam_id].copy(), self.model.cam_quat[self._cam_id].copy())
+        self._cam_rot_nominal = np.zeros(9)
+        mujoco.mju_quat2Mat(self._cam_rot_nominal, self._cam_nominal[1])
+        self.placement_offset_mm = (0.0, 0.0)
+        self.mount = (0.0, 0.0)        # (tilt deg, offset mm) of the camera in the gripper
         self.camera_distance_m = float(camera_distance_m)
         self.pan_nominal_rad = math.atan2(self.pack_centre[1] - self.shoulder[1],
                                           self.pack_centre[0] - self.shoulder[0])
@@ -260,17 +268,48 @@ class KatanaPhysics:
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)  # camera poses are not part of mj_kinematics
 
+    # -- the cell as it really stands --------------------------------------------------
+    def set_placement(self, offset_mm=(0.0, 0.0)) -> None:
+        """Put the pack (and the turntable's centre with it) ``offset_mm`` (x, y on the table, mm)
+        off its nominal place; the kinematics still aim at the nominal centre."""
+        dx, dy = (float(v) for v in offset_mm)
+        if not (math.isfinite(dx) and math.isfinite(dy) and math.hypot(dx, dy) <= 100.0):
+            raise ValueError(f"the placement offset must be x,y in mm within 100 mm, got {offset_mm}")
+        self.model.body_pos[self._turntable_id] = self._turntable_nominal + np.array([dx, dy, 0.0]) / 1000.0
+        self.placement_offset_mm = (dx, dy)
+        self._forward()
+
+    def set_mount(self, tilt_deg: float = 0.0, offset_mm: float = 0.0) -> None:
+        """Mount the camera ``tilt_deg`` off the gripper's axis (turned about the image's
+        horizontal axis) and ``offset_mm`` beside it (along the image's vertical axis)."""
+        if not (math.isfinite(tilt_deg) and math.isfinite(offset_mm) and abs(tilt_deg) <= 10
+                and abs(offset_mm) <= 20):
+            raise ValueError(f"the camera mount must be tilted at most 10 deg and offset at most 20 mm, "
+                             f"got {tilt_deg} deg, {offset_mm} mm")
+        pos, quat = self._cam_nominal
+        half = math.radians(tilt_deg) / 2
+        turn = np.array([math.cos(half), math.sin(half), 0.0, 0.0])     # about the camera's own x
+        new_quat = np.zeros(4)
+        mujoco.mju_mulQuat(new_quat, quat, turn)
+        self.model.cam_quat[self._cam_id] = new_quat
+        self.model.cam_pos[self._cam_id] = pos + self._cam_rot_nominal.reshape(3, 3)[:, 1] * offset_mm / 1000.0
+        self.mount = (float(tilt_deg), float(offset_mm))
+        self._forward()
+
     def achieved_pose(self) -> AchievedPose:
-        """Forward kinematics: elevation, roll and off-axis error of the camera as it stands."""
-        pos = self.data.cam_xpos[self._cam_id]
-        xmat = self.data.cam_xmat[self._cam_id].reshape(3, 3)  # columns: camera x, y, z in world
+        """Forward kinematics: elevation, roll and off-axis error of the gripper's nominal camera
+        frame as it stands (the gripper's pose; a mount error does not change it), against the
+        pack where it really stands."""
+        body_pos, body_rot = self.data.xpos[self._gripper_id], self.data.xmat[self._gripper_id].reshape(3, 3)
+        pos = body_pos + body_rot @ self._cam_nominal[0]
+        xmat = body_rot @ self._cam_rot_nominal.reshape(3, 3)  # columns: camera x, y, z in world
         cam_x, back = xmat[:, 0], xmat[:, 2]  # back: from the pack towards the camera
         elevation = math.degrees(math.atan2(back[2], math.hypot(back[0], back[1])))
         ref = np.array([math.sin(self.pan_nominal_rad), -math.cos(self.pan_nominal_rad), 0.0])
         ref = ref - ref.dot(back) * back
         ref /= np.linalg.norm(ref)
         roll = math.degrees(math.atan2(np.cross(ref, cam_x).dot(back), ref.dot(cam_x))) % 360.0
-        to_pack = self.pack_centre - pos
+        to_pack = self.data.geom("pack").xpos - pos
         along = to_pack.dot(-back)
         off_axis = float(np.linalg.norm(to_pack + along * back))
         return AchievedPose(elevation, roll, off_axis, float(np.linalg.norm(to_pack)))
