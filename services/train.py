@@ -27,6 +27,9 @@ from services.learner.core import LearnerSettings
 from services.processes import port_open
 from services.session import DEFAULT_ROUTER, Inbox, Item, check_endpoint, open_session, session_args
 from services.recipes import DEFAULT_ALGO, RECIPES, light_setting
+from services.sim_actor.camera import CameraRandomizer, describe, to_flags
+from services.sim_actor.camera import add_arguments as camera_flags
+from services.sim_actor.camera import from_args as camera_from_args
 from services.sim_actor.physics import LightRandomizer
 from services.sim_actor.task import default_step_cost
 
@@ -49,6 +52,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "LOW..HIGH, at most RATIO between channels, e.g. 0.35:1.6:1.8), or off: the "
                              "scene's light (default: " + ", ".join(
                                  f"{r.light_randomize or 'off'} for {a}" for a, r in RECIPES.items()) + ")")
+    parser.add_argument("--camera-randomize", default=None, metavar="real|off",
+                        help="train under a random camera and placement each episode (real: sensor noise, "
+                             "blur, JPEG, tone, white balance, vignetting, mount and placement up to a real "
+                             "cell's levels, services/sim_actor/camera.py), or off (default off)")
+    camera_flags(parser)
     parser.add_argument("--out", type=Path, default=None, help="run folder (default runs/<run-id>)")
     parser.add_argument("--run-id", default=None, help="default: train-<date>-<time>")
     parser.add_argument("-l", "--listen", metavar="ENDPOINT", default=DEFAULT_ROUTER,
@@ -166,6 +174,13 @@ def run(args: argparse.Namespace) -> int:
             LightRandomizer.parse(light_randomize)
         except ValueError as exc:
             raise UsageError(f"--light-randomize: {exc} (or off)") from None
+    camera_randomize = light_setting(args.camera_randomize)
+    if camera_randomize is not None:
+        try:
+            CameraRandomizer.parse(camera_randomize)
+        except ValueError as exc:
+            raise UsageError(f"--camera-randomize: {exc}") from None
+    camera, placement = camera_from_args(args)
     step_cost = default_step_cost(args.algo) if args.step_cost is None else args.step_cost
     if not (math.isfinite(step_cost) and 0 <= step_cost <= 1):
         raise UsageError(f"--step-cost must lie in 0..1, got {step_cost}")
@@ -201,12 +216,14 @@ def run(args: argparse.Namespace) -> int:
         "run_id": run_id, "actors": args.actors, "algo": args.algo, "step_cost": step_cost, "episodes": episodes,
         "steps": steps, "light_randomize": light_randomize, "epsilon_episodes": recipe.epsilon_episodes,
         "from_recipe": _defaults_taken(args), "default_algo": DEFAULT_ALGO,
+        "camera_randomize": camera_randomize, "camera": camera.changed(), "placement_offset_mm": list(placement),
         "minutes": args.minutes, "seed": args.seed, "router": endpoint,
         "learner_args": args.learner_arg, "actor_args": args.actor_arg, "started": time.time()}, indent=2))
     print(f"train: run {run_id}, {args.actors} actors, algo {args.algo}"
           f"{' (the default: the best measured, bench/repeatability.py)' if args.algo == DEFAULT_ALGO else ''}, "
           f"budget {_budget(episodes, steps, args.minutes)}, light "
-          f"{'randomised ' + light_randomize if light_randomize else 'the scene' + chr(39) + 's'}, "
+          f"{'randomised ' + light_randomize if light_randomize else 'the scene' + chr(39) + 's'}, camera "
+          f"{'randomised ' + camera_randomize if camera_randomize else describe(camera, placement)}, "
           f"router {endpoint}, out {out}", flush=True)
 
     services = Services(out)
@@ -230,6 +247,9 @@ def run(args: argparse.Namespace) -> int:
                 argv += ["--steps", str(step_shares[k])]
             if light_randomize is not None:
                 argv += ["--light-randomize", light_randomize]
+            if camera_randomize is not None:
+                argv += ["--camera-randomize", camera_randomize]
+            argv += to_flags(camera, placement)
             services.start(f"actor-{k}", argv)
             actor_names.append(f"actor-{k}")
         status = _supervise(args, endpoint, run_id, services, actor_names, progress)

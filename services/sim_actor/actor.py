@@ -29,7 +29,7 @@ from services.session import Inbox, open_session, put, query_payloads, zenoh_enc
 from .actions import InPlace, greedy_action, must_rise
 from .batches import BatchBuilder
 from .config import ActorConfig, add_arguments, config_from_args  # noqa: F401 (the CLI's entry points)
-from .camera import CameraRandomizer
+from .camera import CameraRandomizer, describe
 from .physics import LightRandomizer
 from .replica import Replica
 from .shard import Shard
@@ -46,7 +46,8 @@ class Actor:
         self.config = config
         self.run_id = run_id
         self.env = env or AcchServoEnv(joint_noise_deg=config.joint_noise_deg,
-                                       rewards=Rewards(step_cost=config.step_cost))
+                                       rewards=Rewards(step_cost=config.step_cost), camera=config.camera,
+                                       placement_offset_mm=config.placement_offset_mm)
         self.shard = Shard(config.actor_id, config.actor_index, config.n_actors)
         stream = config.actor_index if config.actor_index is not None else zlib.crc32(config.actor_id.encode())
         self.rng = np.random.default_rng([config.seed, stream])
@@ -268,7 +269,7 @@ def run(args: argparse.Namespace) -> int:
             share = f"{len(rolls)} object rolls ({rolls[0]}, {rolls[1] if len(rolls) > 1 else ''}...)"
         print(f"actor {config.actor_id}: run {args.run_id}, {share}, step cost {config.step_cost:g}, "
               f"light {'randomised ' + config.light_randomize if config.light_randomize else 'fixed'}, camera "
-              f"{'randomised ' + config.camera_randomize if config.camera_randomize else 'ideal'}, "
+              f"{'randomised ' + config.camera_randomize if config.camera_randomize else describe(config.camera, config.placement_offset_mm)}, "
               f"publishing {keys.transitions(args.run_id, config.actor_id)}", flush=True)
         actor.run(session)
     print(f"actor {config.actor_id}: stopped after {actor.episodes_done} episodes, "

@@ -244,3 +244,14 @@ class CameraRandomizer:
             r, a = lv["placement_mm"] * math.sqrt(rng.random()), rng.uniform(0, 2 * math.pi)
             placement = (float(r * math.cos(a)), float(r * math.sin(a)))
         return CameraSettings(**fields), placement
+
+
+def to_flags(camera: CameraSettings, placement=(0.0, 0.0)) -> list[str]:
+    """The flags that give an actor ``camera`` and ``placement`` (what train passes on)."""
+    out = []
+    for name, value in camera.changed().items():
+        flag = _PAIR_FIELDS.get(name, (None, "--" + name.replace("_", "-")))[1]
+        out += [flag, ",".join(f"{v:g}" for v in value) if isinstance(value, tuple) else f"{value:g}"]
+    if tuple(placement) != (0.0, 0.0):
+        out += ["--placement-offset-mm", f"{placement[0]:g},{placement[1]:g}"]
+    return out

@@ -13,7 +13,10 @@ from services.errors import from_validation
 from services.recipes import DEFAULT_ALGO, EPSILON_EPISODES_BY_ALGO, light_setting
 from services.session import add_session_arguments
 
-from .camera import CameraRandomizer
+from .camera import IDEAL as IDEAL_CAMERA
+from .camera import CameraRandomizer, CameraSettings
+from .camera import add_arguments as camera_flags
+from .camera import from_args as camera_from_args
 from .physics import LightRandomizer
 from .task import DEFAULT_JOINT_NOISE_DEG, DEFAULT_STEP_COST
 
@@ -49,6 +52,8 @@ class ActorConfig(BaseModel):
                                          "real (sensor noise, blur, JPEG, tone, white balance, vignetting, "
                                          "mount and placement up to a real cell's levels, camera.py), or off "
                                          "(default: the ideal camera)")
+    camera: CameraSettings = Field(IDEAL_CAMERA, description="the camera's image effects and mount (camera.py)")
+    placement_offset_mm: tuple[float, float] = Field((0.0, 0.0), description="the pack off its nominal place, mm")
     snapshot_timeout_s: float = Field(5.0, gt=0)
 
     @model_validator(mode="after")
@@ -98,6 +103,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     for name in FLAGS:
         flag = {"joint_noise_deg": "--noise-deg"}.get(name)
         add_field_flag(parser, ActorConfig, name, flag)
+    camera_flags(parser)
     add_session_arguments(parser)
 
 
@@ -107,6 +113,7 @@ def config_from_args(args: argparse.Namespace) -> ActorConfig:
         fields["actor_id"] = args.actor_id
     else:
         fields["actor_id"] = str(args.actor_index) if args.actor_index is not None else f"a{uuid.uuid4().hex[:8]}"
+    fields["camera"], fields["placement_offset_mm"] = camera_from_args(args)
     try:
         return ActorConfig(**fields)
     except ValidationError as exc:

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import gymnasium as gym
 import numpy as np
 
@@ -63,7 +64,8 @@ class AcchServoEnv(gym.Env):
                  camera_distance_m: float = DEFAULT_CAMERA_DISTANCE_M,
                  n_colors: int = 20, n_angle_bins: int = 10, radius: float = DEFAULT_RADIUS,
                  light=DEFAULT_LIGHT, color_constancy: str = DEFAULT_CONSTANCY,
-                 camera: CameraSettings | dict | None = None, placement_offset_mm=(0.0, 0.0)):
+                 camera: CameraSettings | dict | None = None, placement_offset_mm=(0.0, 0.0),
+                 smoothing_px: float = 0.0):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if not (math.isfinite(joint_noise_deg) and joint_noise_deg >= 0):
@@ -72,6 +74,9 @@ class AcchServoEnv(gym.Env):
             raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
         if not (math.isfinite(goal_tolerance_deg) and 0 < goal_tolerance_deg <= 90):
             raise ValueError(f"goal_tolerance_deg must be a number of degrees in (0, 90], got {goal_tolerance_deg!r}")
+        if not (math.isfinite(smoothing_px) and 0 <= smoothing_px <= 5):
+            raise ValueError(f"smoothing_px must be a Gaussian sigma in 0..5 px, got {smoothing_px!r}")
+        self.smoothing_px = float(smoothing_px)
         self.render_mode = render_mode
         self.joint_noise_deg = float(joint_noise_deg)
         self.max_steps = int(max_steps)
@@ -124,6 +129,8 @@ class AcchServoEnv(gym.Env):
         estimated; otherwise estimated from this image alone)."""
         if gains is None:
             gains = self.constancy.estimate(rgb)
+        if self.smoothing_px:
+            rgb = cv2.GaussianBlur(rgb, (0, 0), self.smoothing_px, borderType=cv2.BORDER_REFLECT)
         return self.palette.labels(self.constancy.correct(rgb, gains))
 
     def observe(self, rgb: np.ndarray, gains: np.ndarray | None = None) -> np.ndarray:

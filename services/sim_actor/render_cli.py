@@ -8,6 +8,8 @@ from pathlib import Path
 
 from services.errors import UsageError
 
+from .camera import add_arguments as camera_flags
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--object-roll", type=float, default=0.0, metavar="DEG",
@@ -19,11 +21,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="multipliers of the scene light's red, green, blue (default 1,1,1; "
                              "e.g. 1.1,0.85,0.6 for a warm cast)")
     parser.add_argument("--out", type=Path, default=Path("view.png"), help="PNG to write (default view.png)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the camera's noise (default 0)")
+    camera_flags(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     import cv2
+    import numpy as np
 
+    from .camera import apply, describe, from_args
     from .physics import KatanaPhysics, parse_light
 
     for name in ("object_roll", "elevation", "roll"):
@@ -34,16 +40,20 @@ def run(args: argparse.Namespace) -> int:
     if not args.out.parent.is_dir():
         raise UsageError(f"folder {args.out.parent} does not exist")
     light = parse_light(args.light)
+    camera, placement = from_args(args)
     physics = KatanaPhysics()
     try:
         physics.set_light(light)
+        physics.set_mount(camera.mount_tilt_deg, camera.mount_offset_mm)
+        physics.set_placement(placement)
         physics.set_object_roll(args.object_roll)
         physics.set_joints(physics.inverse_kinematics(args.elevation, args.roll))
-        rgb = physics.render()
+        rgb = apply(physics.render(), camera, np.random.default_rng(args.seed))
     finally:
         physics.close()
     if not cv2.imwrite(str(args.out), rgb[..., ::-1]):
         raise UsageError(f"could not write {args.out}")
     print(f"wrote {args.out} ({rgb.shape[1]}x{rgb.shape[0]}): object roll {args.object_roll:g}, "
-          f"elevation {args.elevation:g}, roll {args.roll:g} deg, light {','.join(f'{v:g}' for v in light)}")
+          f"elevation {args.elevation:g}, roll {args.roll:g} deg, light {','.join(f'{v:g}' for v in light)}, "
+          f"camera {describe(camera, placement)}")
     return 0

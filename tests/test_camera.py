@@ -1,0 +1,157 @@
+"""The camera model (services/sim_actor/camera.py), the mount and the placement: each effect
+seeded and reproducible, with the statistics it claims, and every flag's one-sentence error."""
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import ROOT
+from services.sim_actor.camera import CameraRandomizer, CameraSettings, apply, to_flags
+
+GREY = np.full((200, 200, 3), 128, np.uint8)
+
+
+def test_the_ideal_camera_is_the_render_itself():
+    rng = np.random.default_rng(0)
+    assert apply(GREY, CameraSettings(), rng) is GREY
+    assert CameraSettings().is_ideal and not CameraSettings(read_noise=1).is_ideal
+
+
+def test_noise_is_seeded_and_reproducible():
+    camera = CameraSettings(read_noise=6, shot_noise_e=2000, motion_blur_px=4)
+    a = apply(GREY, camera, np.random.default_rng(5))
+    assert np.array_equal(a, apply(GREY, camera, np.random.default_rng(5)))
+    assert not np.array_equal(a, apply(GREY, camera, np.random.default_rng(6)))
+
+
+@pytest.mark.parametrize("sigma", [2.0, 4.0, 10.0])
+def test_read_noise_has_its_sigma(sigma):
+    out = apply(GREY, CameraSettings(read_noise=sigma), np.random.default_rng(1)).astype(float)
+    assert out.std() == pytest.approx(math.sqrt(sigma ** 2 + 1 / 12), rel=0.03)   # + rounding to 8 bits
+    assert abs(out.mean() - 128) < 0.1
+
+
+def test_shot_noise_grows_with_the_signal():
+    """Poisson: variance = mean electrons, so sigma (in 1/255) = 255 sqrt(level / full well)."""
+    for level in (64, 192):
+        image = np.full((200, 200, 3), level, np.uint8)
+        out = apply(image, CameraSettings(shot_noise_e=1000), np.random.default_rng(2)).astype(float)
+        assert out.std() == pytest.approx(255 * math.sqrt(level / 255 / 1000), rel=0.05)
+
+
+def test_defocus_blur_has_its_sigma():
+    """A step edge blurred: its derivative is the Gaussian, whose spread is the sigma."""
+    image = np.zeros((61, 61, 3), np.uint8)
+    image[:, 30:] = 255
+    row = apply(image, CameraSettings(defocus_px=2.0), np.random.default_rng(0))[30, :, 0].astype(float)
+    weights = np.diff(row) / np.diff(row).sum()
+    centre = (weights * np.arange(60)).sum()
+    assert math.sqrt((weights * (np.arange(60) - centre) ** 2).sum()) == pytest.approx(2.0, rel=0.1)
+
+
+def test_motion_blur_draws_a_streak_of_its_length():
+    image = np.zeros((61, 61, 3), np.uint8)
+    image[30, 30] = 255
+    out = apply(image, CameraSettings(motion_blur_px=9), np.random.default_rng(3))[..., 0]
+    ys, xs = np.nonzero(out)
+    assert math.hypot(xs.max() - xs.min(), ys.max() - ys.min()) == pytest.approx(9, abs=2.5)
+
+
+def test_jpeg_costs_what_its_quality_says():
+    from services.sim_actor.physics import KatanaPhysics
+    physics = KatanaPhysics()
+    physics.set_joints(physics.inverse_kinematics(60.0, 20.0))
+    view = physics.render()
+    physics.close()
+    errors = {q: np.abs(apply(view, CameraSettings(jpeg_quality=q), np.random.default_rng(0)).astype(float)
+                        - view).mean() for q in (30, 70, 95)}
+    assert errors[30] > errors[70] > errors[95] > 0
+
+
+def test_tone_exposure_white_balance_and_vignetting():
+    rng = np.random.default_rng(0)
+    out = apply(GREY, CameraSettings(gamma=2.0), rng)
+    assert abs(int(out[0, 0, 0]) - round(255 * (128 / 255) ** 0.5)) <= 1
+    assert apply(GREY, CameraSettings(exposure=1.5), rng)[0, 0, 0] == 192
+    wb = apply(GREY, CameraSettings(white_balance=(1.25, 0.75)), rng)[0, 0]
+    assert tuple(wb) == (160, 128, 96)
+    vig = apply(np.full((201, 201, 3), 200, np.uint8), CameraSettings(vignetting=0.5), rng)[..., 1]
+    assert vig[100, 100] == 200 and vig[0, 0] == 100
+
+
+def test_the_mount_moves_the_view_not_the_gripper():
+    from services.sim_actor.physics import KatanaPhysics
+    physics = KatanaPhysics()
+    physics.set_joints(physics.inverse_kinematics(60.0, 20.0))
+    before, pose = physics.render(), physics.achieved_pose()
+    physics.set_mount(2.0, 3.0)
+    after = physics.render()
+    assert physics.achieved_pose() == pose                 # the grasp is the gripper's, not the camera's
+    assert np.abs(after.astype(int) - before).mean() > 1.0
+    physics.set_mount(0.0, 0.0)
+    assert np.array_equal(physics.render(), before)
+    physics.close()
+
+
+def test_a_misplaced_pack_is_off_the_optical_axis():
+    from services.sim_actor.physics import KatanaPhysics
+    physics = KatanaPhysics()
+    physics.set_joints(physics.inverse_kinematics(60.0, 20.0))
+    physics.set_placement((15.0, -8.0))
+    assert physics.achieved_pose().off_axis_m == pytest.approx(math.hypot(15, 8) / 1000, rel=0.2)
+    assert physics.achieved_pose().gripper_roll_deg == pytest.approx(20.0)
+    physics.close()
+
+
+def test_the_env_takes_a_camera_and_keeps_its_goal_image_nominal():
+    from services.sim_actor.env import AcchServoEnv
+    env = AcchServoEnv(camera={"read_noise": 4, "mount_tilt_deg": 1}, placement_offset_mm=(10, 0))
+    ideal = AcchServoEnv()
+    assert np.array_equal(env.goal_image(30.0), ideal.goal_image(30.0))
+    obs, _ = env.reset(seed=1, options={"object_roll_deg": 30.0})
+    assert np.abs(obs - ideal.reset(seed=1, options={"object_roll_deg": 30.0})[0]).sum() > 0.01
+    with pytest.raises(ValueError):
+        AcchServoEnv(camera={"jpeg_quality": 101})
+    with pytest.raises(ValueError):
+        AcchServoEnv(placement_offset_mm=(200, 0))
+    env.close()
+    ideal.close()
+
+
+def test_the_randomizer_stays_within_a_real_cells_levels():
+    rng = np.random.default_rng(0)
+    randomizer = CameraRandomizer.parse("real")
+    seen = [randomizer.sample(rng) for _ in range(300)]
+    assert all(c.read_noise <= 10 and c.defocus_px <= 1.5 and (c.jpeg_quality == 0 or c.jpeg_quality >= 50)
+               and 0.7 <= c.gamma <= 1.4 and c.mount_tilt_deg <= 2 and math.hypot(*p) <= 20 for c, p in seen)
+    assert sum(c.is_ideal for c, _ in seen) < 10
+    with pytest.raises(ValueError):
+        CameraRandomizer.parse("sometimes")
+
+
+def test_train_passes_the_camera_on_as_flags():
+    camera = CameraSettings(read_noise=4, white_balance=(1.1, 0.9), jpeg_quality=70)
+    assert to_flags(camera, (20, 0)) == ["--read-noise", "4", "--jpeg-quality", "70", "--white-balance", "1.1,0.9",
+                                         "--placement-offset-mm", "20,0"]
+
+
+@pytest.mark.parametrize("command", ["eval", "render", "train", "actor"])
+@pytest.mark.parametrize("argv,message", [
+    (["--read-noise", "-1"], "--read-noise"),
+    (["--jpeg-quality", "101"], "--jpeg-quality"),
+    (["--gamma", "0"], "--gamma"),
+    (["--white-balance", "3,1"], "--white-balance: the red and blue gains must each lie in 0.5..2"),
+    (["--placement-offset-mm", "150,0"], "--placement-offset-mm must be X,Y in mm within 100 mm"),
+    (["--mount-tilt-deg", "20"], "--mount-tilt-deg"),
+])
+def test_camera_flags_are_one_sentence(command, argv, message, tmp_path):
+    extra = {"eval": ["--checkpoint", str(tmp_path / "none"), "--out", str(tmp_path / "o")],
+             "render": ["--out", str(tmp_path / "v.png")], "train": ["--out", str(tmp_path / "r")],
+             "actor": ["--run-id", "x"]}[command]
+    proc = subprocess.run([sys.executable, "-m", "services.cli", command, *extra, *argv], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
