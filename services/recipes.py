@@ -16,7 +16,7 @@ from dataclasses import dataclass
 ALGOS = ("hindsight", "dyna", "q", "mc")
 DEFAULT_ALGO = "hindsight"
 TRAINING_LIGHTS = "0.35:1.6:1.8"     # LOW:HIGH:RATIO of --light-randomize
-LIGHT_OFF = ("off", "none")          # what turns --light-randomize off
+OFF_WORDS = ("off", "none")          # what turns --light-randomize (or --camera-randomize) off
 
 
 @dataclass(frozen=True)
@@ -43,8 +43,8 @@ assert set(RECIPES) == set(ALGOS)
 EPSILON_EPISODES_BY_ALGO = {algo: recipe.epsilon_episodes for algo, recipe in RECIPES.items()}
 
 
-def light_setting(text: str | None) -> str | None:
-    """A --light-randomize value as given: None for off/none (any case), else the text."""
-    if text is None or text.strip().lower() in LIGHT_OFF:
+def unless_off(text: str | None) -> str | None:
+    """A --light-randomize or --camera-randomize value: None for off/none (any case), else the text."""
+    if text is None or text.strip().lower() in OFF_WORDS:
         return None
     return text.strip()

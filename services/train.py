@@ -26,7 +26,7 @@ from services.learner import checkpoint
 from services.learner.core import LearnerSettings
 from services.processes import port_open
 from services.session import DEFAULT_ROUTER, Inbox, Item, check_endpoint, open_session, session_args
-from services.recipes import DEFAULT_ALGO, RECIPES, light_setting
+from services.recipes import DEFAULT_ALGO, RECIPES, unless_off
 from services.sim_actor.camera import CameraRandomizer, describe, to_flags
 from services.sim_actor.camera import add_arguments as camera_flags
 from services.sim_actor.camera import from_args as camera_from_args
@@ -168,13 +168,13 @@ def run(args: argparse.Namespace) -> int:
     if args.minutes is not None and not (math.isfinite(args.minutes) and args.minutes > 0):
         raise UsageError(f"--minutes must be > 0, got {args.minutes}")
     recipe = RECIPES[args.algo]
-    light_randomize = light_setting(recipe.light_randomize if args.light_randomize is None else args.light_randomize)
+    light_randomize = unless_off(recipe.light_randomize if args.light_randomize is None else args.light_randomize)
     if light_randomize is not None:
         try:
             LightRandomizer.parse(light_randomize)
         except ValueError as exc:
             raise UsageError(f"--light-randomize: {exc} (or off)") from None
-    camera_randomize = light_setting(args.camera_randomize)
+    camera_randomize = unless_off(args.camera_randomize)
     if camera_randomize is not None:
         try:
             CameraRandomizer.parse(camera_randomize)

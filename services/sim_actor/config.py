@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from protocol import keys
 from services.config import add_field_flag, picked
 from services.errors import from_validation
-from services.recipes import DEFAULT_ALGO, EPSILON_EPISODES_BY_ALGO, light_setting
+from services.recipes import DEFAULT_ALGO, EPSILON_EPISODES_BY_ALGO, unless_off
 from services.session import add_session_arguments
 
 from .camera import IDEAL as IDEAL_CAMERA
@@ -63,20 +63,12 @@ class ActorConfig(BaseModel):
         keys.check_chunk("actor id", self.actor_id)
         return self
 
-    @field_validator("light_randomize")
+    @field_validator("light_randomize", "camera_randomize")
     @classmethod
-    def _light_range(cls, value: str | None) -> str | None:
-        value = light_setting(value)
+    def _randomizer(cls, value: str | None, info) -> str | None:
+        value = unless_off(value)
         if value is not None:
-            LightRandomizer.parse(value)
-        return value
-
-    @field_validator("camera_randomize")
-    @classmethod
-    def _camera_range(cls, value: str | None) -> str | None:
-        value = light_setting(value)
-        if value is not None:
-            CameraRandomizer.parse(value)
+            {"light_randomize": LightRandomizer, "camera_randomize": CameraRandomizer}[info.field_name].parse(value)
         return value
 
     def epsilon(self, episode: int) -> float:

@@ -23,6 +23,17 @@ elevation reaches 90: **goal** when the final image is turned by at most ``goal_
 against the goal image (rendered noise-free at elevation 90, gripper roll = object roll), as
 read from the two images' ACCHs, else **crash**. Truncation after ``max_steps`` (100).
 
+## Camera and placement
+``camera`` (``camera.CameraSettings`` or a dict of its fields; default the ideal camera) puts
+what a real camera adds between the render and the observation: read and shot noise, defocus
+and motion blur, JPEG, tone curve, exposure, white balance, vignetting, and a mount tilted or
+shifted off the gripper's axis (the table in ``camera.py`` says which real behaviour each
+stands for). ``placement_offset_mm`` stands the pack (and the turntable's centre) off its
+nominal place; the kinematics still aim at the nominal centre. The goal image stays the
+nominal cell's (ideal camera, nominal place): the reference a cell records once. The errors
+are the gripper's own (its roll against the pack's), whatever the camera shows.
+``smoothing_px`` blurs the image (Gaussian sigma) before its colours are labelled.
+
 The half-turn symmetry: seen from above, gripper roll r and r + 180 give the same image turned
 by half a turn, whose ACCHs are identical, and a parallel gripper grasps the box equally well at
 both. So the goal is gripper roll = object roll modulo 180 deg, and ``roll_error_deg`` is the
