@@ -52,6 +52,7 @@ CHROMA_RANGE = 0.6    # log ratio: up to 1.82x between channels
 BRIGHTNESS_RANGE = (-0.5, 1.1)   # log gain: 1/1.6 .. 1/0.33
 
 
+TONE_CANDIDATES = tuple(float(round(v, 3)) for v in np.exp(np.linspace(np.log(0.6), np.log(1.6), 11))) + (1.0,)
 SIGMA = 0.01         # the soft nearest-centre distance's width (a smoother surface to search)
 TABLE_BITS = 7       # the error table's resolution per channel (128 levels: 2 in 8-bit steps)
 
@@ -267,6 +268,20 @@ class PaletteConstancy:
         if best[3] >= MIN_GAIN * identity:
             return IDENTITY.copy()       # no gain explains the image clearly better than none
         return self._correction(*best)
+
+    def estimate_tone(self, rgb: np.ndarray, candidates=TONE_CANDIDATES) -> float:
+        """The exponent ``t`` whose linearisation ``255 (x / 255) ^ t`` of ``rgb`` lets some
+        light's gains fit the palette best (a camera's tone curve ``out = in ^ (1 / gamma)`` is
+        undone by ``t = gamma``); 1 unless another fits clearly better (``MIN_GAIN``)."""
+        pixels = self._pixels(rgb)
+        if self.method != "palette" or len(pixels) < 50:
+            return 1.0
+        errors = {}
+        for t in candidates:
+            toned = 255.0 * (pixels / 255.0) ** t
+            errors[t] = _search(toned, self.table, TABLE_BITS, 0.0, CHROMA_RANGE, *BRIGHTNESS_RANGE)[3]
+        best = min(errors, key=errors.get)
+        return float(best) if errors[best] < MIN_GAIN * errors[1.0] else 1.0
 
     def _straddles(self, gains) -> bool:
         """Some channels brightened past the clamp (gain below the floor), not all."""

@@ -76,7 +76,7 @@ class AcchServoEnv(gym.Env):
                  n_colors: int = 20, n_angle_bins: int = 10, radius: float = DEFAULT_RADIUS,
                  light=DEFAULT_LIGHT, color_constancy: str = DEFAULT_CONSTANCY,
                  camera: CameraSettings | dict | None = None, placement_offset_mm=(0.0, 0.0),
-                 smoothing_px: float = 0.0):
+                 smoothing_px: float = 0.0, tone_correction: bool = False):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if not (math.isfinite(joint_noise_deg) and joint_noise_deg >= 0):
@@ -88,6 +88,8 @@ class AcchServoEnv(gym.Env):
         if not (math.isfinite(smoothing_px) and 0 <= smoothing_px <= 5):
             raise ValueError(f"smoothing_px must be a Gaussian sigma in 0..5 px, got {smoothing_px!r}")
         self.smoothing_px = float(smoothing_px)
+        self.tone_correction = bool(tone_correction)
+        self._tone: float | None = None     # this episode's tone-curve exponent, when corrected
         self.render_mode = render_mode
         self.joint_noise_deg = float(joint_noise_deg)
         self.max_steps = int(max_steps)
@@ -166,7 +168,14 @@ class AcchServoEnv(gym.Env):
 
     def _move(self) -> np.ndarray:
         self.physics.move_to(self.elevation_deg, self.roll_deg, self.joint_noise_deg, self.np_random)
-        self._image = camera_image(self.physics.render(), self.camera, self.np_random)
+        image = camera_image(self.physics.render(), self.camera, self.np_random)
+        if self.tone_correction:    # the curve stays through an episode: its first image decides
+            if self._tone is None:
+                self._tone = self.constancy.estimate_tone(image)
+            if self._tone != 1.0:
+                lut = np.clip(np.rint(255.0 * (np.arange(256) / 255.0) ** self._tone), 0, 255).astype(np.uint8)
+                image = lut[image]
+        self._image = image
         # the light stays through an episode: its first image gets the full search, later ones
         # refine the correction from there
         self._gains = self.constancy.estimate(self._image, self._gains)
@@ -219,6 +228,7 @@ class AcchServoEnv(gym.Env):
         self._started = True
         self.elevation_deg, self.roll_deg, self.steps = 0.0, 0.0, 0
         self._gains = None
+        self._tone = None
         self.final_view = None
         obs = self._move()
         return obs, self._info(None, None)
