@@ -155,3 +155,18 @@ def test_camera_flags_are_one_sentence(command, argv, message, tmp_path):
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_the_tone_curve_is_read_from_the_image():
+    """estimate_tone recovers a camera's gamma within one step of its grid, and leaves the
+    ideal camera's images exactly as they were."""
+    from services.sim_actor.env import AcchServoEnv
+    env, plain = AcchServoEnv(tone_correction=True), AcchServoEnv()
+    obs, _ = env.reset(seed=1, options={"object_roll_deg": 100.0})
+    assert env._tone == 1.0 and np.array_equal(obs, plain.reset(seed=1, options={"object_roll_deg": 100.0})[0])
+    for gamma in (0.7, 1.4):
+        env.set_camera(CameraSettings(gamma=gamma))
+        env.reset(seed=1, options={"object_roll_deg": 100.0})
+        assert abs(math.log(env._tone / gamma)) < 0.1, (gamma, env._tone)
+    env.close()
+    plain.close()
