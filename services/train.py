@@ -219,11 +219,11 @@ def run(args: argparse.Namespace) -> int:
         "camera_randomize": camera_randomize, "camera": camera.changed(), "placement_offset_mm": list(placement),
         "minutes": args.minutes, "seed": args.seed, "router": endpoint,
         "learner_args": args.learner_arg, "actor_args": args.actor_arg, "started": time.time()}, indent=2))
-    print(f"train: run {run_id}, {args.actors} actors, algo {args.algo}"
-          f"{' (the default: the best measured, bench/repeatability.py)' if args.algo == DEFAULT_ALGO else ''}, "
-          f"budget {_budget(episodes, steps, args.minutes)}, light "
-          f"{'randomised ' + light_randomize if light_randomize else 'the scene' + chr(39) + 's'}, camera "
-          f"{'randomised ' + camera_randomize if camera_randomize else describe(camera, placement)}, "
+    default = " (the default: the best measured, bench/repeatability.py)" if args.algo == DEFAULT_ALGO else ""
+    light = f"randomised {light_randomize}" if light_randomize else "the scene's"
+    cell = f"randomised {camera_randomize}" if camera_randomize else describe(camera, placement)
+    print(f"train: run {run_id}, {args.actors} actors, algo {args.algo}{default}, "
+          f"budget {_budget(episodes, steps, args.minutes)}, light {light}, camera {cell}, "
           f"router {endpoint}, out {out}", flush=True)
 
     services = Services(out)
