@@ -9,6 +9,7 @@ import sys
 
 
 from services.errors import ServiceError, UsageError, one_sentence
+from services.lifecycle import die_with_parent
 
 # subcommand -> (module with add_arguments/run, one-line help)
 SUBCOMMANDS = {
@@ -36,6 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    die_with_parent()
     try:
         parser = build_parser()
     except UsageError as exc:  # e.g. a bad MUJOCO_GL, seen when the modules load

@@ -11,6 +11,8 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+from services.lifecycle import PARENT_ENV
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -40,12 +42,13 @@ def wait_for(condition, timeout: float = 30.0, interval: float = 0.05, message: 
 
 def start(argv: list[str], log_path: Path | None = None) -> subprocess.Popen:
     """``acch-servo ARGV`` in its own process (and session, so a terminal's Ctrl-C reaches the
-    parent only, which stops the children in order)."""
+    parent only, which stops the children in order), stopped with SIGTERM if this process dies
+    first (``lifecycle.die_with_parent``)."""
     log = open(log_path, "w") if log_path else subprocess.DEVNULL
     try:
         return subprocess.Popen([sys.executable, "-m", "services.cli", *map(str, argv)],
                                 stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-                                env=dict(os.environ, PYTHONUNBUFFERED="1"))
+                                env=dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())}))
     finally:
         if log_path:
             log.close()

@@ -228,8 +228,15 @@ def run(args: argparse.Namespace) -> int:
 
     services = Services(out)
     progress = Progress(episodes)
-    interrupted = False
-    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    interrupted = None     # the signal that stopped the run, if one did
+
+    class Stopped(KeyboardInterrupt):
+        pass
+
+    def on_term(signum, frame):  # noqa: ARG001 - SIGTERM (timeout, docker stop, systemd) does what Ctrl-C does
+        raise Stopped
+
+    previous = (signal.signal(signal.SIGINT, signal.default_int_handler), signal.signal(signal.SIGTERM, on_term))
     try:
         router = services.start("router", ["router", "-l", endpoint, "--run-id", run_id])
         _wait_listening(endpoint, router)
@@ -253,24 +260,27 @@ def run(args: argparse.Namespace) -> int:
             services.start(f"actor-{k}", argv)
             actor_names.append(f"actor-{k}")
         status = _supervise(args, endpoint, run_id, services, actor_names, progress)
-    except KeyboardInterrupt:
-        interrupted = True
-        print("\ntrain: interrupted; stopping the actors, then the learner checkpoints", flush=True)
+    except KeyboardInterrupt as exc:
+        interrupted = "SIGTERM" if isinstance(exc, Stopped) else "SIGINT"
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)     # a second one must not cut the stop path short
+        print(f"\ntrain: {'interrupted' if interrupted == 'SIGINT' else 'stopped by SIGTERM'}; stopping the "
+              "actors, then the learner checkpoints", flush=True)
         status = None
     finally:
-        signal.signal(signal.SIGINT, previous)
         services.stop([n for n in services.procs if n.startswith("actor-")])
         services.stop(["learner"], timeout=60.0)
         services.stop(["monitor"])
         services.stop(["router"])
         services.close()
+        signal.signal(signal.SIGINT, previous[0])
+        signal.signal(signal.SIGTERM, previous[1])
     checkpoint_file = out / checkpoint.CHECKPOINT_NAME
     if status is not None:
         progress.show(status, final=True)
     print(f"train: {'interrupted' if interrupted else 'done'}; checkpoint {checkpoint_file}"
           f"{'' if checkpoint_file.is_file() else ' (missing: see ' + str(out / 'logs') + ')'}", flush=True)
     if interrupted or not checkpoint_file.is_file():
-        return 130 if interrupted else 1
+        return {"SIGINT": 130, "SIGTERM": 143}.get(interrupted, 1)
     if not args.no_eval:
         from services.evaluation.run_eval import evaluate_checkpoint, summary_line
         print("train: evaluating the greedy controller over object rolls 0..359 (--no-eval to skip)", flush=True)
