@@ -192,8 +192,10 @@ class TransitionBatch(Message):
             raise reject("type", "new_acchs must be a 2-D float array")
         if self.new_acchs.shape[0] > MAX_NEW_ACCHS:
             raise reject("too_large", f"a batch carries at most {MAX_NEW_ACCHS} new ACCHs")
+        if self.reward.dtype.kind != "f":    # not int64 (abs of its minimum stays negative) nor bool
+            raise reject("type", "column reward must hold floats")
         _finite("reward", self.reward)
-        if self.reward.size and float(np.abs(self.reward).max()) > MAX_REWARD:
+        if self.reward.size and float(np.abs(self.reward.astype(np.float64)).max()) > MAX_REWARD:
             raise reject("out_of_range", f"rewards must lie within +-{MAX_REWARD:g}")
         _finite("new_acchs", self.new_acchs)
         _histograms("new_acchs", self.new_acchs)

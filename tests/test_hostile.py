@@ -257,3 +257,40 @@ def test_a_learner_that_cannot_go_on_says_why_saves_and_exits_non_zero(tmp_path,
     assert code == 1 and "Traceback" not in log
     assert "learner: stopping on an error it cannot handle" in log and "acch-servo learner: stopped:" in log
     assert "could not be written" in log and statuses[-1].error.startswith(("FileExistsError", "NotADirectoryError"))
+
+
+DTYPES = sorted(__import__("protocol.messages", fromlist=["_DTYPES"])._DTYPES)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_every_numeric_field_is_checked_in_the_type_it_is_used_in(dtype):
+    """For every dtype the decoder accepts: rewards, Q-values and ACCH rows only as floats (an
+    int64 reward of -2**63 passed abs() as negative, a boolean reward was applied as 1.0); the
+    integer columns only as integers, their ranges checked on Python ints."""
+    good = raw_batch()
+    n = len(good["step"]["data"]) // 4
+    kind = np.dtype(dtype).kind
+    extreme = {"f": -1e30, "i": np.iinfo(dtype).min if kind == "i" else 0, "u": np.iinfo(dtype).max if kind == "u" else 0,
+               "b": True}[kind]
+    for value in {extreme, 0} if kind != "b" else {True, False}:
+        payload = msgpack.packb({**good, "reward": array(np.full(n, value), dtype)})
+        if kind == "f" and value == 0:
+            assert decode(payload).reward.dtype == np.dtype(dtype)
+            continue
+        with pytest.raises(ProtocolError) as info:
+            decode(payload)
+        assert info.value.reason == ("out_of_range" if kind == "f" else "type")
+    snapshot = dict(rows=np.arange(2, dtype=np.int32), q=np.zeros((2, 5), dtype), run_id=RUN, learner_incarnation="L",
+                    version=3, n_states=2, wall_time=time.time())
+    if kind == "f":
+        QTableSnapshot(**snapshot)
+    else:
+        with pytest.raises(Exception):
+            QTableSnapshot(**snapshot)
+    column = {**good, "state": array(np.zeros(n), dtype)}
+    if kind in "iu":
+        assert decode(msgpack.packb(column)) is not None
+    else:
+        with pytest.raises(ProtocolError) as info:
+            decode(msgpack.packb(column))
+        assert info.value.reason == "type"
