@@ -242,6 +242,7 @@ class EpisodeSummary(Message):
     env_steps_per_s: float = Field(ge=0, le=1e7)
     wall_time: Stamp
     rejected: Reasons = Field(default_factory=dict)   # the actor's dropped messages by reason
+    dropped: Reasons = Field(default_factory=dict)    # broadcasts its full inbox dropped unread, by kind
     received_bytes: Count = 0   # Q-table and codebook bytes this actor received so far
 
 

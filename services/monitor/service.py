@@ -67,6 +67,7 @@ class Monitor:
         self.dq_history: deque = deque()   # (time, max |dQ|)
         self.per_actor_steps: dict[str, deque] = defaultdict(lambda: deque(maxlen=200))   # (t, steps, bytes)
         self.rejected: dict[str, int] = {}
+        self.dropped: dict[str, int] = {}     # actor -> broadcasts its inbox dropped unread (latest summary)
         self.errors: dict[str, str] = {}   # service -> the error it stopped on
 
     def on_episode(self, payload: bytes) -> EpisodeSummary | None:
@@ -75,6 +76,7 @@ class Monitor:
             return None
         self.episodes.append(summary)
         self.per_actor_steps[summary.actor_id].append((time.time(), summary.steps, summary.received_bytes))
+        self.dropped[summary.actor_id] = sum(summary.dropped.values())
         return summary
 
     def on_qtable(self, payload: bytes) -> None:
@@ -143,6 +145,7 @@ class Monitor:
                 bytes_per_s = max(0, span[-1][2] - span[0][2]) / dt
             per_actor[actor] = {"env_steps_per_s": steps_per_s, "episodes_per_s": eps_per_s,
                                 "received_bytes_per_s": bytes_per_s,
+                                "dropped_broadcasts": float(self.dropped.get(actor, 0)),
                                 "episodes": float(sum(1 for e in self.episodes if e.actor_id == actor))}
             total_steps_per_s += steps_per_s
         return MonitorStatus(

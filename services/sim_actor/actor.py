@@ -61,6 +61,7 @@ class Actor:
         self.cameras = CameraRandomizer.parse(config.camera_randomize) if config.camera_randomize else None
         self.stop_requested = False
         self.publish = None   # set by run(): callable(batch bytes)
+        self.inbox: Inbox | None = None   # set by run(): its dropped broadcasts go into each summary
         Codebook.compile_search(self.replica.codebook.n_bins)   # now, not in the first step
 
     # -- the loop -------------------------------------------------------------------------
@@ -128,13 +129,14 @@ class Actor:
             outcome=info["outcome"], steps=steps, episode_return=total,
             policy_version=replica.version, epsilon=epsilon, transitions_sent=self.transitions_sent,
             env_steps_per_s=steps / elapsed if elapsed > 0 else 0.0, wall_time=time.time(),
-            rejected=dict(self.replica.rejected), received_bytes=self.replica.received_bytes)
+            rejected=dict(self.replica.rejected), received_bytes=self.replica.received_bytes,
+            dropped=dict(self.inbox.dropped) if self.inbox is not None else {})
 
     def run(self, session) -> None:
         import zenoh
 
         run, cfg, replica = self.run_id, self.config, self.replica
-        inbox = Inbox()
+        inbox = self.inbox = Inbox()
         reliable = dict(congestion_control=zenoh.CongestionControl.BLOCK,
                         reliability=zenoh.Reliability.RELIABLE)
         pub_transitions = session.declare_publisher(keys.transitions(run, cfg.actor_id), **reliable)
