@@ -221,8 +221,11 @@ def measure(n_actors: int, rate: float, seconds: float, tmp: Path) -> dict:
                     sum(cpu_seconds(p.pid) for p in actors), machine_busy())
             window = [st for st in statuses if go + 1.0 <= st.wall_time <= go + seconds]
             sent = sum(r["sent"] for r in reports)
-            processes.wait_for(lambda: statuses[-1].transitions_applied - before.transitions_applied >= sent,
-                               120, interval=0.05, message="every transition applied")
+            try:
+                processes.wait_for(lambda: statuses[-1].transitions_applied - before.transitions_applied >= sent,
+                                   120, interval=0.05, message="every transition applied")
+            except TimeoutError:
+                pass      # the line says so ("NOT all applied") and names what could not keep up
             after = statuses[-1]
         finally:
             for proc in actors:
@@ -247,6 +250,9 @@ def measure(n_actors: int, rate: float, seconds: float, tmp: Path) -> dict:
               "actors_cpu": (cpu1[3] - cpu0[3]) / wall,
               "machine_busy": (cpu1[4][0] - cpu0[4][0]) / max(1e-9, cpu1[4][1] - cpu0[4][1])}
     short = []
+    if not result["all_applied"]:
+        short.append(f"{after.transitions_applied - before.transitions_applied:,} of {sent:,} sent applied 120 s "
+                     "after the window")
     if applied_during < 0.95 * offered:
         short.append("applied < offered")
     if result["settled_p99"] > 50:
