@@ -14,7 +14,7 @@ def die_with_parent() -> None:
     """When started by ``processes.start`` (``train``, the tests, the benches): receive SIGTERM
     the moment that parent dies, even by SIGKILL (Linux's parent-death signal), so no service
     outlives the command that started it; the service then stops as on any SIGTERM."""
-    parent = os.environ.get(PARENT_ENV)
+    parent = os.environ.pop(PARENT_ENV, None)     # for this process only: not for what it starts
     if not parent or not parent.isdigit():
         return
     try:
