@@ -106,17 +106,12 @@ def steps_to_targets(run: dict) -> tuple[int | None, int | None]:
 
 
 def plot(results: list[dict], path: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from services.plotting import plot_runs, pyplot, save
 
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    colours = {"dyna": "tab:green", "hindsight": "tab:red", "q": "tab:blue", "mc": "tab:orange"}
-    for r in results:
-        xs = [p["env_steps"] for p in r["points"]]
-        for ax, key in zip(axes, ("mean_error_deg", "max_error_deg")):
-            ax.plot(xs, [p[key] for p in r["points"]], marker="o", ms=3, color=colours.get(r["algo"]),
-                    alpha=0.8, label=f"{r['algo']} seed {r['seed']}")
+    for ax, key in zip(axes, ("mean_error_deg", "max_error_deg")):
+        plot_runs(ax, results, key)
     for ax, key, title in zip(axes, ("mean_error_deg", "max_error_deg"), ("mean", "max")):
         ax.axhline(TARGETS[key], color="black", ls="--", lw=1, label=f"target ({TARGETS[key]:g} deg)")
         ax.set_yscale("log")
@@ -125,9 +120,7 @@ def plot(results: list[dict], path: Path) -> None:
         ax.grid(alpha=0.3, which="both")
     axes[0].legend(fontsize=7, ncol=2)
     fig.suptitle("Few trials: greedy controller on 360 held-out object rolls")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save(fig, path, dpi=110)
 
 
 def main() -> int:

@@ -87,17 +87,11 @@ def steps_to_reach(points: list[dict], error: float) -> float:
 
 
 def plot(results: list[dict], path: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from services.plotting import plot_runs, pyplot, save
 
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.2))
-    colours = {"dyna": "tab:green", "q": "tab:blue", "mc": "tab:orange", "hindsight": "tab:red"}
-    for r in results:
-        xs = [p["env_steps"] for p in r["points"]]
-        ys = [p["mean_error_deg"] for p in r["points"]]
-        ax.plot(xs, ys, marker="o", ms=3, color=colours.get(r["algo"]), alpha=0.8,
-                label=f"{r['algo']} seed {r['seed']}")
+    plot_runs(ax, results, "mean_error_deg")
     ax.axhline(7.86, color="grey", ls="--", lw=1, label="paper, Q-learning (7.86)")
     ax.axhline(1.2, color="black", ls=":", lw=1, label="floor of 5-deg steps (1.2)")
     ax.set_xlabel("environment steps")
@@ -105,9 +99,7 @@ def plot(results: list[dict], path: Path) -> None:
     ax.set_title("Learning curves (held-out object rolls)")
     ax.legend(fontsize=7, ncol=2)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save(fig, path, dpi=110)
 
 
 def main() -> int:

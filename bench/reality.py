@@ -58,7 +58,7 @@ def picture(path: Path) -> Path:
     """One view (object roll 30, elevation 60, gripper roll 20) under each condition."""
     import numpy as np
 
-    from services.plotting import pyplot
+    from services.plotting import pyplot, save
     from services.sim_actor.camera import apply
     from services.sim_actor.physics import KatanaPhysics
 
@@ -78,10 +78,7 @@ def picture(path: Path) -> Path:
     for ax in axes.ravel():
         ax.axis("off")
     physics.close()
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -433,6 +433,13 @@ def test_each_service_runs_as_a_module(module):
     (["learner", "--out", "x", "--q-order", "sideways"], "--q-order: invalid choice"),
     (["learner", "--out", "x", "--gamma", "1.5"], "--gamma"),
     (["learner", "--out", "x", "--mc-alpha", "-0.1"], "--mc-alpha"),
+    (["train", "--steps", "0"], "--steps must be >= 1"),
+    (["train", "--light-randomize", "0.35:1.6"], "--light-randomize: the light range must be LOW:HIGH:RATIO"),
+    (["train", "--light-randomize", "0.01:1:1.5"], "--light-randomize: the light range needs"),
+    (["actor", "--light-randomize", "2:1:1", "--run-id", "x"], "--light-randomize"),
+    (["train", "--steps", "100", "--episodes", "5"], "not allowed with argument"),
+    (["train", "--light-randomize", "sometimes"], "--light-randomize: the light range must be LOW:HIGH:RATIO"),
+    (["actor", "--camera-randomize", "always", "--run-id", "x"], "--camera-randomize"),
 ])
 def test_bad_flags_are_one_sentence(argv, message, tmp_path):
     """Every flag is checked at start-up: one sentence, exit status 2, no traceback."""

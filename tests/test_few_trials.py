@@ -261,19 +261,3 @@ def test_the_recipes_name_the_default():
     assert RECIPES["hindsight"].steps == 20000 and RECIPES["hindsight"].light_randomize == "0.35:1.6:1.8"
     assert RECIPES["dyna"].episodes == 5000 and RECIPES["dyna"].light_randomize is None
     assert ActorConfig(light_randomize="off").light_randomize is None
-
-
-@pytest.mark.parametrize("argv,message", [
-    (["train", "--steps", "0"], "--steps must be >= 1"),
-    (["train", "--light-randomize", "0.35:1.6"], "--light-randomize: the light range must be LOW:HIGH:RATIO"),
-    (["train", "--light-randomize", "0.01:1:1.5"], "--light-randomize: the light range needs"),
-    (["actor", "--light-randomize", "2:1:1", "--run-id", "x"], "--light-randomize"),
-    (["train", "--steps", "100", "--episodes", "5"], "not allowed with argument"),
-    (["train", "--light-randomize", "sometimes"], "--light-randomize: the light range must be LOW:HIGH:RATIO"),
-    (["actor", "--camera-randomize", "always", "--run-id", "x"], "--camera-randomize"),
-])
-def test_step_budget_flags_are_one_sentence(argv, message, tmp_path):
-    out = ["--out", str(tmp_path / "r")] if argv[0] == "train" else []
-    proc = subprocess.run([sys.executable, "-m", "services.cli", *argv, *out],
-                          cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert proc.returncode != 0 and message in proc.stderr and "Traceback" not in proc.stderr

@@ -77,13 +77,19 @@ class Replica:
     def _pending_fills_gap(self) -> bool:
         return bool(self._pending) and min(self._pending) <= self.codebook.size
 
-    def on_codebook(self, payload: bytes) -> None:
+    def _from_our_learner(self, payload: bytes, cls):
+        """The message, decoded, when it is well formed and from the learner this replica
+        follows; None (counted) otherwise."""
         self.received_bytes += len(payload)
-        update = decode_counted(payload, CodebookUpdate, self.run_id, self.rejected)
-        if update is None:
-            return
-        if not self.from_our_learner(update.learner_incarnation):
+        message = decode_counted(payload, cls, self.run_id, self.rejected)
+        if message is not None and not self.from_our_learner(message.learner_incarnation):
             self._count("not_the_learner")
+            return None
+        return message
+
+    def on_codebook(self, payload: bytes) -> None:
+        update = self._from_our_learner(payload, CodebookUpdate)
+        if update is None:
             return
         if update.acchs.shape[0] and update.acchs.shape[1] != self.codebook.n_bins:
             self._count("bins")
@@ -108,13 +114,8 @@ class Replica:
             self.codebook.extend(first, self._pending.pop(first))
 
     def on_qtable(self, payload: bytes) -> None:
-        self.received_bytes += len(payload)
-        snapshot = decode_counted(payload, QTableSnapshot, self.run_id, self.rejected)
-        if snapshot is None:
-            return
-        if not self.from_our_learner(snapshot.learner_incarnation):
-            self._count("not_the_learner")
-        elif self.table.offer(snapshot) is None:
+        snapshot = self._from_our_learner(payload, QTableSnapshot)
+        if snapshot is not None and self.table.offer(snapshot) is None:
             self._count("out_of_range")      # a version no learner could have reached yet
 
     def state_id(self, acch: np.ndarray) -> tuple[int, int]:
