@@ -142,9 +142,12 @@ class AcchServoEnv(gym.Env):
         estimated; otherwise estimated from this image alone)."""
         if gains is None:
             gains = self.constancy.estimate(rgb)
-        if self.smoothing_px:
-            rgb = cv2.GaussianBlur(rgb, (0, 0), self.smoothing_px, borderType=cv2.BORDER_REFLECT)
-        return self.palette.labels(self.constancy.correct(rgb, gains))
+        return self.palette.labels(self.constancy.correct(self._smoothed(rgb), gains))
+
+    def _smoothed(self, rgb: np.ndarray) -> np.ndarray:
+        if not self.smoothing_px:
+            return rgb
+        return cv2.GaussianBlur(rgb, (0, 0), self.smoothing_px, borderType=cv2.BORDER_REFLECT)
 
     def observe(self, rgb: np.ndarray, gains: np.ndarray | None = None) -> np.ndarray:
         """The state: ACCH of the camera's disk of view, with this env's palette and settings."""
@@ -170,8 +173,8 @@ class AcchServoEnv(gym.Env):
         self.physics.move_to(self.elevation_deg, self.roll_deg, self.joint_noise_deg, self.np_random)
         image = camera_image(self.physics.render(), self.camera, self.np_random)
         if self.tone_correction:    # the curve stays through an episode: its first image decides
-            if self._tone is None:
-                self._tone = self.constancy.estimate_tone(image)
+            if self._tone is None:   # read from the smoothed image, as the labels will see it
+                self._tone = self.constancy.estimate_tone(self._smoothed(image))
             if self._tone != 1.0:
                 lut = np.clip(np.rint(255.0 * (np.arange(256) / 255.0) ** self._tone), 0, 255).astype(np.uint8)
                 image = lut[image]
