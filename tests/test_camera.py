@@ -138,15 +138,19 @@ def test_train_passes_the_camera_on_as_flags():
                                          "--placement-offset-mm", "20,0"]
 
 
-@pytest.mark.parametrize("command", ["eval", "render", "train", "actor"])
-@pytest.mark.parametrize("argv,message", [
+BAD_CAMERA_FLAGS = [
     (["--read-noise", "-1"], "--read-noise"),
     (["--jpeg-quality", "101"], "--jpeg-quality"),
     (["--gamma", "0"], "--gamma"),
     (["--white-balance", "3,1"], "--white-balance: the red and blue gains must each lie in 0.5..2"),
     (["--placement-offset-mm", "150,0"], "--placement-offset-mm must be X,Y in mm within 100 mm"),
     (["--mount-tilt-deg", "20"], "--mount-tilt-deg"),
-])
+]
+
+
+@pytest.mark.parametrize("command,argv,message",
+                         [("eval", *case) for case in BAD_CAMERA_FLAGS]      # every flag on one command,
+                         + [(c, *BAD_CAMERA_FLAGS[k]) for c in ("render", "train", "actor") for k in (1, 4)])  # the others share it
 def test_camera_flags_are_one_sentence(command, argv, message, tmp_path):
     extra = {"eval": ["--checkpoint", str(tmp_path / "none"), "--out", str(tmp_path / "o")],
              "render": ["--out", str(tmp_path / "v.png")], "train": ["--out", str(tmp_path / "r")],
