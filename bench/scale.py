@@ -84,7 +84,7 @@ def record(steps: int, path: Path) -> None:
     np.savez(path, state=state, action=np.array(cols[1], np.int8), reward=np.array(cols[2], np.float32),
              next_state=np.array(cols[3], np.int32), terminated=np.array(cols[4], bool),
              truncated=np.array(cols[5], bool), acchs=learner.codebook.acchs.copy(), first_row=first_row,
-             palette=actor.env.palette.digest, step_cost=actor.env.rewards.step_cost)
+             palette=actor.env.view_digest, step_cost=actor.env.rewards.step_cost)
     actor.env.close()
 
 

@@ -17,11 +17,13 @@ import sys
 import time
 from pathlib import Path
 
+from pydantic import ValidationError
+
 from protocol import keys
 from protocol.messages import EpisodeSummary, LearnerStatus, MonitorStatus, decode_counted
 from services import processes
 from services.config import add_field_flag
-from services.errors import ServiceError, UsageError
+from services.errors import ServiceError, UsageError, from_validation
 from services.learner import checkpoint
 from services.learner.core import LearnerSettings
 from services.processes import port_open
@@ -30,6 +32,8 @@ from services.recipes import DEFAULT_ALGO, RECIPES, unless_off
 from services.sim_actor.camera import CameraRandomizer, describe, to_flags
 from services.sim_actor.camera import add_arguments as camera_flags
 from services.sim_actor.camera import from_args as camera_from_args
+from services.sim_actor.config import VIEW_FLAGS, ActorConfig
+from services.sim_actor.config import add_view_arguments as view_flags
 from services.sim_actor.physics import LightRandomizer
 from services.sim_actor.task import default_step_cost
 
@@ -56,6 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="train under a random camera and placement each episode (real: sensor noise, "
                              "blur, JPEG, tone, white balance, vignetting, mount and placement up to a real "
                              "cell's levels, services/sim_actor/camera.py), or off (default off)")
+    view_flags(parser)
     camera_flags(parser)
     parser.add_argument("--out", type=Path, default=None, help="run folder (default runs/<run-id>)")
     parser.add_argument("--run-id", default=None, help="default: train-<date>-<time>")
@@ -181,6 +186,11 @@ def run(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise UsageError(f"--camera-randomize: {exc}") from None
     camera, placement = camera_from_args(args)
+    view = {name: getattr(args, name) for name in VIEW_FLAGS}
+    try:
+        ActorConfig(**view)
+    except ValidationError as exc:
+        raise from_validation(exc) from None
     step_cost = default_step_cost(args.algo) if args.step_cost is None else args.step_cost
     if not (math.isfinite(step_cost) and 0 <= step_cost <= 1):
         raise UsageError(f"--step-cost must lie in 0..1, got {step_cost}")
@@ -217,6 +227,7 @@ def run(args: argparse.Namespace) -> int:
         "steps": steps, "light_randomize": light_randomize, "epsilon_episodes": recipe.epsilon_episodes,
         "from_recipe": _defaults_taken(args), "default_algo": DEFAULT_ALGO,
         "camera_randomize": camera_randomize, "camera": camera.changed(), "placement_offset_mm": list(placement),
+        **view,
         "minutes": args.minutes, "seed": args.seed, "router": endpoint,
         "learner_args": args.learner_arg, "actor_args": args.actor_arg, "started": time.time()}, indent=2))
     default = " (the default: the best measured, bench/repeatability.py)" if args.algo == DEFAULT_ALGO else ""
@@ -257,6 +268,10 @@ def run(args: argparse.Namespace) -> int:
             if camera_randomize is not None:
                 argv += ["--camera-randomize", camera_randomize]
             argv += to_flags(camera, placement)
+            if view["smoothing_px"]:
+                argv += ["--smoothing-px", f"{view['smoothing_px']:g}"]
+            if view["tone_correction"]:
+                argv += ["--tone-correction", "on"]
             services.start(f"actor-{k}", argv)
             actor_names.append(f"actor-{k}")
         status = _supervise(args, endpoint, run_id, services, actor_names, progress)
@@ -284,7 +299,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_eval:
         from services.evaluation.run_eval import evaluate_checkpoint, summary_line
         print("train: evaluating the greedy controller over object rolls 0..359 (--no-eval to skip)", flush=True)
-        report = evaluate_checkpoint(checkpoint_file, out / "eval")
+        report = evaluate_checkpoint(checkpoint_file, out / "eval", view=view)
         print(summary_line(report, out / "eval"), flush=True)
     return 0
 

@@ -174,3 +174,18 @@ def test_the_tone_curve_is_read_from_the_image():
         assert abs(math.log(env._tone / gamma)) < 0.1, (gamma, env._tone)
     env.close()
     plain.close()
+
+
+def test_the_view_settings_are_part_of_what_states_are_labelled_with(short_run, tmp_path):
+    """Smoothing and tone correction change every label: a checkpoint trained without them is
+    refused by an eval with them, in one sentence naming the flags."""
+    from services.sim_actor.env import AcchServoEnv
+    plain, smoothed = AcchServoEnv(), AcchServoEnv(smoothing_px=1.5, tone_correction=True)
+    assert plain.view_digest == plain.palette.digest != smoothed.view_digest
+    plain.close()
+    smoothed.close()
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "eval", "--checkpoint",
+                           str(short_run / "checkpoint.msgpack"), "--out", str(tmp_path / "e"), "--smoothing-px", "1.5"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "--smoothing-px and --tone-correction it was trained with" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1

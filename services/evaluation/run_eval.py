@@ -25,6 +25,8 @@ from services.sim_actor.camera import IDEAL as IDEAL_CAMERA
 from services.sim_actor.camera import CameraSettings, check_placement, describe
 from services.sim_actor.camera import add_arguments as camera_flags
 from services.sim_actor.camera import from_args as camera_from_args
+from services.sim_actor.config import VIEW_FLAGS
+from services.sim_actor.config import add_view_arguments as view_flags
 from services.sim_actor.physics import DEFAULT_LIGHT, parse_light
 from services.sim_actor.task import DEFAULT_JOINT_NOISE_DEG
 
@@ -63,17 +65,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"how the camera corrects the light's colour (default {DEFAULT_METHOD}; "
                              "services/acch/constancy.py)")
     parser.add_argument("--no-figures", action="store_true", help="write eval.json only")
+    view_flags(parser)
     camera_flags(parser)
 
 
-def _init(checkpoint_path: str, noise_deg: float, light, color_constancy: str, camera: dict, placement) -> None:
+def _init(checkpoint_path: str, noise_deg: float, light, color_constancy: str, camera: dict, placement,
+          view: dict) -> None:
     from services.sim_actor.env import AcchServoEnv
 
     from .policy import GreedyPolicy
 
     _worker["policy"] = GreedyPolicy.load(Path(checkpoint_path))
     _worker["env"] = AcchServoEnv(joint_noise_deg=noise_deg, light=light, color_constancy=color_constancy,
-                                  camera=camera, placement_offset_mm=placement)
+                                  camera=camera, placement_offset_mm=placement, **view)
 
 
 def _episode(job: tuple[int, float, int]) -> dict:
@@ -90,13 +94,13 @@ def episode_seeds(seed: int, n: int) -> list[int]:
 
 def evaluate(checkpoint_path: Path, rolls: list[float], workers: int, noise_deg: float, seed: int,
              progress=None, light=DEFAULT_LIGHT, color_constancy: str = DEFAULT_METHOD,
-             camera: CameraSettings = IDEAL_CAMERA, placement=(0.0, 0.0)) -> list[dict]:
+             camera: CameraSettings = IDEAL_CAMERA, placement=(0.0, 0.0), view: dict | None = None) -> list[dict]:
     jobs = [(i, r, s) for i, (r, s) in enumerate(zip(rolls, episode_seeds(seed, len(rolls))))]
     results = []
     ctx = mp.get_context("spawn")   # GL contexts do not survive fork
     with ctx.Pool(workers, initializer=_init,
                   initargs=(str(checkpoint_path), noise_deg, tuple(light), color_constancy,
-                            camera.model_dump(), tuple(placement))) as pool:
+                            camera.model_dump(), tuple(placement), view or {})) as pool:
         for result in pool.imap_unordered(_episode, jobs, chunksize=4):
             results.append(result)
             if progress:
@@ -135,18 +139,21 @@ def summarise(results: list[dict]) -> dict:
 
 
 def check_palette(policy, env) -> None:
-    """Refuse a controller whose states were labelled with another palette than ``env``'s."""
+    """Refuse a controller whose states were labelled with another palette (or other image
+    smoothing and tone correction) than ``env``'s."""
     recorded = policy.trained.palette
-    if recorded is not None and recorded != env.palette.digest:
+    if recorded is not None and recorded != env.view_digest:
         raise UsageError(f"the checkpoint's states were labelled with palette {recorded}, this machine's "
-                         f"scene labels with {env.palette.digest} ({env.palette_path}): the ACCHs would not "
-                         "match; evaluate with the scene and palette it was trained on")
+                         f"scene labels with {env.view_digest} ({env.palette_path}, smoothing {env.smoothing_px:g} px, "
+                         f"tone correction {'on' if env.tone_correction else 'off'}): the ACCHs would not match; "
+                         "evaluate with the scene, palette, --smoothing-px and --tone-correction it was trained with")
 
 
 def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:360:1", workers: int = 2,
                         noise_deg: float = DEFAULT_JOINT_NOISE_DEG, seed: int = 0, figures: bool = True,
                         light=DEFAULT_LIGHT, color_constancy: str = DEFAULT_METHOD,
-                        camera: CameraSettings = IDEAL_CAMERA, placement=(0.0, 0.0)) -> dict:
+                        camera: CameraSettings = IDEAL_CAMERA, placement=(0.0, 0.0),
+                        view: dict | None = None) -> dict:
     """The whole evaluation (``acch-servo eval``, and the end of ``acch-servo train``): the greedy
     controller over the rolls, ``OUT/eval.json`` and the figures; returns the report."""
     from services.learner import CheckpointError
@@ -167,7 +174,8 @@ def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:3
         policy = GreedyPolicy.load(checkpoint_path)   # fail here, not in every worker
     except CheckpointError as exc:
         raise UsageError(str(exc)) from None
-    env = AcchServoEnv(joint_noise_deg=noise_deg)
+    view = dict(view or {})
+    env = AcchServoEnv(joint_noise_deg=noise_deg, **view)
     check_palette(policy, env)
     env.close()
     try:
@@ -185,14 +193,14 @@ def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:3
             print(f"\reval [{bar:<{width}}] {done}/{total} rolls, {rate:.1f}/s", end="" if tty else "\n",
                   file=sys.stderr, flush=True)
     results = evaluate(checkpoint_path, rolls, workers, noise_deg, seed, progress, light, color_constancy,
-                       camera, placement)
+                       camera, placement, view)
     if tty:
         print(file=sys.stderr)
     report = {**summarise(results),
               "config": {"rolls": rolls_spec, "workers": workers, "noise_deg": noise_deg,
                          "seed": seed, "max_steps": env.max_steps, "palette": env.palette.digest,
                          "light": list(light), "color_constancy": color_constancy,
-                         "camera": camera.changed(), "placement_offset_mm": list(placement)},
+                         "camera": camera.changed(), "placement_offset_mm": list(placement), **view},
               "checkpoint": {"path": str(checkpoint_path), "version": policy.meta.get("version"),
                              "n_states": int(len(policy.q)), "settings": policy.meta.get("settings"),
                              "counters": policy.meta.get("counters"), "palette": policy.trained.palette,
@@ -234,7 +242,8 @@ def summary_line(report: dict, out: Path) -> str:
 
 def run(args: argparse.Namespace) -> int:
     camera, placement = camera_from_args(args)
+    view = {name: getattr(args, name) for name in VIEW_FLAGS}
     report = evaluate_checkpoint(args.checkpoint, args.out, args.rolls, args.workers, args.noise_deg, args.seed,
-                                 not args.no_figures, args.light, args.color_constancy, camera, placement)
+                                 not args.no_figures, args.light, args.color_constancy, camera, placement, view)
     print(summary_line(report, args.out))
     return 0

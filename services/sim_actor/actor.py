@@ -47,13 +47,14 @@ class Actor:
         self.run_id = run_id
         self.env = env or AcchServoEnv(joint_noise_deg=config.joint_noise_deg,
                                        rewards=Rewards(step_cost=config.step_cost), camera=config.camera,
-                                       placement_offset_mm=config.placement_offset_mm)
+                                       placement_offset_mm=config.placement_offset_mm,
+                                       smoothing_px=config.smoothing_px, tone_correction=config.tone_correction)
         self.shard = Shard(config.actor_id, config.actor_index, config.n_actors)
         stream = config.actor_index if config.actor_index is not None else zlib.crc32(config.actor_id.encode())
         self.rng = np.random.default_rng([config.seed, stream])
         self.replica = Replica(run_id, self.env.observation_space.shape[0])
         self.batches = BatchBuilder(run_id, config.actor_id, uuid.uuid4().hex[:12],
-                                    self.env.palette.digest, self.env.rewards.step_cost)
+                                    self.env.view_digest, self.env.rewards.step_cost)
         self.transitions_sent = 0
         self.episodes_done = 0
         self.steps_done = 0       # env steps taken (the --steps budget counts them)

@@ -23,7 +23,7 @@ from .task import DEFAULT_JOINT_NOISE_DEG, DEFAULT_STEP_COST
 # Exploration by learning rule (services/recipes.py): the one-step rules need more of it than
 # the planning ones. train passes it to every actor; an actor alone takes the default rule's.
 
-FLAGS = ("episodes", "steps", "light_randomize", "camera_randomize", "seed", "epsilon_start", "epsilon_end", "epsilon_episodes", "batch_size",
+FLAGS = ("episodes", "steps", "light_randomize", "camera_randomize", "smoothing_px", "tone_correction", "seed", "epsilon_start", "epsilon_end", "epsilon_episodes", "batch_size",
          "joint_noise_deg", "step_cost")
 
 
@@ -52,6 +52,11 @@ class ActorConfig(BaseModel):
                                          "real (sensor noise, blur, JPEG, tone, white balance, vignetting, "
                                          "mount and placement up to a real cell's levels, camera.py), or off "
                                          "(default: the ideal camera)")
+    smoothing_px: float = Field(0.0, ge=0, le=5, allow_inf_nan=False,
+                                description="Gaussian blur (sigma, px) of each image before its colours are "
+                                "labelled: sensor noise and JPEG flip far fewer labels (0: none)")
+    tone_correction: bool = Field(False, description="read the camera's tone curve (gamma) from each episode's "
+                                  "first image and undo it before labelling")
     camera: CameraSettings = Field(IDEAL_CAMERA, description="the camera's image effects and mount (camera.py)")
     placement_offset_mm: tuple[float, float] = Field((0.0, 0.0), description="the pack off its nominal place, mm")
     snapshot_timeout_s: float = Field(5.0, gt=0)
@@ -97,6 +102,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         add_field_flag(parser, ActorConfig, name, flag)
     camera_flags(parser)
     add_session_arguments(parser)
+
+
+VIEW_FLAGS = ("smoothing_px", "tone_correction")   # how an image becomes labels: the same in training and eval
+
+
+def add_view_arguments(parser: argparse.ArgumentParser) -> None:
+    """--smoothing-px and --tone-correction, for the commands that do not take every actor flag."""
+    for name in VIEW_FLAGS:
+        add_field_flag(parser, ActorConfig, name)
 
 
 def config_from_args(args: argparse.Namespace) -> ActorConfig:

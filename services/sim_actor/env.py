@@ -117,6 +117,17 @@ class AcchServoEnv(gym.Env):
         self.roll_deg = 0.0       # commanded
         self.steps = 0
 
+    @property
+    def view_digest(self) -> str:
+        """What the states were labelled with: the palette's digest, and with it the image's
+        smoothing and tone correction when they are on (a checkpoint made under other settings
+        would not match; eval refuses it in one sentence)."""
+        if not self.smoothing_px and not self.tone_correction:
+            return self.palette.digest
+        import hashlib
+        text = f"{self.palette.digest}:smoothing {self.smoothing_px:g}:tone {int(self.tone_correction)}"
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
     # -- the camera ---------------------------------------------------------------------
     def set_light(self, light=DEFAULT_LIGHT) -> None:
         """Multiply the scene light's colour by (R, G, B); ValueError for anything else."""
