@@ -32,7 +32,9 @@ stands for). ``placement_offset_mm`` stands the pack (and the turntable's centre
 nominal place; the kinematics still aim at the nominal centre. The goal image stays the
 nominal cell's (ideal camera, nominal place): the reference a cell records once. The errors
 are the gripper's own (its roll against the pack's), whatever the camera shows.
-``smoothing_px`` blurs the image (Gaussian sigma) before its colours are labelled.
+``smoothing_px`` blurs the image (Gaussian sigma) before its colours are labelled, and
+``tone_correction`` reads the camera's tone curve from each episode's first image and undoes
+it (both off by default; both change the labels, so ``view_digest`` names them).
 
 The half-turn symmetry: seen from above, gripper roll r and r + 180 give the same image turned
 by half a turn, whose ACCHs are identical, and a parallel gripper grasps the box equally well at
