@@ -122,7 +122,8 @@ def test_fresh_actor_syncs_with_a_full_budget_learner(tmp_path, endpoint):
     _full_budget_checkpoint(tmp_path / "learner")
     flags = ["-e", endpoint, "--run-id", run]
     with router(endpoint, tmp_path), \
-            service("learner", "--out", tmp_path / "learner", "--resume", *flags, log_path=tmp_path / "learner.log"):
+            service("learner", "--out", tmp_path / "learner", "--resume", "--algo", "dyna", *flags,
+                    log_path=tmp_path / "learner.log"):
         session = zenoh_client(endpoint)
         try:
             statuses = []
