@@ -243,6 +243,8 @@ class EpisodeSummary(Message):
     wall_time: Stamp
     rejected: Reasons = Field(default_factory=dict)   # the actor's dropped messages by reason
     dropped: Reasons = Field(default_factory=dict)    # broadcasts its full inbox dropped unread, by kind
+    shard_index: int = Field(0, ge=0, le=MAX_ACTORS)  # the share of the rolls this episode's roll came from:
+    shard_count: int = Field(1, ge=0, le=MAX_ACTORS)  # rolls r with r mod count == index
     received_bytes: Count = 0   # Q-table and codebook bytes this actor received so far
 
 

@@ -335,18 +335,22 @@ def test_auto_actors_share_the_rolls_among_themselves(tmp_path, endpoint):
     actor = ["actor", "--actor-index", "auto", "--episodes", "20", *flags]
     with router(endpoint, tmp_path), service("learner", "--out", tmp_path / "l", *flags), \
             service("monitor", "--out", tmp_path / "m", *flags):
+        # the monitor's first status line comes after its subscribers: from then on no summary is missed
+        wait_for(lambda: (tmp_path / "m" / "status.jsonl").is_file() and (tmp_path / "m" / "status.jsonl").stat().st_size,
+                 120, message="the monitor up")
         with service(*actor, log_path=tmp_path / "a1.log") as a1, service(*actor, log_path=tmp_path / "a2.log") as a2:
             assert a1.wait(180) == 0 and a2.wait(180) == 0
         wait_for(lambda: len(read_jsonl(tmp_path / "m" / "episodes.jsonl")) >= 40, 20, message="40 episodes")
     by_actor = {}
     for e in read_jsonl(tmp_path / "m" / "episodes.jsonl"):
-        by_actor.setdefault(e["actor_id"], []).append((e["wall_time"], int(e["object_roll_deg"])))
+        by_actor.setdefault(e["actor_id"], []).append(e)
     assert len(by_actor) == 2 and all(len(r) == 20 for r in by_actor.values())
-    # while both are up, actor k of 2 takes the rolls r with r mod 2 == k: one parity each
-    (a, ea), (b, eb) = by_actor.items()
-    both = (max(ea[0][0], eb[0][0]), min(ea[-1][0], eb[-1][0]))
-    parities = [{r % 2 for t, r in eps[1:] if both[0] < t <= both[1]} for eps in (ea, eb)]
-    assert all(len(p) == 1 for p in parities) and parities[0] != parities[1], by_actor
+    # every episode's roll is in the share its actor held then (events, not times: the summary
+    # says which), and once both were up, actor k of 2 took the rolls r with r mod 2 == k
+    for episodes in by_actor.values():
+        assert all(int(e["object_roll_deg"]) % e["shard_count"] == e["shard_index"] for e in episodes)
+    halves = [{e["shard_index"] for e in episodes if e["shard_count"] == 2} for episodes in by_actor.values()]
+    assert all(len(h) == 1 for h in halves) and halves[0] != halves[1], by_actor
     assert "now actor" in (tmp_path / "a1.log").read_text()
 
 

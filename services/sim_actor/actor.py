@@ -131,7 +131,8 @@ class Actor:
             policy_version=replica.version, epsilon=epsilon, transitions_sent=self.transitions_sent,
             env_steps_per_s=steps / elapsed if elapsed > 0 else 0.0, wall_time=time.time(),
             rejected=dict(self.replica.rejected), received_bytes=self.replica.received_bytes,
-            dropped=dict(self.inbox.dropped) if self.inbox is not None else {})
+            dropped=dict(self.inbox.dropped) if self.inbox is not None else {},
+            shard_index=self.shard.index, shard_count=self.shard.count)
 
     def run(self, session) -> None:
         import zenoh
