@@ -253,7 +253,8 @@ def run(args: argparse.Namespace) -> int:
         _wait_listening(endpoint, router)
         services.start("learner", ["learner", "--out", str(out), "--algo", args.algo, "--seed",
                                    str(args.seed), *session_flags, *args.learner_arg])
-        services.start("monitor", ["monitor", "--out", str(out), *session_flags])
+        monitor = services.start("monitor", ["monitor", "--out", str(out), *session_flags])
+        _wait_for_monitor(endpoint, run_id, monitor, services.logs / "monitor.log")
         actor_names = []
         for k in range(args.actors):
             argv = ["actor", "--actor-index", str(k), "--actors", str(args.actors), "--seed", str(args.seed),
@@ -302,6 +303,22 @@ def run(args: argparse.Namespace) -> int:
         report = evaluate_checkpoint(checkpoint_file, out / "eval", view=view)
         print(summary_line(report, out / "eval"), flush=True)
     return 0
+
+
+def _wait_for_monitor(endpoint: str, run_id: str, monitor: subprocess.Popen, log: Path,
+                      timeout: float = 120.0) -> None:
+    """Start no actor before the monitor listens (its liveliness token follows its subscribers),
+    so it records every episode: short episodes were over before a slow monitor was up."""
+    with open_session(session_args(["-e", endpoint, "--run-id", run_id]), "train") as session:
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            if monitor.poll() is not None:
+                raise ServiceError(f"the monitor exited at start-up (code {monitor.returncode}); see {log}")
+            if any(reply.ok is not None for reply in
+                   session.liveliness().get(keys.alive(run_id, "monitor", "0"), timeout=1.0)):
+                return
+            time.sleep(0.1)
+    raise ServiceError(f"the monitor was not up within {timeout:g} s; see {log}")
 
 
 def _supervise(args, endpoint, run_id, services: Services, actor_names, progress: "Progress"):
