@@ -84,10 +84,33 @@ def test_render_writes_the_view_under_a_light(tmp_path):
     assert warm[0] > warm[2]          # red over blue: the cast is in the picture
 
 
-def _eval(short_run, tmp_path, light, constancy="palette"):
+@pytest.fixture(scope="module")
+def trained_under_one_light(tmp_path_factory):
+    """A controller trained in process under the scene's light alone (so colour constancy is what
+    carries it to other lights), 1,500 env steps of the default rule, seed 0: bit-reproducible,
+    so the figures below are this code's every time."""
+    import numpy as np
+
+    from services.in_process import connected_actor
+    from services.learner import checkpoint
+    from services.learner.core import LearnerSettings, TabularLearner
+    learner = TabularLearner(LearnerSettings(seed=0))
+    actor = connected_actor(learner, "t-one-light", 0, light_randomize=None)
+    rng, episode = np.random.default_rng(0), 0
+    while actor.steps_done < 1500:
+        actor.episode(episode, float(rng.integers(360)), lambda: None, 1500 - actor.steps_done)
+        episode += 1
+    actor.env.close()
+    arrays, meta = learner.state_dict()
+    path = tmp_path_factory.mktemp("one-light") / checkpoint.CHECKPOINT_NAME
+    checkpoint.save(path, arrays, {**meta, "version": 1})
+    return path
+
+
+def _eval(checkpoint_path, tmp_path, light, constancy="palette"):
     out = tmp_path / f"{constancy}-{light}"
     proc = subprocess.run([sys.executable, "-m", "services.cli", "eval", "--checkpoint",
-                           str(short_run / "checkpoint.msgpack"), "--out", str(out), "--rolls", "0:360:15",
+                           str(checkpoint_path), "--out", str(out), "--rolls", "0:360:15",
                            "--light", light, "--color-constancy", constancy, "--no-figures"],
                           cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
@@ -98,16 +121,16 @@ def _eval(short_run, tmp_path, light, constancy="palette"):
     return [r["final_roll_deg"] for r in report["per_roll"]]
 
 
-def test_a_trained_controller_under_a_warm_and_a_dim_light(short_run, tmp_path):
+def test_a_trained_controller_under_a_warm_and_a_dim_light(trained_under_one_light, tmp_path):
     """Same noise seeds: under a warm cast the controller's episodes end where they end under
     the default light far more often with colour constancy than without; under a dim light at
-    least as often. (A controller of 8 episodes has few, far-apart states, so a label here and
-    there still moves some episodes: the full check is bench/illumination.py's, on the default
-    controller.)"""
-    default = _eval(short_run, tmp_path, "1,1,1")
+    least as often. (A short-trained controller has few, far-apart states, so a label here and
+    there still moves some episodes: the full check is bench/illumination.py's.)"""
+    default = _eval(trained_under_one_light, tmp_path, "1,1,1")
 
     def same(light, constancy):
-        return sum(abs(a - b) < 1e-6 for a, b in zip(default, _eval(short_run, tmp_path, light, constancy)))
+        return sum(abs(a - b) < 1e-6 for a, b in zip(default, _eval(trained_under_one_light, tmp_path, light,
+                                                                    constancy)))
     warm_cc, warm_none = same("1.1,0.85,0.6", "palette"), same("1.1,0.85,0.6", "none")
     assert warm_cc >= warm_none + 3, (warm_cc, warm_none)      # measured: 3 vs 0 of 12, 6 vs 0
     assert same("0.35,0.35,0.35", "palette") >= same("0.35,0.35,0.35", "none")
