@@ -92,6 +92,7 @@ class AcchServoEnv(gym.Env):
         self.smoothing_px = float(smoothing_px)
         self.tone_correction = bool(tone_correction)
         self._tone: float | None = None     # this episode's tone-curve exponent, when corrected
+        self._tone_lut: np.ndarray | None = None   # and the table that undoes it (None: nothing to undo)
         self.render_mode = render_mode
         self.joint_noise_deg = float(joint_noise_deg)
         self.max_steps = int(max_steps)
@@ -188,9 +189,10 @@ class AcchServoEnv(gym.Env):
         if self.tone_correction:    # the curve stays through an episode: its first image decides
             if self._tone is None:   # read from the smoothed image, as the labels will see it
                 self._tone = self.constancy.estimate_tone(self._smoothed(image))
-            if self._tone != 1.0:
-                lut = np.clip(np.rint(255.0 * (np.arange(256) / 255.0) ** self._tone), 0, 255).astype(np.uint8)
-                image = lut[image]
+                self._tone_lut = (None if self._tone == 1.0 else np.clip(
+                    np.rint(255.0 * (np.arange(256) / 255.0) ** self._tone), 0, 255).astype(np.uint8))
+            if self._tone_lut is not None:
+                image = self._tone_lut[image]
         self._image = image
         # the light stays through an episode: its first image gets the full search, later ones
         # refine the correction from there
