@@ -3,11 +3,16 @@ the process that started it."""
 
 from __future__ import annotations
 
+import faulthandler
 import os
 import signal
+import sys
 from typing import Callable
 
 PARENT_ENV = "ACCH_SERVO_PARENT_PID"   # set by processes.start: the pid a child must not outlive
+# a service still running this long after its stop signal is stuck (a clean stop, checkpoint
+# included, takes about a second): it writes every thread's stack to its log and exits
+STOP_GRACE_S = 60.0
 
 
 def die_with_parent() -> None:
@@ -27,9 +32,21 @@ def die_with_parent() -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
-def stop_on_signals(request_stop: Callable[[], None]) -> None:
-    """Call ``request_stop`` on SIGTERM and SIGINT; the service's loop then ends cleanly."""
+def stop_on_signals(request_stop: Callable[[], None], grace_s: float = STOP_GRACE_S) -> None:
+    """Call ``request_stop`` on SIGTERM and SIGINT; the service's loop then ends cleanly. If it
+    has not ended ``grace_s`` later, the stacks of its threads go to stderr (its log) and the
+    process exits with 1: nothing outlives a stop, even a service stuck in a call. SIGUSR1
+    writes the stacks at any time, without stopping (``kill -USR1 PID``: where is it?)."""
+    armed = []
+
     def handler(signum, frame):  # noqa: ARG001
+        if grace_s > 0 and not armed:               # from the first signal on: a second does not postpone it
+            faulthandler.dump_traceback_later(grace_s, exit=True, file=sys.stderr)
+            armed.append(signum)
         request_stop()
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
+    try:
+        faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)
+    except (AttributeError, ValueError, OSError):
+        pass                                            # no SIGUSR1 here (Windows), or no stderr

@@ -28,6 +28,27 @@ def _alive(pid: int) -> bool:
         return False
 
 
+def _left(children: list[int]) -> str:
+    """The services still alive, by command line (for the failure message)."""
+    names = []
+    for c in children:
+        if _alive(c):
+            try:
+                with open(f"/proc/{c}/cmdline", "rb") as f:
+                    names.append(f"{c}: " + f.read().replace(b"\0", b" ").decode(errors="replace")[-120:])
+            except FileNotFoundError:
+                pass
+    return "; ".join(names)
+
+
+def _logs(out) -> str:
+    """The tail of every service log train wrote."""
+    tails = []
+    for log in sorted((out / "logs").glob("*.log")) if (out / "logs").is_dir() else []:
+        tails.append(f"[{log.name}] " + "\n".join(log.read_text(errors="replace").splitlines()[-40:]))
+    return "\n".join(tails)
+
+
 def _start_train(tmp_path, run_id):
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "services.cli", "train", "--minutes", "30", "--no-eval",
@@ -59,5 +80,28 @@ def test_no_service_outlives_a_killed_train(tmp_path):
     proc, out, children = _start_train(tmp_path, "t-stop-kill")
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=10)
-    wait_for(lambda: not [c for c in children if _alive(c)], 90, message="every service gone after train's SIGKILL")
+    try:
+        wait_for(lambda: not [c for c in children if _alive(c)], 120, message="every service gone after train's SIGKILL")
+    except TimeoutError as e:
+        left = _left(children)
+        for c in children:                      # where they are stuck: their stacks, into their logs
+            if _alive(c):
+                os.kill(c, signal.SIGUSR1)
+        time.sleep(2)
+        raise AssertionError(f"{e}; still alive: {left}; logs:\n{_logs(out)}") from None
     assert (out / "checkpoint.msgpack").is_file()      # the learner stopped as on any SIGTERM: it checkpointed
+
+
+def test_a_service_stuck_after_its_stop_signal_exits_with_its_stacks():
+    """A stop request the service's loop never sees (stuck in a call): after the grace period
+    it writes where every thread is and exits with 1, instead of outliving its stop."""
+    code = ("import time\nfrom services.lifecycle import stop_on_signals\n"
+            "stop_on_signals(lambda: None, grace_s=1.0)\nprint('up', flush=True)\n"
+            "def stuck_in_a_call():\n    while True: time.sleep(0.1)\nstuck_in_a_call()\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "up"
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1, err
+    assert "stuck_in_a_call" in err, err          # the stack says where it was
