@@ -185,7 +185,17 @@ class AcchServoEnv(gym.Env):
 
     def _move(self) -> np.ndarray:
         self.physics.move_to(self.elevation_deg, self.roll_deg, self.joint_noise_deg, self.np_random)
-        image = camera_image(self.physics.render(), self.camera, self.np_random)
+        return self.perceive(camera_image(self.physics.render(), self.camera, self.np_random))
+
+    def new_view(self) -> None:
+        """A new episode: the next image's tone curve and light are read afresh."""
+        self._gains = None
+        self._tone = None
+
+    def perceive(self, image: np.ndarray) -> np.ndarray:
+        """Everything between a camera image and the state: the tone correction, the colour
+        constancy (both read from the episode's first image, refined after), the smoothing,
+        the palette labels and the ACCH. What a real cell runs on each frame of its camera."""
         if self.tone_correction:    # the curve stays through an episode: its first image decides
             if self._tone is None:   # read from the smoothed image, as the labels will see it
                 self._tone = self.constancy.estimate_tone(self._smoothed(image))
@@ -245,8 +255,7 @@ class AcchServoEnv(gym.Env):
         self.physics.set_object_roll(self.object_roll_deg)
         self._started = True
         self.elevation_deg, self.roll_deg, self.steps = 0.0, 0.0, 0
-        self._gains = None
-        self._tone = None
+        self.new_view()
         self.final_view = None
         obs = self._move()
         return obs, self._info(None, None)
