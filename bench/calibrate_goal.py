@@ -38,10 +38,10 @@ def measure(env: AcchServoEnv, object_rolls, samples: int, noise_deg: float, see
             clean.append(abs(env.goal_comparison(physics.render(), roll)[0]))
             for _ in range(samples):
                 physics.move_to(GOAL_ELEVATION_DEG, roll + offset, noise_deg, rng)
-                r, d = env.goal_comparison(physics.render(), roll)
+                r, d, c = env.goal_comparison(physics.render(), roll)
                 rot.append(abs(r))
                 dist.append(d)
-                goal.append(env.goal_check.is_goal(r, d))
+                goal.append(env.goal_check.is_goal(r, c))
                 errors.append(roll_error_deg(physics.achieved_pose().gripper_roll_deg, roll))
         rows.append((offset, *(np.array(v) for v in (clean, rot, dist, errors, goal))))
     return rows

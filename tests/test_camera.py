@@ -189,3 +189,22 @@ def test_the_view_settings_are_part_of_what_states_are_labelled_with(short_run, 
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "--smoothing-px and --tone-correction it was trained with" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("camera", [dict(read_noise=8.0), dict(jpeg_quality=60), dict(gamma=0.8, read_noise=4.0),
+                                    dict(defocus_px=1.2, motion_blur_px=2.0)])
+def test_the_goal_check_sees_the_right_view_through_a_real_camera(camera):
+    """The right roll through a noisy, compressed or toned camera is still judged a goal (its
+    coherence with the goal image stays high although its L1 distance grows), one roll step
+    off is not, and neither is another face."""
+    from services.sim_actor.env import AcchServoEnv
+    env = AcchServoEnv(camera=CameraSettings(**camera), smoothing_px=1.5, tone_correction=True, joint_noise_deg=0.0)
+    judged = {}
+    for offset, elevation in ((0.0, 90.0), (5.0, 90.0), (90.0, 90.0), (0.0, 50.0)):
+        env.reset(seed=1, options={"object_roll_deg": 33.0})
+        env.elevation_deg, env.roll_deg = elevation, 33.0 + offset
+        env._move()
+        rotation, _, coherence = env.goal_comparison(env._image, 33.0)
+        judged[(offset, elevation)] = (env.goal_check.is_goal(rotation, coherence), round(coherence, 3))
+    env.close()
+    assert [v[0] for v in judged.values()] == [True, False, False, False], judged

@@ -13,7 +13,7 @@ from .histogram import (DEFAULT_N_ANGLE_BINS, DEFAULT_N_COLORS, DEFAULT_RADIUS, 
                         acch_length, acch_reference, cross_color_part, disk_mask,
                         pair_colors, pair_index)
 from .palette import Palette, PaletteError
-from .rotation import harmonics, rotation_deg
+from .rotation import coherence, harmonics, rotation_deg
 
 __all__ = [
     "Codebook", "DEFAULT_STATE_BUDGET", "DEFAULT_STATE_METRIC", "DEFAULT_STATE_THRESHOLD",

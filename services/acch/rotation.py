@@ -56,3 +56,15 @@ def rotation_deg(a: np.ndarray, b: np.ndarray, n_colors: int, n_angle_bins: int)
     fine = phase_deg(2) / 4.0
     best = min((fine + 90.0 * m for m in (-2, -1, 0, 1, 2)), key=lambda f: abs(f - coarse))
     return float((best + 90.0) % 180.0 - 90.0)
+
+
+def coherence(a: np.ndarray, b: np.ndarray, n_colors: int, n_angle_bins: int) -> float:
+    """How alike two views are up to an in-plane rotation, in [0, 1]: the magnitude of the
+    pooled first harmonics' correlation (``rotation_deg`` reads its phase), normalised. 1 for
+    a view and any turn of it; measured at elevation 90: 0.99 noise-free, median 0.97 through a
+    real camera's noise, JPEG and tone (``CameraRandomizer``), 0.01-0.15 against the views from
+    elevation 30-60 (another face, not this one turned into line)."""
+    h_a = part_harmonics(cross_color_part(a, n_colors, n_angle_bins), n_angle_bins, 1)
+    h_b = part_harmonics(cross_color_part(b, n_colors, n_angle_bins), n_angle_bins, 1)
+    norm = float(np.linalg.norm(h_a) * np.linalg.norm(h_b))
+    return float(abs(np.vdot(h_b, h_a)) / norm) if norm > 0 else 0.0

@@ -52,7 +52,7 @@ import numpy as np
 
 from services.acch.constancy import DEFAULT_METHOD as DEFAULT_CONSTANCY
 from services.acch.constancy import PaletteConstancy
-from services.acch import (DEFAULT_RADIUS, acch, acch_length, cross_color_part, disk_mask,
+from services.acch import (DEFAULT_RADIUS, acch, acch_length, coherence, cross_color_part, disk_mask,
                            distance, rotation_deg)
 
 from .actions import ACTIONS_DEG, N_ACTIONS
@@ -172,8 +172,9 @@ class AcchServoEnv(gym.Env):
         check = self.goal_check
         return acch(self.labels(rgb, gains), self.n_colors, check.n_angle_bins, check.radius, self.mask)
 
-    def goal_comparison(self, rgb: np.ndarray, object_roll_deg: float) -> tuple[float, float]:
-        """(rotation in deg, cross-colour L1 distance) of an image against the goal image."""
+    def goal_comparison(self, rgb: np.ndarray, object_roll_deg: float) -> tuple[float, float, float]:
+        """(rotation in deg, cross-colour L1 distance, coherence) of an image against the goal
+        image; the goal check reads the rotation and the coherence (``GoalCheck``)."""
         n, bins = self.n_colors, self.goal_check.n_angle_bins
         # the episode's own image keeps the episode's correction (estimated once, in _move)
         mine = self.goal_features(rgb, self._gains if rgb is self._image else None)
@@ -181,7 +182,8 @@ class AcchServoEnv(gym.Env):
             self.final_view = mine     # what an actor sends with the episode's last transition
         goal = self._goal_of(object_roll_deg)
         return (rotation_deg(mine, goal, n, bins),
-                distance(cross_color_part(mine, n, bins), cross_color_part(goal, n, bins), "l1"))
+                distance(cross_color_part(mine, n, bins), cross_color_part(goal, n, bins), "l1"),
+                coherence(mine, goal, n, bins))
 
     def _move(self) -> np.ndarray:
         self.physics.move_to(self.elevation_deg, self.roll_deg, self.joint_noise_deg, self.np_random)
@@ -277,7 +279,7 @@ class AcchServoEnv(gym.Env):
         reward = self.rewards.intermediate
         if terminated:
             comparison = self.goal_comparison(self._image, self.object_roll_deg)
-            outcome = "goal" if self.goal_check.is_goal(*comparison) else "crash"
+            outcome = "goal" if self.goal_check.is_goal(comparison[0], comparison[2]) else "crash"
             reward = self.rewards.goal if outcome == "goal" else self.rewards.crash
         truncated = not terminated and self.steps >= self.max_steps
         if truncated:
@@ -293,7 +295,7 @@ class AcchServoEnv(gym.Env):
     def close(self):
         self.physics.close()
 
-    def _info(self, outcome: str | None, comparison: tuple[float, float] | None) -> dict:
+    def _info(self, outcome: str | None, comparison: tuple[float, float, float] | None) -> dict:
         achieved = self.physics.achieved_pose()
         return {
             "gripper_elevation_deg": achieved.gripper_elevation_deg,
@@ -306,6 +308,7 @@ class AcchServoEnv(gym.Env):
             "off_axis_m": achieved.off_axis_m,
             "goal_rotation_deg": None if comparison is None else comparison[0],
             "goal_distance": None if comparison is None else comparison[1],
+            "goal_coherence": None if comparison is None else comparison[2],
             "outcome": outcome,
             "steps": self.steps,
         }

@@ -49,18 +49,24 @@ class GoalCheck:
 
     A finer ACCH than the state's (36 angle bins of 5 deg, radius 12 px) over the camera's
     disk. Goal: the rotation read from the two ACCHs' angular harmonics
-    (``services.acch.rotation_deg``) is at most ``tolerance_deg``, and the L1 distance of their
-    cross-colour parts is at most ``max_distance`` (the same view, not another face turned
-    into line). A tolerance of 2.5 deg, half a roll step, makes exactly one reachable gripper
-    roll a goal for almost every object roll: the nearest one.
+    (``services.acch.rotation_deg``) is at most ``tolerance_deg``, and their coherence
+    (``services.acch.coherence``: how alike they are up to a rotation) at least
+    ``min_coherence`` (the same view, not another face turned into line). A tolerance of 2.5
+    deg, half a roll step, makes exactly one reachable gripper roll a goal for almost every
+    object roll: the nearest one.
+
+    (The guard was an L1 distance of at most 0.15 until a real camera came: its noise, JPEG and
+    tone move the right view's L1 to a median 0.17-0.30, so half the goals, four fifths under a
+    random light, were judged crashes; the coherence stays 0.97 there, 0.99 noise-free, and is
+    0.01-0.15 for another face.)
     """
     radius: float = 12.0
     n_angle_bins: int = 36
     tolerance_deg: float = DEFAULT_GOAL_TOLERANCE_DEG
-    max_distance: float = 0.15
+    min_coherence: float = 0.5
 
-    def is_goal(self, rotation_deg: float, distance: float) -> bool:
-        return abs(rotation_deg) <= self.tolerance_deg and distance <= self.max_distance
+    def is_goal(self, rotation_deg: float, coherence: float) -> bool:
+        return abs(rotation_deg) <= self.tolerance_deg and coherence >= self.min_coherence
 
 
 def roll_error_deg(gripper_roll_deg: float, object_roll_deg: float, period: float = 180.0) -> float:
