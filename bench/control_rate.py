@@ -7,9 +7,10 @@ Everything the controller does with a frame is timed, as ``AcchServoEnv.perceive
 ``GreedyPolicy.action`` do it: the tone correction and colour constancy (the full search on an
 episode's first frame, a refinement after), the smoothing, the palette labels, the ACCH, the
 nearest stored state and the argmax. The frames are the camera images of greedy episodes over
-random object rolls (recorded first, then replayed through the timing), with the image smoothing
-and tone correction the checkpoint's run was trained with (its train.json). The codebook is
-filled up to ``--states`` (the learner's budget, 8,192) with the ACCHs of more real views
+random object rolls (recorded first, then replayed through the timing), with the image
+smoothing and tone correction the checkpoint's states were labelled with
+(``run_eval.checkpoint_view``). The codebook is filled up to ``--states`` (the learner's
+budget, 8,192) with the ACCHs of more real views
 (random actions, random lights, random cameras), as a long run's codebook would be: the search
 is linear in the states. One line: p50 and p99 per frame, as a share of a 50 Hz frame period
 (20 ms; target p99 under a fifth of it), the first frames apart, and the stage that dominates.
@@ -18,7 +19,6 @@ is linear in the states. One line: p50 and p99 per frame, as a share of a 50 Hz 
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
@@ -32,15 +32,6 @@ sys.path.insert(0, str(ROOT))
 from bench.timing import pin_one_core  # noqa: E402
 
 FRAME_MS = 1000.0 / 50.0        # the paper's visual servo loops: about 50 Hz
-
-
-def view_of(checkpoint: Path) -> dict:
-    """The --smoothing-px and --tone-correction a run was trained with (its train.json)."""
-    settings = checkpoint.parent / "train.json"
-    if not settings.is_file():
-        return {}
-    recorded = json.loads(settings.read_text())
-    return {k: recorded[k] for k in ("smoothing_px", "tone_correction") if k in recorded}
 
 
 def record_episodes(env, policy, n: int, rng) -> list[list[np.ndarray]]:
@@ -106,7 +97,7 @@ def main() -> int:
         parser.error(str(exc))
 
     from services.evaluation.policy import GreedyPolicy
-    from services.evaluation.run_eval import check_palette
+    from services.evaluation.run_eval import check_palette, checkpoint_view
     from services.learner import CheckpointError
     from services.sim_actor.actions import InPlace
     from services.sim_actor.env import AcchServoEnv
@@ -116,7 +107,10 @@ def main() -> int:
         policy = GreedyPolicy.load(args.checkpoint)
     except CheckpointError as exc:
         parser.error(str(exc))
-    env = AcchServoEnv(**view_of(args.checkpoint))
+    env = AcchServoEnv()
+    view = checkpoint_view(policy, env, args.checkpoint)
+    env.close()
+    env = AcchServoEnv(**view)
     try:
         check_palette(policy, env)
     except UsageError as exc:

@@ -7,8 +7,8 @@ For each condition (each at two levels: sensor noise, shot noise, defocus and mo
 JPEG, gamma both ways, exposure, white balance, vignetting, a tilted and a shifted mount, the
 pack off its place; and all of them together at half the higher level) and each checkpoint,
 ``acch-servo eval`` over the rolls with that camera (services/sim_actor/camera.py), and with the
-image smoothing and tone correction its run was trained with (read from the ``train.json``
-beside the checkpoint; none without one). One line per condition, the checkpoints side by side (mean / p95 / max deg,
+image smoothing and tone correction its states were labelled with (eval finds them:
+``run_eval.checkpoint_view``). One line per condition, the checkpoints side by side (mean / p95 / max deg,
 % at the top), a summary line (how many conditions each checkpoint meets: mean <= 2.5, p95 <=
 5, max <= 10, every episode at the top), OUT/reality.json and OUT/conditions.png (one view under
 each condition).
@@ -47,15 +47,6 @@ CONDITIONS = {
                     "jpeg_quality": 75, "gamma": 0.85, "exposure": 0.9, "white_balance": (1.05, 0.95),
                     "vignetting": 0.15, "mount_tilt_deg": 1.0, "mount_offset_mm": 2.5, "placement": (7.07, 7.07)},
 }
-
-
-def view_of(checkpoint: Path) -> dict:
-    """The --smoothing-px and --tone-correction a run was trained with (its train.json)."""
-    settings = checkpoint.parent / "train.json"
-    if not settings.is_file():
-        return {}
-    recorded = json.loads(settings.read_text())
-    return {k: recorded[k] for k in ("smoothing_px", "tone_correction") if k in recorded}
 
 
 def split(condition: dict):
@@ -123,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 report = evaluate_checkpoint(path, args.out / "evals" / label / name.replace(" ", "_").replace("/", "-"),
                                              args.rolls, args.workers, figures=False, camera=camera,
-                                             placement=placement, view=view_of(path))
+                                             placement=placement)
             except UsageError as exc:
                 parser.exit(2, f"reality.py: error: {exc}\n")
             row[label] = {k: report[k] for k in ("mean_error_deg", "p95_error_deg", "max_error_deg",

@@ -52,6 +52,7 @@ def add_field_flag(parser, model: type[BaseModel], field: str, flag: str | None 
         elif kind is _on_off:
             kwargs.setdefault("metavar", "on|off")
     text = kwargs.pop("help", None) or info.description or ""
+    default = kwargs["default"]        # the flag's own (a command may take its default elsewhere: None)
     shown = {True: "on", False: "off"}.get(default, default) if isinstance(default, bool) else default
     kwargs["help"] = f"{text} (default {shown})" if default is not None and kwargs.get("action") is None \
         else text

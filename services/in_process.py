@@ -36,7 +36,8 @@ def connect(learner, actor) -> None:
 
 def connected_actor(learner, run_id: str, seed: int, **settings):
     """An actor with what ``acch-servo train`` gives the learner's rule (its step cost,
-    exploration and training light; ``settings`` override), connected to ``learner``."""
+    exploration, training light and camera, and view; ``settings`` override), connected to
+    ``learner``."""
     from services.sim_actor.actor import Actor
     from services.recipes import RECIPES
     from services.sim_actor.config import ActorConfig
@@ -45,7 +46,8 @@ def connected_actor(learner, run_id: str, seed: int, **settings):
     algo = learner.settings.algo
     recipe = RECIPES[algo]
     settings = {"step_cost": default_step_cost(algo), "epsilon_episodes": recipe.epsilon_episodes,
-                "light_randomize": recipe.light_randomize, **settings}
+                "light_randomize": recipe.light_randomize, "camera_randomize": recipe.camera_randomize,
+                **recipe.view(), **settings}
     actor = Actor(ActorConfig(seed=seed, **settings), run_id)
     connect(learner, actor)
     return actor

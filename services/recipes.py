@@ -3,8 +3,10 @@ learner's and the actors' own defaults and compose.
 
 ``DEFAULT_ALGO`` is the rule the project has measured to be its best on every target at once
 (quality on the 360 rolls and on held-out rolls, robustness to light, few trials, training
-time; docs and ``bench/repeatability.py``): hindsight, 20,000 env steps under a random light
-each episode. The others keep the budgets and exploration they were measured with.
+time; robustness to a real camera; docs, ``bench/repeatability.py`` and ``bench/reality.py``):
+hindsight, 20,000 env steps under a random light and a random camera each episode, each image
+smoothed (sigma 1.5 px) and its tone curve undone before labelling. The others keep the
+budgets, exploration and light they were measured with, and the ideal camera.
 
 No imports from the services: every service may read this table.
 """
@@ -25,6 +27,13 @@ class Recipe:
     episodes: int | None = None         # train's budget: episodes over all actors, or
     steps: int | None = None            # env steps over all actors
     light_randomize: str | None = None  # LOW:HIGH:RATIO, or None: the scene's light
+    camera_randomize: str | None = None  # a CameraRandomizer preset (real), or None: the ideal camera
+    smoothing_px: float = 0.0           # the view: Gaussian blur before labelling (sigma, px) ...
+    tone_correction: bool = False       # ... and the tone curve read from each episode's first image
+
+    def view(self) -> dict:
+        """How this recipe's images become labels (``--smoothing-px``, ``--tone-correction``)."""
+        return {"smoothing_px": self.smoothing_px, "tone_correction": self.tone_correction}
 
     def budget(self) -> str:
         return f"{self.steps} env steps" if self.steps else f"{self.episodes} episodes"
@@ -32,7 +41,9 @@ class Recipe:
 
 RECIPES = {
     # few trials and every light: run-to-run figures in bench/repeatability.py
-    "hindsight": Recipe(epsilon_episodes=50, steps=20_000, light_randomize=TRAINING_LIGHTS),
+    # and a real camera: bench/reality.py
+    "hindsight": Recipe(epsilon_episodes=50, steps=20_000, light_randomize=TRAINING_LIGHTS,
+                        camera_randomize="real", smoothing_px=1.5, tone_correction=True),
     # dyna about 7.5 minutes with 2 actors on 2 cores, q and mc about 10
     "dyna": Recipe(epsilon_episodes=200, episodes=5000),
     "q": Recipe(epsilon_episodes=1000, episodes=10_000),

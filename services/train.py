@@ -59,8 +59,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera-randomize", default=None, metavar="real|off",
                         help="train under a random camera and placement each episode (real: sensor noise, "
                              "blur, JPEG, tone, white balance, vignetting, mount and placement up to a real "
-                             "cell's levels, services/sim_actor/camera.py), or off (default off)")
-    view_flags(parser)
+                             "cell's levels, services/sim_actor/camera.py), or off: the ideal camera (default: "
+                             + ", ".join(f"{r.camera_randomize or 'off'} for {a}" for a, r in RECIPES.items()) + ")")
+    view_flags(parser, defaults="the algo's recipe: " + ", ".join(
+        f"{r.smoothing_px:g} px and tone correction {'on' if r.tone_correction else 'off'} for {a}"
+        for a, r in RECIPES.items()))
     camera_flags(parser)
     parser.add_argument("--out", type=Path, default=None, help="run folder (default runs/<run-id>)")
     parser.add_argument("--run-id", default=None, help="default: train-<date>-<time>")
@@ -129,8 +132,9 @@ def _defaults_taken(args) -> list[str]:
     taken = []
     if args.episodes is None and args.steps is None and args.minutes is None:
         taken.append("budget")
-    if args.light_randomize is None:
-        taken.append("light_randomize")
+    for name in ("light_randomize", "camera_randomize", "smoothing_px", "tone_correction"):
+        if getattr(args, name) is None:
+            taken.append(name)
     return taken
 
 
@@ -179,14 +183,14 @@ def run(args: argparse.Namespace) -> int:
             LightRandomizer.parse(light_randomize)
         except ValueError as exc:
             raise UsageError(f"--light-randomize: {exc} (or off)") from None
-    camera_randomize = unless_off(args.camera_randomize)
+    camera_randomize = unless_off(recipe.camera_randomize if args.camera_randomize is None else args.camera_randomize)
     if camera_randomize is not None:
         try:
             CameraRandomizer.parse(camera_randomize)
         except ValueError as exc:
             raise UsageError(f"--camera-randomize: {exc}") from None
     camera, placement = camera_from_args(args)
-    view = {name: getattr(args, name) for name in VIEW_FLAGS}
+    view = {name: recipe.view()[name] if getattr(args, name) is None else getattr(args, name) for name in VIEW_FLAGS}
     try:
         ActorConfig(**view)
     except ValidationError as exc:
@@ -233,6 +237,9 @@ def run(args: argparse.Namespace) -> int:
     default = " (the default: the best measured, bench/repeatability.py)" if args.algo == DEFAULT_ALGO else ""
     light = f"randomised {light_randomize}" if light_randomize else "the scene's"
     cell = f"randomised {camera_randomize}" if camera_randomize else describe(camera, placement)
+    if view["smoothing_px"] or view["tone_correction"]:
+        cell += (f", images smoothed {view['smoothing_px']:g} px" if view["smoothing_px"] else ", images") + \
+            (" and tone-corrected" if view["tone_correction"] else "")
     print(f"train: run {run_id}, {args.actors} actors, algo {args.algo}{default}, "
           f"budget {_budget(episodes, steps, args.minutes)}, light {light}, camera {cell}, "
           f"router {endpoint}, out {out}", flush=True)

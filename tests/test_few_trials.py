@@ -235,9 +235,13 @@ def test_train_stops_at_its_step_budget_exactly(tmp_path):
     assert meta["settings"]["algo"] == "hindsight"
     first = proc.stdout.splitlines()[0]
     assert "algo hindsight (the default" in first and "light randomised 0.35:1.6:1.8" in first
+    assert "camera randomised real, images smoothed 1.5 px and tone-corrected" in first
     settings = json.loads((out / "train.json").read_text())
-    assert settings["light_randomize"] == "0.35:1.6:1.8" and settings["from_recipe"] == ["light_randomize"]
-    assert "light randomised 0.35:1.6:1.8" in (out / "logs" / "actor-0.log").read_text()
+    assert settings["light_randomize"] == "0.35:1.6:1.8" and settings["camera_randomize"] == "real"
+    assert settings["smoothing_px"] == 1.5 and settings["tone_correction"] is True
+    assert settings["from_recipe"] == ["light_randomize", "camera_randomize", "smoothing_px", "tone_correction"]
+    log = (out / "logs" / "actor-0.log").read_text()
+    assert "light randomised 0.35:1.6:1.8" in log and "camera randomised real" in log
 
 
 def test_light_randomize_off_trains_under_the_scene_light(tmp_path):
@@ -251,6 +255,29 @@ def test_light_randomize_off_trains_under_the_scene_light(tmp_path):
     assert "light fixed" in (out / "logs" / "actor-0.log").read_text()
 
 
+def test_the_camera_and_the_view_can_be_turned_off(tmp_path):
+    """--camera-randomize off and --smoothing-px 0 --tone-correction off: the ideal camera and raw
+    images, as before the camera model; eval then finds that view from the checkpoint alone."""
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "train", "--steps", "60", "--camera-randomize", "off",
+                           "--smoothing-px", "0", "--tone-correction", "off", "--no-eval", "--out", str(out),
+                           "-l", f"tcp/127.0.0.1:{free_port()}", "--run-id", "t-cam-off"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    first = proc.stdout.splitlines()[0]
+    assert "camera ideal, router" in first, first
+    settings = json.loads((out / "train.json").read_text())
+    assert settings["camera_randomize"] is None and settings["smoothing_px"] == 0 and not settings["tone_correction"]
+    assert settings["from_recipe"] == ["light_randomize"]
+    (out / "train.json").unlink()          # eval finds the view without it, from the digest
+    ev = subprocess.run([sys.executable, "-m", "services.cli", "eval", "--checkpoint", str(out / "checkpoint.msgpack"),
+                         "--out", str(tmp_path / "e"), "--rolls", "0:360:90", "--no-figures"],
+                        cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert ev.returncode == 0, ev.stderr
+    config = json.loads((tmp_path / "e" / "eval.json").read_text())["config"]
+    assert config["smoothing_px"] == 0 and config["tone_correction"] is False
+
+
 def test_the_recipes_name_the_default():
     """The default algo is the learner's, the actors' exploration is its recipe's, and every
     other algo keeps what it was measured with."""
@@ -259,5 +286,9 @@ def test_the_recipes_name_the_default():
     assert DEFAULT_ALGO == LearnerSettings().algo == "hindsight"
     assert ActorConfig().epsilon_episodes == RECIPES["hindsight"].epsilon_episodes == 50
     assert RECIPES["hindsight"].steps == 20000 and RECIPES["hindsight"].light_randomize == "0.35:1.6:1.8"
+    assert RECIPES["hindsight"].camera_randomize == "real" and RECIPES["hindsight"].view() == {
+        "smoothing_px": 1.5, "tone_correction": True}
+    assert RECIPES["dyna"].camera_randomize is None and RECIPES["dyna"].view() == {
+        "smoothing_px": 0.0, "tone_correction": False}
     assert RECIPES["dyna"].episodes == 5000 and RECIPES["dyna"].light_randomize is None
     assert ActorConfig(light_randomize="off").light_randomize is None

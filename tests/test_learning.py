@@ -1,5 +1,5 @@
 """Learning quality, a regression test that can fail: the default recipe (``acch-servo
-train``'s algo, exploration and training light, services/recipes.py) trained in process (the
+train``'s algo, exploration, training light and camera, and view, services/recipes.py) trained in process (the
 services' own code, no network) on a short budget, then its greedy controller on held-out object
 rolls. In process a seed gives the same Q-table every time (batches end on counts), so the
 figures below are this code's, not a lucky run's; a broken update rule misses them
@@ -12,6 +12,7 @@ from services.evaluation.policy import GreedyPolicy, rollout
 from services.in_process import connected_actor
 from services.learner import Trained
 from services.learner.core import LearnerSettings, TabularLearner
+from services.recipes import RECIPES
 from services.sim_actor.env import AcchServoEnv
 
 STEPS = 5_000
@@ -32,7 +33,7 @@ def train(seed: int, learner: TabularLearner | None = None, steps: int = STEPS) 
 
 
 def held_out_errors(learner: TabularLearner) -> list[float]:
-    env = AcchServoEnv()
+    env = AcchServoEnv(**RECIPES[learner.settings.algo].view())     # the view its states were labelled with
     policy = GreedyPolicy(Trained(learner.codebook, learner.q, {}))
     errors = [rollout(env, policy, roll, 1000 + i)["error_deg"] for i, roll in enumerate(HELD_OUT)]
     env.close()

@@ -65,7 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"how the camera corrects the light's colour (default {DEFAULT_METHOD}; "
                              "services/acch/constancy.py)")
     parser.add_argument("--no-figures", action="store_true", help="write eval.json only")
-    view_flags(parser)
+    view_flags(parser, defaults="the checkpoint's own, found from its run's train.json or the recipes")
     camera_flags(parser)
 
 
@@ -138,6 +138,30 @@ def summarise(results: list[dict]) -> dict:
     }
 
 
+def checkpoint_view(policy, env, checkpoint_path: Path, given: dict | None = None) -> dict:
+    """The --smoothing-px and --tone-correction the checkpoint's states were labelled with:
+    those ``given`` (None for a flag not given), the rest found among the views it could have
+    been trained with (its run's train.json, the recipes', none) by the digest it records."""
+    from services.recipes import RECIPES
+    from services.sim_actor.env import view_digest
+
+    given = {k: v for k, v in (given or {}).items() if v is not None}
+    recorded = policy.trained.palette
+    candidates = []
+    settings = checkpoint_path.parent / "train.json"
+    try:
+        trained = json.loads(settings.read_text()) if settings.is_file() else {}
+        candidates.append({k: trained[k] for k in VIEW_FLAGS if k in trained})
+    except (OSError, ValueError, TypeError):
+        pass
+    candidates += [recipe.view() for recipe in RECIPES.values()] + [{"smoothing_px": 0.0, "tone_correction": False}]
+    for candidate in candidates:
+        view = {"smoothing_px": 0.0, "tone_correction": False, **candidate, **given}
+        if recorded is None or view_digest(env.palette.digest, **view) == recorded:
+            return view
+    return {"smoothing_px": 0.0, "tone_correction": False, **given}   # check_palette says why it does not fit
+
+
 def check_palette(policy, env) -> None:
     """Refuse a controller whose states were labelled with another palette (or other image
     smoothing and tone correction) than ``env``'s."""
@@ -155,7 +179,9 @@ def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:3
                         camera: CameraSettings = IDEAL_CAMERA, placement=(0.0, 0.0),
                         view: dict | None = None) -> dict:
     """The whole evaluation (``acch-servo eval``, and the end of ``acch-servo train``): the greedy
-    controller over the rolls, ``OUT/eval.json`` and the figures; returns the report."""
+    controller over the rolls, ``OUT/eval.json`` and the figures; returns the report. ``view``:
+    the image smoothing and tone correction (None, or a None in it: the checkpoint's own,
+    ``checkpoint_view``)."""
     from services.learner import CheckpointError
     from services.sim_actor.env import AcchServoEnv
 
@@ -174,7 +200,9 @@ def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:3
         policy = GreedyPolicy.load(checkpoint_path)   # fail here, not in every worker
     except CheckpointError as exc:
         raise UsageError(str(exc)) from None
-    view = dict(view or {})
+    env = AcchServoEnv(joint_noise_deg=noise_deg)
+    view = checkpoint_view(policy, env, checkpoint_path, view)
+    env.close()
     env = AcchServoEnv(joint_noise_deg=noise_deg, **view)
     check_palette(policy, env)
     env.close()

@@ -107,10 +107,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 VIEW_FLAGS = ("smoothing_px", "tone_correction")   # how an image becomes labels: the same in training and eval
 
 
-def add_view_arguments(parser: argparse.ArgumentParser) -> None:
-    """--smoothing-px and --tone-correction, for the commands that do not take every actor flag."""
+def add_view_arguments(parser: argparse.ArgumentParser, defaults: str | None = None) -> None:
+    """--smoothing-px and --tone-correction, for the commands that do not take every actor flag;
+    with ``defaults`` (what the command takes when they are not given, in words) their parsed
+    default is None."""
     for name in VIEW_FLAGS:
-        add_field_flag(parser, ActorConfig, name)
+        if defaults is None:
+            add_field_flag(parser, ActorConfig, name)
+        else:
+            add_field_flag(parser, ActorConfig, name, default=None,
+                           help=f"{ActorConfig.model_fields[name].description} (default: {defaults})")
 
 
 def config_from_args(args: argparse.Namespace) -> ActorConfig:

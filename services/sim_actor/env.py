@@ -64,6 +64,15 @@ from .physics import DEFAULT_CAMERA_DISTANCE_M, DEFAULT_LIGHT, KatanaPhysics
 from .task import (DEFAULT_GOAL_TOLERANCE_DEG, DEFAULT_JOINT_NOISE_DEG, DEFAULT_MAX_STEPS,  # noqa: F401
                    GOAL_ELEVATION_DEG, GoalCheck, Rewards, roll_error_deg)
 
+def view_digest(palette_digest: str, smoothing_px: float = 0.0, tone_correction: bool = False) -> str:
+    """The palette's digest with the view's settings (``AcchServoEnv.view_digest``)."""
+    if not smoothing_px and not tone_correction:
+        return palette_digest
+    import hashlib
+    text = f"{palette_digest}:smoothing {float(smoothing_px):g}:tone {int(bool(tone_correction))}"
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 class AcchServoEnv(gym.Env):
     """Gymnasium environment; see the module docstring for the task and the action table."""
 
@@ -125,11 +134,7 @@ class AcchServoEnv(gym.Env):
         """What the states were labelled with: the palette's digest, and with it the image's
         smoothing and tone correction when they are on (a checkpoint made under other settings
         would not match; eval refuses it in one sentence)."""
-        if not self.smoothing_px and not self.tone_correction:
-            return self.palette.digest
-        import hashlib
-        text = f"{self.palette.digest}:smoothing {self.smoothing_px:g}:tone {int(self.tone_correction)}"
-        return hashlib.sha256(text.encode()).hexdigest()[:16]
+        return view_digest(self.palette.digest, self.smoothing_px, self.tone_correction)
 
     # -- the camera ---------------------------------------------------------------------
     def set_light(self, light=DEFAULT_LIGHT) -> None:
