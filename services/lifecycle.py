@@ -22,14 +22,28 @@ def die_with_parent() -> None:
     parent = os.environ.pop(PARENT_ENV, None)     # for this process only: not for what it starts
     if not parent or not parent.isdigit():
         return
+    if os.getppid() != int(parent):
+        if not _alive(int(parent)):                 # it died before this process got here
+            os.kill(os.getpid(), signal.SIGTERM)
+        return      # started through something else (a shell, a tool): that one's death is not the parent's
     try:
         import ctypes
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(1, signal.SIGTERM, 0, 0, 0)      # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         return                                       # not Linux: the parent's own stop path remains
-    if os.getppid() != int(parent):                 # the parent died before the line above
+    if os.getppid() != int(parent):                 # the parent died between the check and the line above
         os.kill(os.getpid(), signal.SIGTERM)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def stop_on_signals(request_stop: Callable[[], None], grace_s: float = STOP_GRACE_S) -> None:

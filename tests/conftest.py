@@ -1,5 +1,6 @@
 """Helpers for tests that run real services as separate processes on loopback."""
 
+import os
 import subprocess
 import sys
 from contextlib import contextmanager
@@ -7,7 +8,13 @@ from contextlib import contextmanager
 import pytest
 
 from services import processes
+from services.lifecycle import PARENT_ENV
 from services.processes import ROOT, free_port, port_open, wait_for, zenoh_client  # noqa: F401
+
+# every service a test starts itself (subprocess.run or Popen of services.cli) gets SIGTERM when
+# this pytest process dies, even by SIGKILL (lifecycle.die_with_parent): a suite stopped part-way
+# leaves no service running
+os.environ[PARENT_ENV] = str(os.getpid())
 
 
 @pytest.fixture

@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from conftest import ROOT, free_port, wait_for
+from conftest import ROOT, free_port, port_open, wait_for
 
 
 def _children(pid: int) -> list[int]:
@@ -105,3 +105,28 @@ def test_a_service_stuck_after_its_stop_signal_exits_with_its_stacks():
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 1, err
     assert "stuck_in_a_call" in err, err          # the stack says where it was
+
+
+@pytest.mark.timeout(300)
+def test_a_killed_pytest_leaves_no_service(tmp_path):
+    """A test that starts a service itself (Popen of services.cli, not processes.start) and the
+    pytest running it killed with SIGKILL: the service goes too (conftest names pytest as the
+    parent every service must not outlive)."""
+    pidfile, endpoint = tmp_path / "router.pid", f"tcp/127.0.0.1:{free_port()}"
+    (tmp_path / "test_inner.py").write_text(
+        "import subprocess, sys, time\n"
+        f"sys.path.insert(0, {str(ROOT / 'tests')!r})\n"
+        "import conftest\n"
+        "def test_hangs_with_a_router():\n"
+        f"    proc = subprocess.Popen([sys.executable, '-m', 'services.cli', 'router', '-l', {endpoint!r}], "
+        f"cwd={str(ROOT)!r})\n"
+        f"    open({str(pidfile)!r}, 'w').write(str(proc.pid))\n"
+        "    time.sleep(600)\n")
+    inner = subprocess.Popen([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(tmp_path / "test_inner.py")],
+                             cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    wait_for(lambda: pidfile.is_file() and pidfile.read_text().strip(), 120, message="the inner test's router")
+    router = int(pidfile.read_text())
+    wait_for(lambda: port_open(endpoint), 60, message="the router listening (past its start-up)")
+    inner.kill()
+    inner.wait(timeout=30)
+    wait_for(lambda: not _alive(router), 90, message="the router gone after pytest's SIGKILL")
