@@ -1,6 +1,7 @@
 """The camera model (services/sim_actor/camera.py), the mount and the placement: each effect
 seeded and reproducible, with the statistics it claims, and every flag's one-sentence error."""
 
+import json
 import math
 import subprocess
 import sys
@@ -177,18 +178,20 @@ def test_the_tone_curve_is_read_from_the_image():
 
 
 def test_the_view_settings_are_part_of_what_states_are_labelled_with(short_run, tmp_path):
-    """Smoothing and tone correction change every label: a checkpoint trained without them is
-    refused by an eval with them, in one sentence naming the flags."""
+    """Smoothing and tone correction change every label: a checkpoint trained with the default's
+    (1.5 px, tone corrected) is refused by an eval told to use raw images, in one sentence naming
+    the flags; without the flags eval finds the view itself."""
     from services.sim_actor.env import AcchServoEnv
     plain, smoothed = AcchServoEnv(), AcchServoEnv(smoothing_px=1.5, tone_correction=True)
     assert plain.view_digest == plain.palette.digest != smoothed.view_digest
     plain.close()
     smoothed.close()
     proc = subprocess.run([sys.executable, "-m", "services.cli", "eval", "--checkpoint",
-                           str(short_run / "checkpoint.msgpack"), "--out", str(tmp_path / "e"), "--smoothing-px", "1.5"],
+                           str(short_run / "checkpoint.msgpack"), "--out", str(tmp_path / "e"), "--smoothing-px", "0"],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "--smoothing-px and --tone-correction it was trained with" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
+    assert json.loads((short_run / "eval" / "eval.json").read_text())["config"]["smoothing_px"] == 1.5
 
 
 @pytest.mark.parametrize("camera", [dict(read_noise=8.0), dict(jpeg_quality=60), dict(gamma=0.8, read_noise=4.0),

@@ -39,13 +39,19 @@ class InPlace:
     turns: int = 0
     last: int = 0
     turned_back: bool = False
+    rose_turning: int = 0     # the last action rose and turned: which way (+1, -1; 0 otherwise)
 
     def after(self, action: int) -> "InPlace":
         direction = TURN_DIRECTION.get(int(action), 0)
         if direction == 0:
-            return InPlace()        # a rise: a new elevation, a new count
+            # a rise: a new elevation, a new count
+            return InPlace(rose_turning=RISE_TURN_DIRECTION.get(int(action), 0))
         back = self.last != 0 and direction != self.last
         return InPlace(self.turns + 1, direction, self.turned_back or back)
+
+    def undoes_the_last_rise(self, action: int) -> bool:
+        """True when ``action`` rises turning back the way the last rise turned."""
+        return self.rose_turning != 0 and RISE_TURN_DIRECTION.get(int(action), 0) == -self.rose_turning
 
     def turns_back_again(self, action: int) -> bool:
         """True when ``action`` would turn back a second time at this elevation."""
@@ -53,6 +59,7 @@ class InPlace:
 
 
 TURN_DIRECTION = {0: +1, 1: -1}    # the actions that turn in place, and which way
+RISE_TURN_DIRECTION = {3: +1, 4: -1}   # the actions that rise and turn, and which way
 
 
 def greedy_action(q_values: np.ndarray, in_place: InPlace = InPlace(), rise: bool = False) -> int:
@@ -74,11 +81,21 @@ def greedy_action(q_values: np.ndarray, in_place: InPlace = InPlace(), rise: boo
       controller cannot loop;
     * none when ``rise`` (``must_rise``: the steps left are all needed for the rises left), so
       every episode reaches elevation 90 within the step limit.
+
+    And one about rising: a rise does not turn back the way the rise just before it turned (the
+    next best action instead). Two aliased low views that disagree about the way (view A says
+    rise turning +5, the view after it rise turning -5) otherwise alternate 3, 4, 3, 4: each pair
+    of rises turns nothing, and a goal 80-100 deg away was then out of reach by the top (one
+    controller ended 14.4 deg off at object roll 280 under a cool light, having risen eight
+    times at rolls 0 and 5).
     """
     q = np.array(q_values, dtype=np.float64)
     if rise or in_place.turns >= MAX_TURNS_IN_PLACE:
         q[0] = q[1] = -np.inf
     action = int(np.argmax(q))
+    if in_place.undoes_the_last_rise(action):
+        q[action] = -np.inf
+        action = int(np.argmax(q))
     if in_place.turns_back_again(action):
         q[0] = q[1] = -np.inf
         action = int(np.argmax(q))
