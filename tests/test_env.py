@@ -248,6 +248,10 @@ def test_greedy_controller_rules():
     assert greedy_action([1.0, 0.5, 0.1, 0.0, 0.2], after(1, 0)) == 0      # on in the corrected way
     assert greedy_action([0.1, 1.0, 0.1, 0.3, 0.2], after(1, 0)) == 3      # never -5 again: the best rise
     assert after(0, 1, 2) == InPlace()                   # each elevation may correct once
+    # a rise does not turn back the way the rise before it turned: the next best action instead
+    assert greedy_action([0.1, 0.0, 0.3, 0.2, 1.0], after(3)) == 2
+    assert greedy_action([0.1, 0.0, 0.3, 0.2, 1.0], after(4)) == 4 == greedy_action([0.1, 0.0, 0.3, 0.2, 1.0], after(3, 2))
+    assert greedy_action([0.9, 0.0, 0.3, 0.2, 1.0], after(3)) == 0    # turning on in place is allowed
 
 
 def test_the_greedy_controller_visits_no_pose_three_times():
@@ -265,6 +269,20 @@ def test_the_greedy_controller_visits_no_pose_three_times():
             elevation, roll = elevation + ACTIONS_DEG[action][0], roll + ACTIONS_DEG[action][1]
             visits[(elevation, roll)] = visits.get((elevation, roll), 0) + 1
             assert visits[(elevation, roll)] <= 2
+
+
+def test_the_greedy_controller_never_undoes_a_rising_turn():
+    """Whatever the Q-values say, two rises in a row never turn opposite ways (3 then 4 or 4 then
+    3): rising, the arm's roll never dithers."""
+    from services.sim_actor.actions import InPlace, greedy_action
+
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        in_place, previous = InPlace(), None
+        for _ in range(40):
+            action = greedy_action(rng.normal(size=5), in_place)
+            assert (previous, action) not in ((3, 4), (4, 3))
+            in_place, previous = in_place.after(action), action
 
 
 VECTOR_ROLLOUT = """
