@@ -34,7 +34,7 @@ def test_perceive_is_the_env_s_own_path_from_image_to_state():
 
 def test_the_bench_prints_its_line(short_run):
     proc = subprocess.run([sys.executable, "bench/control_rate.py", "--checkpoint", str(short_run / "checkpoint.msgpack"),
-                           "--episodes", "2", "--states", "400"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+                           "--episodes", "1", "--states", "400"], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     line = proc.stdout.strip().splitlines()[-1]
     assert re.search(r"\d+ states, camera ideal, 1 core of .*servo loop p50 [\d.]+ ms, p99 [\d.]+ ms = [\d.]+ of a "

@@ -20,10 +20,10 @@ HELD_OUT = [15.0 * k + 0.5 + (k % 5) for k in range(24)]    # never trained on (
 MEAN_BOUND_DEG, MAX_BOUND_DEG = 2.5, 10.0
 
 
-def train(seed: int, learner: TabularLearner | None = None, steps: int = STEPS) -> TabularLearner:
+def train(seed: int, learner: TabularLearner | None = None, steps: int = STEPS, **actor_settings) -> TabularLearner:
     """The default rule (or ``learner``) in process on exactly ``steps`` env steps."""
     learner = learner or TabularLearner(LearnerSettings(seed=seed))
-    actor = connected_actor(learner, "learning-test", seed)
+    actor = connected_actor(learner, "learning-test", seed, **actor_settings)
     rng, episode = np.random.default_rng(seed), 0
     while actor.steps_done < steps:
         actor.episode(episode, float(rng.integers(360)), lambda: None, steps - actor.steps_done)
@@ -68,8 +68,9 @@ class SignFlipped(TabularLearner):
 
 @pytest.mark.timeout(600)
 def test_a_broken_rule_fails():
-    """The bounds above are ones a broken rule misses (so the regression test can fail)."""
-    errors = held_out_errors(train(seed=0, learner=SignFlipped(LearnerSettings(seed=0))))
+    """The bounds above are ones a broken rule misses (so the regression test can fail), even
+    on the easier task of the ideal camera (half the time of the random one)."""
+    errors = held_out_errors(train(seed=0, learner=SignFlipped(LearnerSettings(seed=0)), camera_randomize=None))
     print(f"\nlearning: the reward's sign flipped in the update: mean {np.mean(errors):.2f} "
           f"max {np.max(errors):.2f} deg")
     assert np.mean(errors) > MEAN_BOUND_DEG or np.max(errors) > MAX_BOUND_DEG
