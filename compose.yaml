@@ -21,6 +21,9 @@ x-settings: &settings
   ACCH_STEP_COST: ${ACCH_STEP_COST:-0.03}           # the task's cost per step; 0 (the paper's rewards) for q and mc
   ACCH_LIGHT_RANDOMIZE: ${ACCH_LIGHT_RANDOMIZE:-0.35:1.6:1.8}   # a random light each episode, LOW:HIGH:RATIO, or off
   ACCH_EPSILON_EPISODES: ${ACCH_EPSILON_EPISODES:-50}   # episodes of falling exploration per replica: 200 dyna, 1000 q and mc
+  ACCH_CAMERA_RANDOMIZE: ${ACCH_CAMERA_RANDOMIZE:-real}   # a random camera and placement each episode, or off
+  ACCH_SMOOTHING_PX: ${ACCH_SMOOTHING_PX:-1.5}      # blur before labelling (sigma, px); 0 for dyna, q and mc
+  ACCH_TONE_CORRECTION: ${ACCH_TONE_CORRECTION:-on}  # undo the camera's tone curve before labelling; off for dyna, q and mc
   ACCH_ACTOR_EPISODES: ${ACCH_ACTOR_EPISODES:-}     # episodes per actor replica; empty: until stopped
   ACCH_CHECKPOINT_EVERY: ${ACCH_CHECKPOINT_EVERY:-30}   # seconds between learner checkpoints
   ACCH_LEARNER_ARGS: ${ACCH_LEARNER_ARGS:-}         # extra learner flags, e.g. --alpha 0.3
@@ -63,7 +66,8 @@ services:
       - >-
         exec acch-servo actor --actor-index auto --seed "$$ACCH_SEED" --noise-deg "$$ACCH_NOISE_DEG"
         --step-cost "$$ACCH_STEP_COST" --light-randomize "$$ACCH_LIGHT_RANDOMIZE"
-        --epsilon-episodes "$$ACCH_EPSILON_EPISODES"
+        --epsilon-episodes "$$ACCH_EPSILON_EPISODES" --camera-randomize "$$ACCH_CAMERA_RANDOMIZE"
+        --smoothing-px "$$ACCH_SMOOTHING_PX" --tone-correction "$$ACCH_TONE_CORRECTION"
         $${ACCH_ACTOR_EPISODES:+--episodes "$$ACCH_ACTOR_EPISODES"}
         -e "$$ACCH_ROUTER" --run-id "$$ACCH_RUN_ID"
 

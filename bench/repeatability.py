@@ -162,7 +162,10 @@ def main(argv: list[str] | None = None) -> int:
     failed = [s for s, r in rows.items() if "error" in r]
     recipe = done[0]["settings"] if done else {}
     first = (f"algo {recipe['algo']}, {recipe['steps'] or recipe['episodes']} {'env steps' if recipe['steps'] else 'episodes'}"
-             f", {recipe['actors']} actors, light {recipe['light_randomize'] or 'fixed'}") if done else "-"
+             f", {recipe['actors']} actors, light {recipe['light_randomize'] or 'fixed'}"
+             f", camera {recipe.get('camera_randomize') or 'ideal'}"
+             + (f", smoothing {recipe['smoothing_px']:g} px" if recipe.get("smoothing_px") else "")
+             + (", tone corrected" if recipe.get("tone_correction") else "")) if done else "-"
     worst = max(((r["figures"][n]["max_error_deg"], n, s) for s, r in rows.items() if "error" not in r
                  for n in r["figures"]), default=None)
     print(f"repeatability ({len(rows)} of {args.runs} runs of acch-servo train{' ' + ' '.join(args.train_arg) if args.train_arg else ''}"
