@@ -108,9 +108,7 @@ def main() -> int:
     except CheckpointError as exc:
         parser.error(str(exc))
     env = AcchServoEnv()
-    view = checkpoint_view(policy, env, args.checkpoint)
-    env.close()
-    env = AcchServoEnv(**view)
+    env.set_view(**checkpoint_view(policy, env.palette.digest, args.checkpoint))
     try:
         check_palette(policy, env)
     except UsageError as exc:

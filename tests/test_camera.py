@@ -192,6 +192,11 @@ def test_the_view_settings_are_part_of_what_states_are_labelled_with(short_run, 
     assert proc.returncode == 2 and "--smoothing-px and --tone-correction it was trained with" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
     assert json.loads((short_run / "eval" / "eval.json").read_text())["config"]["smoothing_px"] == 1.5
+    bad = subprocess.run([sys.executable, "-m", "services.cli", "eval", "--checkpoint", str(short_run / "checkpoint.msgpack"),
+                          "--out", str(tmp_path / "e2"), "--smoothing-px", "9"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120)
+    assert bad.returncode == 2 and "--smoothing-px" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1
 
 
 @pytest.mark.parametrize("camera", [dict(read_noise=8.0), dict(jpeg_quality=60), dict(gamma=0.8, read_noise=4.0),

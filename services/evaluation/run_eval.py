@@ -17,15 +17,16 @@ import time
 from pathlib import Path
 
 import numpy as np
+from pydantic import ValidationError
 
-from services.errors import UsageError
+from services.errors import UsageError, from_validation
 from services.events import EventLog
 from services.acch.constancy import DEFAULT_METHOD, METHODS
 from services.sim_actor.camera import IDEAL as IDEAL_CAMERA
 from services.sim_actor.camera import CameraSettings, check_placement, describe
 from services.sim_actor.camera import add_arguments as camera_flags
 from services.sim_actor.camera import from_args as camera_from_args
-from services.sim_actor.config import VIEW_FLAGS
+from services.sim_actor.config import VIEW_FLAGS, ActorConfig
 from services.sim_actor.config import add_view_arguments as view_flags
 from services.sim_actor.physics import DEFAULT_LIGHT, parse_light
 from services.sim_actor.task import DEFAULT_JOINT_NOISE_DEG
@@ -138,10 +139,14 @@ def summarise(results: list[dict]) -> dict:
     }
 
 
-def checkpoint_view(policy, env, checkpoint_path: Path, given: dict | None = None) -> dict:
+RAW_VIEW = {"smoothing_px": 0.0, "tone_correction": False}   # no smoothing, no tone correction
+
+
+def checkpoint_view(policy, palette_digest: str, checkpoint_path: Path, given: dict | None = None) -> dict:
     """The --smoothing-px and --tone-correction the checkpoint's states were labelled with:
     those ``given`` (None for a flag not given), the rest found among the views it could have
-    been trained with (its run's train.json, the recipes', none) by the digest it records."""
+    been trained with (its run's train.json, the recipes', none) by the digest it records
+    (the scene's palette ``palette_digest`` with the view, ``env.view_digest``)."""
     from services.recipes import RECIPES
     from services.sim_actor.env import view_digest
 
@@ -154,12 +159,12 @@ def checkpoint_view(policy, env, checkpoint_path: Path, given: dict | None = Non
         candidates.append({k: trained[k] for k in VIEW_FLAGS if k in trained})
     except (OSError, ValueError, TypeError):
         pass
-    candidates += [recipe.view() for recipe in RECIPES.values()] + [{"smoothing_px": 0.0, "tone_correction": False}]
+    candidates += [recipe.view() for recipe in RECIPES.values()] + [RAW_VIEW]
     for candidate in candidates:
-        view = {"smoothing_px": 0.0, "tone_correction": False, **candidate, **given}
-        if recorded is None or view_digest(env.palette.digest, **view) == recorded:
+        view = {**RAW_VIEW, **candidate, **given}
+        if recorded is None or view_digest(palette_digest, **view) == recorded:
             return view
-    return {"smoothing_px": 0.0, "tone_correction": False, **given}   # check_palette says why it does not fit
+    return {**RAW_VIEW, **given}   # check_palette says why it does not fit
 
 
 def check_palette(policy, env) -> None:
@@ -200,10 +205,13 @@ def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:3
         policy = GreedyPolicy.load(checkpoint_path)   # fail here, not in every worker
     except CheckpointError as exc:
         raise UsageError(str(exc)) from None
+    try:
+        ActorConfig(**{k: v for k, v in (view or {}).items() if v is not None})   # the flags given: as train checks them
+    except ValidationError as exc:
+        raise from_validation(exc) from None
     env = AcchServoEnv(joint_noise_deg=noise_deg)
-    view = checkpoint_view(policy, env, checkpoint_path, view)
-    env.close()
-    env = AcchServoEnv(joint_noise_deg=noise_deg, **view)
+    view = checkpoint_view(policy, env.palette.digest, checkpoint_path, view)
+    env.set_view(**view)
     check_palette(policy, env)
     env.close()
     try:

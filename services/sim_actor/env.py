@@ -96,12 +96,8 @@ class AcchServoEnv(gym.Env):
             raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
         if not (math.isfinite(goal_tolerance_deg) and 0 < goal_tolerance_deg <= 90):
             raise ValueError(f"goal_tolerance_deg must be a number of degrees in (0, 90], got {goal_tolerance_deg!r}")
-        if not (math.isfinite(smoothing_px) and 0 <= smoothing_px <= 5):
-            raise ValueError(f"smoothing_px must be a Gaussian sigma in 0..5 px, got {smoothing_px!r}")
-        self.smoothing_px = float(smoothing_px)
-        self.tone_correction = bool(tone_correction)
-        self._tone: float | None = None     # this episode's tone-curve exponent, when corrected
-        self._tone_lut: np.ndarray | None = None   # and the table that undoes it (None: nothing to undo)
+        self._tone_lut: np.ndarray | None = None   # the table that undoes this episode's tone curve (None: nothing to undo)
+        self.set_view(smoothing_px, tone_correction)
         self.render_mode = render_mode
         self.joint_noise_deg = float(joint_noise_deg)
         self.max_steps = int(max_steps)
@@ -113,7 +109,6 @@ class AcchServoEnv(gym.Env):
         self.mask = disk_mask(self.physics.image_size)
         self.constancy = PaletteConstancy(self.palette, self.mask, color_constancy, self.physics.light_headroom())
         install_constancy_table(self.constancy, self.palette_path)
-        self._gains: np.ndarray | None = None   # this episode's colour correction so far
         self._goal_features: dict[float, np.ndarray] = {}
         self.set_light(light)
         self.set_camera(camera)
@@ -194,10 +189,19 @@ class AcchServoEnv(gym.Env):
         self.physics.move_to(self.elevation_deg, self.roll_deg, self.joint_noise_deg, self.np_random)
         return self.perceive(camera_image(self.physics.render(), self.camera, self.np_random))
 
+    def set_view(self, smoothing_px: float = 0.0, tone_correction: bool = False) -> None:
+        """How images become labels from now on: a Gaussian blur of ``smoothing_px`` before
+        labelling, and the tone curve read from each episode's first image and undone."""
+        if not (math.isfinite(smoothing_px) and 0 <= smoothing_px <= 5):
+            raise ValueError(f"smoothing_px must be a Gaussian sigma in 0..5 px, got {smoothing_px!r}")
+        self.smoothing_px = float(smoothing_px)
+        self.tone_correction = bool(tone_correction)
+        self.new_view()
+
     def new_view(self) -> None:
         """A new episode: the next image's tone curve and light are read afresh."""
-        self._gains = None
-        self._tone = None
+        self._gains: np.ndarray | None = None   # this episode's colour correction so far
+        self._tone: float | None = None         # and its tone-curve exponent, when corrected
 
     def perceive(self, image: np.ndarray) -> np.ndarray:
         """Everything between a camera image and the state: the tone correction, the colour
