@@ -48,14 +48,13 @@ def evaluate(env, learner, rolls: list[float], seed: int) -> dict:
 def run_one(job: tuple) -> dict:
     algo, seed, total_steps, every, held_out, out = job
     from services.evaluation.run_eval import parse_rolls
-    from services.in_process import connected_actor
+    from services.in_process import connected_actor, evaluation_env
     from services.learner import checkpoint
     from services.learner.core import LearnerSettings, TabularLearner
-    from services.sim_actor.env import AcchServoEnv
 
     learner = TabularLearner(LearnerSettings(algo=algo, seed=seed))
     actor = connected_actor(learner, f"few-{algo}-{seed}", seed)
-    env = AcchServoEnv()
+    env = evaluation_env(actor)
     rolls = parse_rolls(held_out)
     rng = np.random.default_rng(seed)
     points, episodes, goals, first_goal, t0 = [], 0, 0, None, time.perf_counter()

@@ -30,18 +30,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def run_one(job: tuple[str, int, int, int, int]) -> dict:
     algo, seed, total_steps, every, n_rolls, extra, actor_extra, out = job
-    from services.in_process import connected_actor
+    from services.in_process import connected_actor, evaluation_env
     from services.evaluation.policy import GreedyPolicy, rollout
     from services.evaluation.run_eval import by_turning
     from services.learner.core import LearnerSettings, TabularLearner
     from services.learner import Trained
-    from services.sim_actor.env import AcchServoEnv
 
     learner = TabularLearner(LearnerSettings(algo=algo, seed=seed, **extra))
     actor = connected_actor(learner, f"curve-{algo}-{seed}", seed, **actor_extra)
     replica = actor.replica
 
-    eval_env = AcchServoEnv()
+    eval_env = evaluation_env(actor)
     # held out (never trained on: actors train on whole degrees), spread over 0..360 and over
     # the five offsets from the 5-deg roll grid, so their floor is the grid's 1.3 deg
     rolls = [(360.0 / n_rolls) * k // 1 + 0.5 + (k % 5) for k in range(n_rolls)]

@@ -51,3 +51,21 @@ def connected_actor(learner, run_id: str, seed: int, **settings):
     actor = Actor(ActorConfig(seed=seed, **settings), run_id)
     connect(learner, actor)
     return actor
+
+
+def train_steps(actor, steps: int, seed: int) -> int:
+    """Episodes over random whole-degree object rolls (seeded) until the actor has taken
+    exactly ``steps`` env steps (the last episode cut); returns the episodes run."""
+    rng, episode = np.random.default_rng(seed), 0
+    while actor.steps_done < steps:
+        actor.episode(episode, float(rng.integers(360)), lambda: None, steps - actor.steps_done)
+        episode += 1
+    return episode
+
+
+def evaluation_env(actor, **settings):
+    """An env that labels images as ``actor`` does (its smoothing and tone correction), for
+    evaluating what it trained: another view would match other states."""
+    from services.sim_actor.config import VIEW_FLAGS
+    from services.sim_actor.env import AcchServoEnv
+    return AcchServoEnv(**{name: getattr(actor.config, name) for name in VIEW_FLAGS}, **settings)

@@ -88,20 +88,14 @@ def test_render_writes_the_view_under_a_light(tmp_path):
 def trained_under_one_light(tmp_path_factory):
     """A controller trained in process under the scene's light alone and the ideal camera, raw
     images (so colour constancy is what carries it to other lights), 1,500 env steps of the
-    default rule, seed 0: bit-reproducible,
-    so the figures below are this code's every time."""
-    import numpy as np
-
-    from services.in_process import connected_actor
+    default rule, seed 0: bit-reproducible, so the figures below are this code's every time."""
+    from services.in_process import connected_actor, train_steps
     from services.learner import checkpoint
     from services.learner.core import LearnerSettings, TabularLearner
     learner = TabularLearner(LearnerSettings(seed=0))
     actor = connected_actor(learner, "t-one-light", 0, light_randomize=None, camera_randomize=None,
                             smoothing_px=0.0, tone_correction=False)
-    rng, episode = np.random.default_rng(0), 0
-    while actor.steps_done < 1500:
-        actor.episode(episode, float(rng.integers(360)), lambda: None, 1500 - actor.steps_done)
-        episode += 1
+    train_steps(actor, 1500, 0)
     actor.env.close()
     arrays, meta = learner.state_dict()
     path = tmp_path_factory.mktemp("one-light") / checkpoint.CHECKPOINT_NAME

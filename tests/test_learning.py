@@ -1,7 +1,7 @@
 """Learning quality, a regression test that can fail: the default recipe (``acch-servo
-train``'s algo, exploration, training light and camera, and view, services/recipes.py) trained in process (the
-services' own code, no network) on a short budget, then its greedy controller on held-out object
-rolls. In process a seed gives the same Q-table every time (batches end on counts), so the
+train``'s algo, exploration, training light and camera, and view, services/recipes.py) trained
+in process (the services' own code, no network) on a short budget, then its greedy controller
+on held-out object rolls. In process a seed gives the same Q-table every time (batches end on counts), so the
 figures below are this code's, not a lucky run's; a broken update rule misses them
 (test_a_broken_rule_fails: the reward's sign flipped in what is learned)."""
 
@@ -9,31 +9,27 @@ import numpy as np
 import pytest
 
 from services.evaluation.policy import GreedyPolicy, rollout
-from services.in_process import connected_actor
+from services.in_process import connected_actor, evaluation_env, train_steps
 from services.learner import Trained
 from services.learner.core import LearnerSettings, TabularLearner
-from services.recipes import RECIPES
-from services.sim_actor.env import AcchServoEnv
 
 STEPS = 5_000
 HELD_OUT = [15.0 * k + 0.5 + (k % 5) for k in range(24)]    # never trained on (actors take whole degrees)
 MEAN_BOUND_DEG, MAX_BOUND_DEG = 2.5, 10.0
 
 
-def train(seed: int, learner: TabularLearner | None = None, steps: int = STEPS, **actor_settings) -> TabularLearner:
-    """The default rule (or ``learner``) in process on exactly ``steps`` env steps."""
+def train(seed: int, learner: TabularLearner | None = None, steps: int = STEPS, **actor_settings):
+    """The default rule (or ``learner``) in process on exactly ``steps`` env steps: the learner
+    and the actor that fed it."""
     learner = learner or TabularLearner(LearnerSettings(seed=seed))
     actor = connected_actor(learner, "learning-test", seed, **actor_settings)
-    rng, episode = np.random.default_rng(seed), 0
-    while actor.steps_done < steps:
-        actor.episode(episode, float(rng.integers(360)), lambda: None, steps - actor.steps_done)
-        episode += 1
+    train_steps(actor, steps, seed)
     actor.env.close()
-    return learner
+    return learner, actor
 
 
-def held_out_errors(learner: TabularLearner) -> list[float]:
-    env = AcchServoEnv(**RECIPES[learner.settings.algo].view())     # the view its states were labelled with
+def held_out_errors(learner: TabularLearner, actor) -> list[float]:
+    env = evaluation_env(actor)          # labelling as the actor did
     policy = GreedyPolicy(Trained(learner.codebook, learner.q, {}))
     errors = [rollout(env, policy, roll, 1000 + i)["error_deg"] for i, roll in enumerate(HELD_OUT)]
     env.close()
@@ -42,8 +38,8 @@ def held_out_errors(learner: TabularLearner) -> list[float]:
 
 @pytest.mark.timeout(600)
 def test_the_default_recipe_learns_to_grasp():
-    learner = train(seed=0)
-    errors = held_out_errors(learner)
+    learner, actor = train(seed=0)
+    errors = held_out_errors(learner, actor)
     print(f"\nlearning: {learner.settings.algo}, {STEPS} env steps in process, {len(HELD_OUT)} held-out rolls: "
           f"mean {np.mean(errors):.2f} max {np.max(errors):.2f} deg")
     assert learner.settings.algo == "hindsight"
@@ -52,7 +48,7 @@ def test_the_default_recipe_learns_to_grasp():
 
 def test_in_process_training_is_bit_reproducible():
     """The same seed twice: the same codebook and Q-table, bit for bit (different seeds differ)."""
-    a, b, c = train(seed=3, steps=800), train(seed=3, steps=800), train(seed=4, steps=800)
+    (a, _), (b, _), (c, _) = train(seed=3, steps=800), train(seed=3, steps=800), train(seed=4, steps=800)
     assert a.n_states == b.n_states and np.array_equal(a.codebook.acchs, b.codebook.acchs)
     assert a.q.tobytes() == b.q.tobytes()
     assert a.counters.transitions_applied == b.counters.transitions_applied == 800
@@ -70,7 +66,7 @@ class SignFlipped(TabularLearner):
 def test_a_broken_rule_fails():
     """The bounds above are ones a broken rule misses (so the regression test can fail), even
     on the easier task of the ideal camera (half the time of the random one)."""
-    errors = held_out_errors(train(seed=0, learner=SignFlipped(LearnerSettings(seed=0)), camera_randomize=None))
+    errors = held_out_errors(*train(seed=0, learner=SignFlipped(LearnerSettings(seed=0)), camera_randomize=None))
     print(f"\nlearning: the reward's sign flipped in the update: mean {np.mean(errors):.2f} "
           f"max {np.max(errors):.2f} deg")
     assert np.mean(errors) > MEAN_BOUND_DEG or np.max(errors) > MAX_BOUND_DEG
