@@ -177,6 +177,29 @@ def test_the_tone_curve_is_read_from_the_image():
     plain.close()
 
 
+def test_an_unsure_tone_curve_is_read_again_from_later_views():
+    """One view can fit a brighter curve with one cast as well as a darker one with another:
+    the decision waits for more views, and of near-equal fits takes the gentlest. Under gamma 1.4
+    the pack's blue face at elevation 0, roll 167, fits 0.66 (and a warm cast) best; the views
+    read after settle on the truth, and the ideal camera's first view settles at once."""
+    from services.acch.constancy import PaletteConstancy
+    decide = PaletteConstancy.decide_tone
+    assert decide({0.6: 0.40, 1.0: 1.0, 1.3: 0.43}) == (0.6, False)        # a rival bends the other way
+    assert decide({0.6: 0.40, 0.9: 0.41, 1.0: 1.0, 1.3: 0.9}) == (0.9, True)  # near-equal: the gentlest
+    assert decide({0.6: 0.95, 1.0: 1.0, 1.3: 0.97}) == (1.0, True)         # none clearly better
+    from services.sim_actor.env import AcchServoEnv
+    env = AcchServoEnv(camera=CameraSettings(gamma=1.4), smoothing_px=1.5, tone_correction=True, joint_noise_deg=0.0)
+    env.reset(seed=0, options={"object_roll_deg": 167.0})
+    assert not env._tone_settled and env._tone < 1.0, env._tone
+    for _ in range(12):
+        env.step(2)      # rise straight
+    assert env._tone_settled and env._tone_reads > 1 and abs(math.log(env._tone / 1.4)) < 0.1, env._tone
+    env.set_camera(None)
+    env.reset(seed=0, options={"object_roll_deg": 167.0})
+    assert env._tone_settled and env._tone == 1.0 and env._tone_reads == 1
+    env.close()
+
+
 def test_the_view_settings_are_part_of_what_states_are_labelled_with(short_run, tmp_path):
     """Smoothing and tone correction change every label: a checkpoint trained with the default's
     (1.5 px, tone corrected) is refused by an eval told to use raw images, in one sentence naming

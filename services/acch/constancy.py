@@ -35,6 +35,8 @@ that give the image's pixels the palette's mean colour.
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
@@ -47,6 +49,11 @@ STRIDE = 5            # every 5th pixel of the disk each way: about 1,250 pixels
 ERROR_CAP = 0.01      # a pixel's squared distance counts at most this much
 MIN_GAIN = 0.6        # correct only when the fit error falls below 0.6x the identity's (120 noisy
                       # views: default light 0.74-1.00, 0.8x light 0.20-0.59, casts 0.01-0.03)
+MIN_TONE_GAIN = 0.85  # ... and a tone curve below 0.85x the linear one's (first views, 30 rolls: as
+                      # rendered, noisy, JPEG, casts, 0.35x light 0.94-1.00; gamma 0.7-1.4 and all
+                      # effects at half 0.09-0.77; at 0.6 a gamma of 1.4 went unread at 1 roll in 8)
+TONE_TIE = 1.15      # ... and settled only when no curve bending the other way fits within 1.15x
+TONE_NEAR = 1.05     # ... and of the curves within 1.05x of the best fit, the gentlest is taken
 CLAMPED_GAIN = 0.5    # ... and the clamped-surface model only below 0.5x the plain model's
 CHROMA_RANGE = 0.6    # log ratio: up to 1.82x between channels
 BRIGHTNESS_RANGE = (-0.5, 1.1)   # log gain: 1/1.6 .. 1/0.33
@@ -269,19 +276,41 @@ class PaletteConstancy:
             return IDENTITY.copy()       # no gain explains the image clearly better than none
         return self._correction(*best)
 
+    def tone_evidence(self, rgb: np.ndarray, candidates=TONE_CANDIDATES) -> dict[float, float] | None:
+        """How well each tone exponent ``t`` fits this image: the palette fit error of the best
+        light's gains after the linearisation ``255 (x / 255) ^ t``, over the linear one's (1.0
+        for ``t = 1``); None when the image cannot say (too few pixels, or not ``palette``)."""
+        pixels = self._pixels(rgb)
+        if self.method != "palette" or len(pixels) < 50:
+            return None
+        errors = {t: _search(255.0 * (pixels / 255.0) ** t, self.table, TABLE_BITS, 0.0, CHROMA_RANGE,
+                             *BRIGHTNESS_RANGE)[3] for t in candidates}
+        linear = max(errors[1.0], 1e-12)
+        return {t: e / linear for t, e in errors.items()}
+
+    @staticmethod
+    def decide_tone(evidence: dict[float, float], reads: int = 1) -> tuple[float, bool]:
+        """(exponent, settled) from the evidence of ``reads`` images summed: the best exponent
+        when it fits clearly better than the linear one (``MIN_TONE_GAIN``), else 1; unsettled
+        while an exponent on the other side of 1 fits nearly as well (within ``TONE_TIE``: one
+        view can fit a brighter curve and a cast as well as a darker curve and another cast)."""
+        best = min(evidence, key=evidence.get)
+        if evidence[best] >= MIN_TONE_GAIN * reads:
+            return 1.0, True
+        rivals = [e for t, e in evidence.items() if (t - 1.0) * (best - 1.0) < 0]
+        settled = not rivals or min(rivals) > TONE_TIE * evidence[best]
+        # the fit's surface is bumpy (noise, JPEG): of the curves that fit about as well, the
+        # gentlest, which undoes least when the image is unsure
+        near = [t for t, e in evidence.items() if (t - 1.0) * (best - 1.0) > 0 and e <= TONE_NEAR * evidence[best]]
+        return float(min(near, key=lambda t: abs(math.log(t)))), settled
+
     def estimate_tone(self, rgb: np.ndarray, candidates=TONE_CANDIDATES) -> float:
         """The exponent ``t`` whose linearisation ``255 (x / 255) ^ t`` of ``rgb`` lets some
         light's gains fit the palette best (a camera's tone curve ``out = in ^ (1 / gamma)`` is
-        undone by ``t = gamma``); 1 unless another fits clearly better (``MIN_GAIN``)."""
-        pixels = self._pixels(rgb)
-        if self.method != "palette" or len(pixels) < 50:
-            return 1.0
-        errors = {}
-        for t in candidates:
-            toned = 255.0 * (pixels / 255.0) ** t
-            errors[t] = _search(toned, self.table, TABLE_BITS, 0.0, CHROMA_RANGE, *BRIGHTNESS_RANGE)[3]
-        best = min(errors, key=errors.get)
-        return float(best) if errors[best] < MIN_GAIN * errors[1.0] else 1.0
+        undone by ``t = gamma``); 1 unless another fits clearly better (``MIN_TONE_GAIN``).
+        From one image; ``AcchServoEnv.perceive`` reads more while they disagree."""
+        evidence = self.tone_evidence(rgb, candidates)
+        return 1.0 if evidence is None else self.decide_tone(evidence)[0]
 
     def _straddles(self, gains) -> bool:
         """Some channels brightened past the clamp (gain below the floor), not all."""

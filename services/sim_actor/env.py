@@ -64,6 +64,10 @@ from .physics import DEFAULT_CAMERA_DISTANCE_M, DEFAULT_LIGHT, KatanaPhysics
 from .task import (DEFAULT_GOAL_TOLERANCE_DEG, DEFAULT_JOINT_NOISE_DEG, DEFAULT_MAX_STEPS,  # noqa: F401
                    GOAL_ELEVATION_DEG, GoalCheck, Rewards, roll_error_deg)
 
+TONE_REREAD_FRAMES = 4   # an unsettled tone curve is read again every 4th frame (the arm has risen
+TONE_READS = 4           # or turned since), from at most 4 images in all
+
+
 def view_digest(palette_digest: str, smoothing_px: float = 0.0, tone_correction: bool = False) -> str:
     """The palette's digest with the view's settings (``AcchServoEnv.view_digest``)."""
     if not smoothing_px and not tone_correction:
@@ -96,7 +100,6 @@ class AcchServoEnv(gym.Env):
             raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
         if not (math.isfinite(goal_tolerance_deg) and 0 < goal_tolerance_deg <= 90):
             raise ValueError(f"goal_tolerance_deg must be a number of degrees in (0, 90], got {goal_tolerance_deg!r}")
-        self._tone_lut: np.ndarray | None = None   # the table that undoes this episode's tone curve (None: nothing to undo)
         self.set_view(smoothing_px, tone_correction)
         self.render_mode = render_mode
         self.joint_noise_deg = float(joint_noise_deg)
@@ -202,23 +205,45 @@ class AcchServoEnv(gym.Env):
         """A new episode: the next image's tone curve and light are read afresh."""
         self._gains: np.ndarray | None = None   # this episode's colour correction so far
         self._tone: float | None = None         # and its tone-curve exponent, when corrected
+        self._tone_lut: np.ndarray | None = None   # the table that undoes it (None: nothing to undo)
+        self._tone_evidence: dict[float, float] = {}   # summed over the images read for it
+        self._tone_reads, self._tone_settled, self._frames = 0, False, 0
 
     def perceive(self, image: np.ndarray) -> np.ndarray:
         """Everything between a camera image and the state: the tone correction, the colour
         constancy (both read from the episode's first image, refined after), the smoothing,
         the palette labels and the ACCH. What a real cell runs on each frame of its camera."""
-        if self.tone_correction:    # the curve stays through an episode: its first image decides
-            if self._tone is None:   # read from the smoothed image, as the labels will see it
-                self._tone = self.constancy.estimate_tone(self._smoothed(image))
-                self._tone_lut = (None if self._tone == 1.0 else np.clip(
-                    np.rint(255.0 * (np.arange(256) / 255.0) ** self._tone), 0, 255).astype(np.uint8))
+        if self.tone_correction:
+            if not self._tone_settled and self._frames % TONE_REREAD_FRAMES == 0:
+                self._read_tone(image)
             if self._tone_lut is not None:
                 image = self._tone_lut[image]
+        self._frames += 1
         self._image = image
         # the light stays through an episode: its first image gets the full search, later ones
         # refine the correction from there
         self._gains = self.constancy.estimate(self._image, self._gains)
         return self.observe(self._image, self._gains)
+
+    def _read_tone(self, image: np.ndarray) -> None:
+        """The tone curve from the episode's first image (read from the smoothed image, as the
+        labels will see it); when a curve bending the other way fits that image nearly as well,
+        from it and the images every ``TONE_REREAD_FRAMES`` frames after, at most
+        ``TONE_READS`` in all. The curve stays through the episode once settled."""
+        evidence = self.constancy.tone_evidence(self._smoothed(image))
+        if evidence is not None:
+            for t, e in evidence.items():
+                self._tone_evidence[t] = self._tone_evidence.get(t, 0.0) + e
+            self._tone_reads += 1
+        tone, self._tone_settled = (self.constancy.decide_tone(self._tone_evidence, self._tone_reads)
+                                    if self._tone_reads else (1.0, True))
+        self._tone_settled = self._tone_settled or self._tone_reads >= TONE_READS
+        if tone != self._tone:
+            if self._tone is not None:
+                self._gains = None      # another curve: the light is read afresh under it
+            self._tone = tone
+            self._tone_lut = (None if tone == 1.0 else np.clip(
+                np.rint(255.0 * (np.arange(256) / 255.0) ** tone), 0, 255).astype(np.uint8))
 
     def goal_image(self, object_roll_deg: float) -> np.ndarray:
         """The goal view: the reference a cell records once, with the ideal camera on its
