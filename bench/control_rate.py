@@ -99,7 +99,7 @@ def main() -> int:
     from services.evaluation.policy import GreedyPolicy
     from services.evaluation.run_eval import check_palette, checkpoint_view
     from services.learner import CheckpointError
-    from services.sim_actor.actions import InPlace
+    from services.task.actions import InPlace
     from services.sim_actor.env import AcchServoEnv
 
     pin_one_core()
@@ -129,7 +129,7 @@ def main() -> int:
     # stages apart (on a copy of the pipeline's parts, same order), then the whole, per frame
     stage_ms = {"tone+constancy": [], "smoothing+labels": [], "ACCH": [], "nearest state": [], "argmax": []}
     from services.acch import acch
-    from services.sim_actor.actions import greedy_action
+    from services.task.actions import greedy_action
     first, later = [], []
     for frames in episodes:
         env.new_view()

@@ -18,7 +18,6 @@ DIR/few_trials.json, DIR/few_trials.png and each run's checkpoint DIR/<algo>-see
 
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing as mp
 import statistics
@@ -123,15 +122,11 @@ def plot(results: list[dict], path: Path) -> None:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--algos", default="dyna,hindsight")
-    parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--steps", type=int, default=5000)
-    parser.add_argument("--every", type=int, default=1000, help="evaluate at the first episode end past "
-                        "each multiple of this many steps, and at the end")
+    from services.in_process import sweep_arguments
+    parser = sweep_arguments(__doc__.splitlines()[0], "runs/few_trials", "dyna,hindsight", 3, 5000, 1000,
+                             "evaluate at the first episode end past each multiple of this many steps, "
+                             "and at the end")
     parser.add_argument("--rolls", default="0.5:360:1", help="held-out rolls START:STOP:STEP")
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--out", type=Path, default=Path("runs/few_trials"))
     parser.add_argument("--replot", action="store_true", help="only print the line and redraw the plot "
                         "from DIR/few_trials.json")
     args = parser.parse_args()

@@ -15,7 +15,6 @@ ratio of issue 6).
 
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing as mp
 import statistics
@@ -102,14 +101,9 @@ def plot(results: list[dict], path: Path) -> None:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--algos", default="dyna,q")
-    parser.add_argument("--seeds", type=int, default=2)
-    parser.add_argument("--steps", type=int, default=40000)
-    parser.add_argument("--every", type=int, default=5000)
-    parser.add_argument("--rolls", type=int, default=36)
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--out", type=Path, default=Path("runs/learning_curves"))
+    from services.in_process import sweep_arguments
+    parser = sweep_arguments(__doc__.splitlines()[0], "runs/learning_curves", "dyna,q", 2, 40000, 5000)
+    parser.add_argument("--rolls", type=int, default=36, help="held-out rolls evaluated (default 36)")
     parser.add_argument("--settings", default="{}", help='learner settings as JSON, e.g. \'{"alpha": 0.3}\'')
     parser.add_argument("--actor-settings", default="{}", help='actor settings as JSON, e.g. \'{"epsilon_episodes": 1000}\'')
     args = parser.parse_args()

@@ -41,7 +41,7 @@ def connected_actor(learner, run_id: str, seed: int, **settings):
     from services.sim_actor.actor import Actor
     from services.recipes import RECIPES
     from services.sim_actor.config import ActorConfig
-    from services.sim_actor.task import default_step_cost
+    from services.task import default_step_cost
 
     algo = learner.settings.algo
     recipe = RECIPES[algo]
@@ -69,3 +69,21 @@ def evaluation_env(actor, **settings):
     from services.sim_actor.config import VIEW_FLAGS
     from services.sim_actor.env import AcchServoEnv
     return AcchServoEnv(**{name: getattr(actor.config, name) for name in VIEW_FLAGS}, **settings)
+
+
+def sweep_arguments(description: str, out: str, algos: str, seeds: int, steps: int, every: int,
+                    every_help: str | None = None):
+    """The flags of a benchmark that trains (rule, seed) runs in process, side by side: --algos,
+    --seeds, --steps, --every, --workers, --out (each bench adds its own after)."""
+    import argparse
+    from pathlib import Path
+
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--algos", default=algos, help=f"learning rules, comma-separated (default {algos})")
+    parser.add_argument("--seeds", type=int, default=seeds, help=f"seeds per rule (default {seeds})")
+    parser.add_argument("--steps", type=int, default=steps, help=f"env steps per run (default {steps})")
+    parser.add_argument("--every", type=int, default=every,
+                        help=every_help or f"evaluate every this many env steps (default {every})")
+    parser.add_argument("--workers", type=int, default=2, help="runs at once (default 2)")
+    parser.add_argument("--out", type=Path, default=Path(out))
+    return parser

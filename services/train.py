@@ -35,7 +35,7 @@ from services.sim_actor.camera import from_args as camera_from_args
 from services.sim_actor.config import VIEW_FLAGS, ActorConfig
 from services.sim_actor.config import add_view_arguments as view_flags
 from services.sim_actor.physics import LightRandomizer
-from services.sim_actor.task import default_step_cost
+from services.task import default_step_cost
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -127,6 +127,18 @@ def _budget(episodes, steps, minutes) -> str:
     return f"{episodes} episodes" if episodes else (f"{steps} env steps" if steps else f"{minutes:g} min")
 
 
+def randomizer(flag: str, given: str | None, default: str | None, kind) -> str | None:
+    """A --light-randomize or --camera-randomize value as train passes it on (None: off), the
+    recipe's unless given; ``UsageError`` in one sentence when ``kind.parse`` refuses it."""
+    text = unless_off(default if given is None else given)
+    if text is not None:
+        try:
+            kind.parse(text)
+        except ValueError as exc:
+            raise UsageError(f"{flag}: {exc}" + ("" if " off" in str(exc) else " (or off)")) from None
+    return text
+
+
 def _defaults_taken(args) -> list[str]:
     """The settings this run took from its algo's recipe (services/recipes.py), not from a flag."""
     taken = []
@@ -177,18 +189,9 @@ def run(args: argparse.Namespace) -> int:
     if args.minutes is not None and not (math.isfinite(args.minutes) and args.minutes > 0):
         raise UsageError(f"--minutes must be > 0, got {args.minutes}")
     recipe = RECIPES[args.algo]
-    light_randomize = unless_off(recipe.light_randomize if args.light_randomize is None else args.light_randomize)
-    if light_randomize is not None:
-        try:
-            LightRandomizer.parse(light_randomize)
-        except ValueError as exc:
-            raise UsageError(f"--light-randomize: {exc} (or off)") from None
-    camera_randomize = unless_off(recipe.camera_randomize if args.camera_randomize is None else args.camera_randomize)
-    if camera_randomize is not None:
-        try:
-            CameraRandomizer.parse(camera_randomize)
-        except ValueError as exc:
-            raise UsageError(f"--camera-randomize: {exc}") from None
+    light_randomize = randomizer("--light-randomize", args.light_randomize, recipe.light_randomize, LightRandomizer)
+    camera_randomize = randomizer("--camera-randomize", args.camera_randomize, recipe.camera_randomize,
+                                  CameraRandomizer)
     camera, placement = camera_from_args(args)
     view = {name: recipe.view()[name] if getattr(args, name) is None else getattr(args, name) for name in VIEW_FLAGS}
     try:

@@ -229,7 +229,7 @@ def test_each_rule_gets_its_defaults_and_the_checkpoint_says_them():
 
 
 def test_step_cost_defaults_keep_the_papers_rewards_for_the_baselines():
-    from services.sim_actor.task import DEFAULT_STEP_COST, PAPER_REWARDS, Rewards, default_step_cost
+    from services.task import DEFAULT_STEP_COST, PAPER_REWARDS, Rewards, default_step_cost
     assert default_step_cost("dyna") == DEFAULT_STEP_COST == Rewards().step_cost == 0.03
     assert default_step_cost("q") == default_step_cost("mc") == PAPER_REWARDS.step_cost == 0.0
 

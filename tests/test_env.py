@@ -74,7 +74,7 @@ def test_noise_free_ik_reaches_every_grid_pose():
 
 def test_registered_env_has_the_training_rewards_and_noise():
     """gymnasium.make gives what training uses: the step cost in every reward, 0.5 deg of noise."""
-    from services.sim_actor.task import DEFAULT_JOINT_NOISE_DEG, DEFAULT_STEP_COST, PAPER_REWARDS
+    from services.task import DEFAULT_JOINT_NOISE_DEG, DEFAULT_STEP_COST, PAPER_REWARDS
     env = gym.make("AcchServo-v0")
     try:
         base = env.unwrapped
@@ -228,7 +228,7 @@ def test_render_command_writes_png(tmp_path):
 
 
 def test_greedy_controller_rules():
-    from services.sim_actor.actions import MAX_TURNS_IN_PLACE, InPlace, greedy_action, must_rise
+    from services.task.actions import MAX_TURNS_IN_PLACE, InPlace, greedy_action, must_rise
 
     def after(*actions):
         in_place = InPlace()
@@ -256,7 +256,7 @@ def test_greedy_controller_rules():
 
 def test_the_greedy_controller_visits_no_pose_three_times():
     """Whatever the Q-values say, at one elevation no commanded roll is visited a third time."""
-    from services.sim_actor.actions import ACTIONS_DEG, InPlace, greedy_action
+    from services.task.actions import ACTIONS_DEG, InPlace, greedy_action
 
     rng = np.random.default_rng(0)
     for _ in range(300):
@@ -274,7 +274,7 @@ def test_the_greedy_controller_visits_no_pose_three_times():
 def test_the_greedy_controller_never_undoes_a_rising_turn():
     """Whatever the Q-values say, two rises in a row never turn opposite ways (3 then 4 or 4 then
     3): rising, the arm's roll never dithers."""
-    from services.sim_actor.actions import InPlace, greedy_action
+    from services.task.actions import InPlace, greedy_action
 
     rng = np.random.default_rng(1)
     for _ in range(300):

@@ -14,7 +14,7 @@ from protocol.messages import ProtocolError, decode, encode
 from services.learner.core import LearnerSettings, TabularLearner
 from services.learner.hindsight import (TURN_EARLY, HindsightLabels, action_values, episode_labels, final_roll,
                                         poses)
-from services.sim_actor.task import DEFAULT_STEP_COST
+from services.task import DEFAULT_STEP_COST
 from test_actor_learner import recorded_stream
 
 GAMMA = 0.98

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from services.learner import Trained, load_trained
-from services.sim_actor.actions import InPlace, greedy_action, must_rise
+from services.task.actions import InPlace, greedy_action, must_rise
 
 
 class GreedyPolicy:

@@ -29,7 +29,7 @@ from services.sim_actor.camera import from_args as camera_from_args
 from services.sim_actor.config import VIEW_FLAGS, ActorConfig
 from services.sim_actor.config import add_view_arguments as view_flags
 from services.sim_actor.physics import DEFAULT_LIGHT, parse_light
-from services.sim_actor.task import DEFAULT_JOINT_NOISE_DEG
+from services.task import DEFAULT_JOINT_NOISE_DEG
 
 _worker = {}
 
@@ -115,7 +115,7 @@ TURNING_GROUPS = ((0.0, 45.0), (45.0, 90.0))
 def by_turning(results: list[dict]) -> dict:
     """Mean error of the rolls grouped by how far the goal roll is from the start's roll 0
     (mod 180: 0-45 and 45-90 deg of turning), with each group's count."""
-    from services.sim_actor.task import roll_error_deg
+    from services.task import roll_error_deg
 
     turning = [roll_error_deg(0.0, r["object_roll_deg"]) for r in results]   # in [0, 90]
     groups = {}

@@ -1,7 +1,7 @@
 """What an episode that reached the goal says about every view it passed (``--algo hindsight``).
 
 The arm knows its own pose: it starts every episode at elevation 0, roll 0, and each action
-moves the commanded pose by the steps of the action table (``actions.py``), so the pose at
+moves the commanded pose by the steps of the action table (``services/task/actions.py``), so the pose at
 every step is the sum of the actions before it. The pack does not move during an episode. So
 an episode that ends in the goal at gripper roll ``g_f`` tells, in hindsight, where the goal
 was for each of its views: the goal roll is ``g_f`` modulo a half turn. From a view's pose
@@ -36,8 +36,8 @@ import math
 import numpy as np
 
 from services.acch.rotation import rotation_deg
-from services.sim_actor.actions import ACTIONS_DEG, MAX_TURNS_IN_PLACE, RISE_DEG
-from services.sim_actor.task import GOAL_ELEVATION_DEG
+from services.task.actions import ACTIONS_DEG, MAX_TURNS_IN_PLACE, RISE_DEG
+from services.task import GOAL_ELEVATION_DEG
 
 ROLL_STEP_DEG = 5.0
 TURN_EARLY = 0.002   # of value per turn still to make: breaks the ties between turning now and later

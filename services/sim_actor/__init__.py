@@ -1,5 +1,5 @@
 """Simulation actor: the Katana physics (``physics.py``: model, kinematics, joint noise,
-rendering), the visual-servoing task (``task.py``), the ``AcchServo-v0`` environment that puts
+rendering), the visual-servoing task (``services.task``), the ``AcchServo-v0`` environment that puts
 them together (``env.py``) and the Zenoh actor loop around it (``actor.py``).
 
     import gymnasium as gym

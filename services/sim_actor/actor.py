@@ -26,14 +26,14 @@ from services.acch import Codebook
 from services.lifecycle import stop_on_signals
 from services.session import Inbox, open_session, put, query_payloads, zenoh_encoding
 
-from .actions import InPlace, greedy_action, must_rise
+from services.task.actions import InPlace, greedy_action, must_rise
 from .batches import BatchBuilder
 from .config import ActorConfig, add_arguments, config_from_args  # noqa: F401 (the CLI's entry points)
 from .camera import CameraRandomizer, describe
 from .physics import LightRandomizer
 from .replica import Replica
 from .shard import Shard
-from .task import Rewards
+from services.task import Rewards
 
 LEARNING_WAIT_S = 30.0   # the longest an actor waits for a table that learned from anything
 FETCH_INTERVAL_S = 0.5   # the most often an actor that is out of step asks for the full snapshots

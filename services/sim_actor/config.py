@@ -18,7 +18,7 @@ from .camera import CameraRandomizer, CameraSettings
 from .camera import add_arguments as camera_flags
 from .camera import from_args as camera_from_args
 from .physics import LightRandomizer
-from .task import DEFAULT_JOINT_NOISE_DEG, DEFAULT_STEP_COST
+from services.task import DEFAULT_JOINT_NOISE_DEG, DEFAULT_STEP_COST
 
 # Exploration by learning rule (services/recipes.py): the one-step rules need more of it than
 # the planning ones. train passes it to every actor; an actor alone takes the default rule's.

@@ -1,4 +1,4 @@
-"""``AcchServo-v0``: the visual-servoing task (``task.py``) on the Katana physics
+"""``AcchServo-v0``: the visual-servoing task (``services.task``) on the Katana physics
 (``physics.py``) as a Gymnasium environment. What it returns is what is learned from: the
 actors publish its rewards, step cost included, and the learner adds nothing.
 
@@ -9,7 +9,7 @@ action changes it, inverse kinematics gives the joint angles, the physics adds G
 to every joint (``joint_noise_deg``, 0.5 by default), and the camera renders from there.
 
 ## Action Space
-``Discrete(5)``: the table in ``actions.py`` (turn +-5 deg in place; rise 5 deg, turning 0 or
+``Discrete(5)``: the table in ``services/task/actions.py`` (turn +-5 deg in place; rise 5 deg, turning 0 or
 +-5).
 
 ## Rewards
@@ -55,13 +55,13 @@ from services.acch.constancy import PaletteConstancy
 from services.acch import (DEFAULT_RADIUS, acch, acch_length, coherence, cross_color_part, disk_mask,
                            distance, rotation_deg)
 
-from .actions import ACTIONS_DEG, N_ACTIONS
+from services.task.actions import ACTIONS_DEG, N_ACTIONS
 from .camera import IDEAL as IDEAL_CAMERA
 from .camera import CameraSettings
 from .camera import apply as camera_image
 from .palette_cache import install_constancy_table, scene_palette
 from .physics import DEFAULT_CAMERA_DISTANCE_M, DEFAULT_LIGHT, KatanaPhysics
-from .task import (DEFAULT_GOAL_TOLERANCE_DEG, DEFAULT_JOINT_NOISE_DEG, DEFAULT_MAX_STEPS,  # noqa: F401
+from services.task import (DEFAULT_GOAL_TOLERANCE_DEG, DEFAULT_JOINT_NOISE_DEG, DEFAULT_MAX_STEPS,  # noqa: F401
                    GOAL_ELEVATION_DEG, GoalCheck, Rewards, roll_error_deg)
 
 TONE_REREAD_FRAMES = 4   # an unsettled tone curve is read again every 4th frame (the arm has risen
@@ -301,7 +301,7 @@ class AcchServoEnv(gym.Env):
             raise RuntimeError("call reset() before step()")
         if not (isinstance(action, (int, np.integer)) and 0 <= int(action) < N_ACTIONS):
             raise ValueError(f"action must be an integer in 0..{N_ACTIONS - 1} (see the action table "
-                             f"in services/sim_actor/actions.py), got {action!r}")
+                             f"in services/task/actions.py), got {action!r}")
         d_elevation, d_roll = ACTIONS_DEG[int(action)]
         self.elevation_deg = min(GOAL_ELEVATION_DEG, self.elevation_deg + d_elevation)
         self.roll_deg = (self.roll_deg + d_roll) % 360.0

@@ -1,6 +1,9 @@
 """The visual-servoing task (paper sections 3 and 6.1), apart from the physics: what counts as
-the goal, the rewards, the error measures and the defaults. No MuJoCo here; ``env.py`` puts
-the task and the physics (``physics.py``) together as the Gymnasium environment.
+the goal, the rewards, the error measures and the defaults; the action table and the
+controller's rules are in ``actions.py``. The simulation actor (which acts on the task) and the
+learner (which reasons about it) both import this package, and it imports no service: no MuJoCo
+here; ``services/sim_actor/env.py`` puts the task and the physics (``physics.py``) together as the
+Gymnasium environment.
 
 Defaults, with the reasons in docs/calibration.md and the README:
 
