@@ -9,7 +9,7 @@
 #
 # Settings: environment variables (or a .env file beside this one; see .env.example), each with
 # its default below, in this one block. Results land in ${ACCH_RUNS}/${ACCH_RUN_ID}/.
-# Several hosts: README, "Compose".
+# Several hosts: docs/deployment.md.
 
 x-settings: &settings
   ACCH_RUN_ID: ${ACCH_RUN_ID:-compose}              # every zenoh key lives under acchservo/<run id>/

@@ -1,4 +1,4 @@
-"""Few trials (issue 18): env steps each learning rule needs to meet every quality target.
+"""Few trials: env steps each learning rule needs to meet every quality target.
 
     python bench/few_trials.py [--algos dyna,hindsight] [--seeds 3] [--steps 5000]
                                [--every 1000] [--rolls 0.5:360:1] [--workers 2] [--out DIR]

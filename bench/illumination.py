@@ -1,9 +1,9 @@
-"""A trained controller under other lights, with and without colour constancy (issue 19).
+"""A trained controller under other lights, with and without colour constancy.
 
     python bench/illumination.py --checkpoint runs/<run>/checkpoint.msgpack [--rolls 0:360:1]
                                  [--methods none,palette] [--out runs/illumination]
 
-For each light (multipliers of the scene light's R, G, B; the five of the issue and six more
+For each light (multipliers of the scene light's R, G, B; five named ones and six more
 inside 0.35..1.6 with channel ratios up to 1.8), the greedy controller over the object rolls
 (``acch-servo eval``, joint noise 0.5 deg) once per colour-constancy method: ``none`` is the
 normalisation as it was (chromaticity and damped intensity), ``palette`` the correction of

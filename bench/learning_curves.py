@@ -10,7 +10,7 @@ never trained on, spread over the offsets from the 5-deg roll grid) with a fixed
 each run's final checkpoint, DIR/<algo>-seed<k>/checkpoint.msgpack (for ``acch-servo eval``),
 and prints one line: per algo, the final mean error (median over seeds) and how many env steps
 each algo needed to first reach the error plain Q-learning ends with (the sample-efficiency
-ratio of issue 6).
+ratio).
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ ends with its evaluation over the 360 rolls; then the same checkpoint on the hel
 (``--rolls 0.5:360:1 --seed 1``) and under three lights (a warm cast, a cool cast, 0.35x; the
 360 rolls). Targets (services/evaluation/targets.py): mean <= 2 deg, p95 <= 5, max <= 10, every
 episode at the top; under the lights the mean may be 2.5. Prints one line per run and one
-summary line (how many runs met every target); writes OUT/repeatability.json and the README's
+summary line (how many runs met every target); writes OUT/repeatability.json and the docs'
 table, OUT/repeatability.md. A run that fails is reported with why, and the others go on.
 """
 

@@ -1,4 +1,4 @@
-"""Every Zenoh key expression of acch-servo, in one place (the README has the table).
+"""Every Zenoh key expression of acch-servo, in one place (docs/system.md has the table).
 
 All keys live under ``acchservo/<run_id>/``, so two runs on one router never meet.
 """

@@ -2,7 +2,7 @@
 
 One BLAS thread per process, set before numpy loads: every service is one process per core by
 design (actors scale by processes), and a BLAS worker thread spinning between the codebook
-search's small matrix products costs a core (README, "Actors"). A setting in the environment
+search's small matrix products costs a core (docs/system.md, "Actors"). A setting in the environment
 wins.
 """
 

@@ -1,4 +1,4 @@
-"""Few trials (issue 18): ``--algo hindsight``'s labels, its reading of a crash's goal from the
+"""Few trials: ``--algo hindsight``'s labels, its reading of a crash's goal from the
 final view (real renders), the protocol's final views, the step budget, and a short training
 in process that must reach a good controller in 5,000 env steps."""
 

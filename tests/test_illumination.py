@@ -1,4 +1,4 @@
-"""Illumination (issue 19): the light option, the colour constancy's invariance, and a trained
+"""Illumination: the light option, the colour constancy's invariance, and a trained
 controller evaluated under other lights."""
 
 import json
@@ -15,7 +15,7 @@ from services.sim_actor.env import AcchServoEnv
 # (object roll, elevation, gripper roll): views spread over the pose space
 POSES = [(0, 0, 0), (50, 20, 10), (113, 45, 80), (200, 60, 150), (290, 75, 30), (340, 85, 170), (30, 90, 30),
          (160, 35, 120)]
-# inside the issue's ranges (each multiplier 0.35..1.6, channel ratios up to 1.8)
+# inside the ranges a controller is held to (each multiplier 0.35..1.6, channel ratios up to 1.8)
 CASTS = {"warm": (1.1, 0.85, 0.6), "cool": (0.7, 0.9, 1.26), "greenish": (0.8, 1.3, 0.8),
          "dim": (0.35, 0.35, 0.35), "bright": (1.6, 1.6, 1.6), "cool and dim": (0.35, 0.45, 0.63)}
 MAX_CHANGED = 0.03        # the share of the disk's pixels whose label may differ from the default light's

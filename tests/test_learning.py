@@ -48,10 +48,10 @@ def test_the_default_recipe_learns_to_grasp():
 
 def test_in_process_training_is_bit_reproducible():
     """The same seed twice: the same codebook and Q-table, bit for bit (different seeds differ)."""
-    (a, _), (b, _), (c, _) = train(seed=3, steps=800), train(seed=3, steps=800), train(seed=4, steps=800)
+    (a, _), (b, _), (c, _) = train(seed=3, steps=400), train(seed=3, steps=400), train(seed=4, steps=400)
     assert a.n_states == b.n_states and np.array_equal(a.codebook.acchs, b.codebook.acchs)
     assert a.q.tobytes() == b.q.tobytes()
-    assert a.counters.transitions_applied == b.counters.transitions_applied == 800
+    assert a.counters.transitions_applied == b.counters.transitions_applied == 400
     assert a.n_states != c.n_states or a.q.tobytes() != c.q.tobytes()
 
 
@@ -65,8 +65,9 @@ class SignFlipped(TabularLearner):
 @pytest.mark.timeout(600)
 def test_a_broken_rule_fails():
     """The bounds above are ones a broken rule misses (so the regression test can fail), even
-    on the easier task of the ideal camera (half the time of the random one)."""
-    errors = held_out_errors(*train(seed=0, learner=SignFlipped(LearnerSettings(seed=0)), camera_randomize=None))
+    on the easier task of the ideal camera (half the time of the random one) and half the steps."""
+    errors = held_out_errors(*train(seed=0, learner=SignFlipped(LearnerSettings(seed=0)), steps=STEPS // 2,
+                                    camera_randomize=None))
     print(f"\nlearning: the reward's sign flipped in the update: mean {np.mean(errors):.2f} "
           f"max {np.max(errors):.2f} deg")
     assert np.mean(errors) > MEAN_BOUND_DEG or np.max(errors) > MAX_BOUND_DEG

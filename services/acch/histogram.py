@@ -23,7 +23,7 @@ the 10 angular bins receives at least one pixel offset (the offsets (4, 1) and
 axes); at radius 4 bins 4 and 9 are empty, so a quarter of the angular
 resolution would be wasted. 28 offsets per pixel.
 
-The kernel is a numba loop (see README, "Dependencies", for the measured reason):
+The kernel is a numba loop (see docs/dependencies.md for the measured reason):
 the label image is padded with a sentinel colour so that the inner loop over
 offsets needs no bounds checks, and the counts are kept per offset so that
 consecutive increments hit different counters (blocky rendered images would

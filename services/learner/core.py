@@ -41,7 +41,7 @@ from .hindsight import HindsightLabels
 from .model import TransitionModel
 
 
-# Each rule's defaults where they differ (the README's reproduction table has the runs behind
+# Each rule's defaults where they differ (the reproduction table, docs/reproduction.md, has the runs behind
 # them). q and mc keep the paper's update equations and rewards; what they set is what the
 # paper leaves open: the discount (q: 0.9, so that a step spent turning in place costs 10% of
 # the value instead of 2%), a constant step size (mc: the textbook's constant-alpha MC, which

@@ -63,7 +63,7 @@ def parse_light(text: str) -> tuple[float, float, float]:
 class LightRandomizer:
     """A random light per training episode (``--light-randomize LOW:HIGH:RATIO``): each channel's
     multiplier in LOW..HIGH, the largest at most RATIO times the smallest (e.g. 0.35:1.6:1.8,
-    the range issue 19 asks a controller to stand)."""
+    the range a controller is held to)."""
 
     def __init__(self, low: float, high: float, ratio: float):
         lo, hi = LIGHT_RANGE

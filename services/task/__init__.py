@@ -5,7 +5,7 @@ learner (which reasons about it) both import this package, and it imports no ser
 here; ``services/sim_actor/env.py`` puts the task and the physics (``physics.py``) together as the
 Gymnasium environment.
 
-Defaults, with the reasons in docs/calibration.md and the README:
+Defaults, with the reasons in docs/calibration.md and docs/system.md:
 
 * joint noise sigma 0.5 deg on each joint (the paper adds noise but gives no figure);
 * at most 100 steps an episode;
@@ -58,10 +58,7 @@ class GoalCheck:
     deg, half a roll step, makes exactly one reachable gripper roll a goal for almost every
     object roll: the nearest one.
 
-    (The guard was an L1 distance of at most 0.15 until a real camera came: its noise, JPEG and
-    tone move the right view's L1 to a median 0.17-0.30, so half the goals, four fifths under a
-    random light, were judged crashes; the coherence stays 0.97 there, 0.99 noise-free, and is
-    0.01-0.15 for another face.)
+    (Why coherence and not an L1 distance: docs/calibration.md.)
     """
     radius: float = 12.0
     n_angle_bins: int = 36

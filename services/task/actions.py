@@ -65,29 +65,19 @@ RISE_TURN_DIRECTION = {3: +1, 4: -1}   # the actions that rise and turn, and whi
 def greedy_action(q_values: np.ndarray, in_place: InPlace = InPlace(), rise: bool = False) -> int:
     """argmax Q over the actions the greedy controller allows.
 
-    Three rules, all about turning in place (actions 0 and 1), from the arm's own poses:
+    Three rules about turning in place (actions 0 and 1), from the arm's own commanded poses:
 
-    * at most ``MAX_TURNS_IN_PLACE`` (8, 40 deg) in a row, then rise. A tabular learner over
-      aliased views believes that turning again draws a fresh view, so "turn until a confident
-      view shows up" looks worth any number of steps; it is not (the views follow the pose);
-    * turning back is allowed once at each elevation (how an overshoot near the top is
-      corrected); wanting to turn back a second time means two views disagree about which way
-      the goal lies (view A says +5, the view after it says -5): the controller rises there
-      instead. Without this rule it went back and forth between the two poses until the count
-      above ran out (one controller did 8 turns at each of elevations 75, 80 and 85 before it
-      rose), and where it then rose was the parity of the count; forbidding only the second
-      turn back (so that it turned on the other way) sent it away from the goal (mean 14.1 deg
-      against 1.8 on the 360 rolls). With it no pose is visited more than twice: the
-      controller cannot loop;
+    * at most ``MAX_TURNS_IN_PLACE`` (8, 40 deg) in a row, then rise (a tabular learner over
+      aliased views believes that turning again draws a fresh view; the views follow the pose);
+    * turning back is allowed once at each elevation (an overshoot's correction); wanting to
+      turn back a second time means two views disagree about which way the goal lies, and the
+      controller rises there instead, so no pose is visited more than twice: it cannot loop;
     * none when ``rise`` (``must_rise``: the steps left are all needed for the rises left), so
       every episode reaches elevation 90 within the step limit.
 
     And one about rising: a rise does not turn back the way the rise just before it turned (the
-    next best action instead). Two aliased low views that disagree about the way (view A says
-    rise turning +5, the view after it rise turning -5) otherwise alternate 3, 4, 3, 4: each pair
-    of rises turns nothing, and a goal 80-100 deg away was then out of reach by the top (one
-    controller ended 14.4 deg off at object roll 280 under a cool light, having risen eight
-    times at rolls 0 and 5).
+    next best action instead), so two aliased low views cannot alternate rise+5 and rise-5.
+    Why each rule, measured: docs/default.md, "Why the tail went away".
     """
     q = np.array(q_values, dtype=np.float64)
     if rise or in_place.turns >= MAX_TURNS_IN_PLACE:
