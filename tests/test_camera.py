@@ -184,9 +184,10 @@ def test_an_unsure_tone_curve_is_read_again_from_later_views():
     read after settle on the truth, and the ideal camera's first view settles at once."""
     from services.acch.constancy import PaletteConstancy
     decide = PaletteConstancy.decide_tone
-    assert decide({0.6: 0.40, 1.0: 1.0, 1.3: 0.43}) == (0.6, False)        # a rival bends the other way
-    assert decide({0.6: 0.40, 0.9: 0.41, 1.0: 1.0, 1.3: 0.9}) == (0.9, True)  # near-equal: the gentlest
-    assert decide({0.6: 0.95, 1.0: 1.0, 1.3: 0.97}) == (1.0, True)         # none clearly better
+    assert decide({0.6: 0.80, 1.0: 2.0, 1.3: 0.86}, 2) == (0.6, False)        # a rival bends the other way
+    assert decide({0.6: 0.80, 0.9: 0.82, 1.0: 2.0, 1.3: 1.8}, 2) == (0.9, True)  # near-equal: the gentlest
+    assert decide({0.6: 0.40, 1.0: 1.0, 1.3: 0.9}) == (0.6, False)           # a curve: from two views
+    assert decide({0.6: 0.95, 1.0: 1.0, 1.3: 0.97}) == (1.0, True)           # none clearly better
     from services.sim_actor.env import AcchServoEnv
     env = AcchServoEnv(camera=CameraSettings(gamma=1.4), smoothing_px=1.5, tone_correction=True, joint_noise_deg=0.0)
     env.reset(seed=0, options={"object_roll_deg": 167.0})

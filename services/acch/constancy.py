@@ -291,14 +291,17 @@ class PaletteConstancy:
     @staticmethod
     def decide_tone(evidence: dict[float, float], reads: int = 1) -> tuple[float, bool]:
         """(exponent, settled) from the evidence of ``reads`` images summed: the best exponent
-        when it fits clearly better than the linear one (``MIN_TONE_GAIN``), else 1; unsettled
-        while an exponent on the other side of 1 fits nearly as well (within ``TONE_TIE``: one
-        view can fit a brighter curve and a cast as well as a darker curve and another cast)."""
+        when it fits clearly better than the linear one (``MIN_TONE_GAIN``), else 1 (settled);
+        a curve is unsettled from one image, and while an exponent on the other side of 1 fits
+        nearly as well (within ``TONE_TIE``: one view can fit a brighter curve and a cast as
+        well as a darker curve and another cast)."""
         best = min(evidence, key=evidence.get)
         if evidence[best] >= MIN_TONE_GAIN * reads:
             return 1.0, True
         rivals = [e for t, e in evidence.items() if (t - 1.0) * (best - 1.0) < 0]
-        settled = not rivals or min(rivals) > TONE_TIE * evidence[best]
+        # a curve is taken from two views at least (one view's fit is bumpy: noise, JPEG, one
+        # face of the pack), and while a curve bending the other way fits nearly as well, more
+        settled = reads >= 2 and (not rivals or min(rivals) > TONE_TIE * evidence[best])
         # the fit's surface is bumpy (noise, JPEG): of the curves that fit about as well, the
         # gentlest, which undoes least when the image is unsure
         near = [t for t, e in evidence.items() if (t - 1.0) * (best - 1.0) > 0 and e <= TONE_NEAR * evidence[best]]
