@@ -17,9 +17,8 @@ was for each of its views: the goal roll is ``g_f`` modulo a half turn. From a v
 
 With time to spare, rising straight now and turning later costs no more steps than turning
 now, so ``V`` takes off ``TURN_EARLY`` (0.002, far below a step's cost) per turn still to make:
-the tie goes to turning early, and a low view's label says which way to turn. (Without it the
-controller rose straight and turned near the top; one run of ``train --steps 5000`` ended 12.3
-deg off at one roll, 10.5 on the held-out rolls; with it, 4.5 and 4.7.)
+the tie goes to turning early, and a low view's label says which way to turn (without it the
+controller rises straight and turns near the top: docs/few-trials.md has the measurement).
 
 The views themselves carry no pose: what is learned is still a Q-table over the codebook's
 ACCH states, acted on greedily from the camera's ACCH alone. A state's label is the mean of
