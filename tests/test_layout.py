@@ -17,6 +17,7 @@ ALLOWED = {
     "services.learner": {"protocol", "services.acch", "services.task", "services.shared"},
     "services.router": {"protocol", "services.shared"},
     "services.topics": {"protocol", "services.shared"},
+    "services.monitor": {"protocol", "services.acch", "services.task", "services.shared"},
 }
 SHARED = {p.stem for p in (ROOT / "services").glob("*.py")} - {"__init__", "train", "in_process", "cli"}
 
