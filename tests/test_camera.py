@@ -163,7 +163,7 @@ def test_camera_flags_are_one_sentence(command, argv, message, tmp_path):
 
 
 def test_the_tone_curve_is_read_from_the_image():
-    """estimate_tone recovers a camera's gamma within one step of its grid, and leaves the
+    """The env's tone read recovers a camera's gamma within one step of its grid, and leaves the
     ideal camera's images exactly as they were."""
     from services.sim_actor.env import AcchServoEnv
     env, plain = AcchServoEnv(tone_correction=True), AcchServoEnv()

@@ -28,7 +28,7 @@ def blocks(lang: str):
 
 
 def commands():
-    """Every command line of the shell blocks, as (page, argv), comments and line breaks gone."""
+    """Every command line of the shell blocks, as (page, line), comments and line breaks gone."""
     for page, text in blocks("bash"):
         for line in text.replace("\\\n", " ").splitlines():
             line = line.split("  #")[0].strip()
@@ -108,7 +108,7 @@ def shrunk(argv: list[str], tmp_path, endpoint: str, checkpoint) -> list[str]:
     for i, a in enumerate(argv):
         if a.endswith("checkpoint.msgpack"):
             argv[i] = str(checkpoint)
-        if argv[i - 1] == "--out" and i > 0:
+        if i > 0 and argv[i - 1] == "--out":
             argv[i] = str(tmp_path / f"out{i}-{os.path.basename(a)}")
     if command == "train":
         for flag in ("--steps", "--episodes", "--minutes"):

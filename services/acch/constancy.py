@@ -307,14 +307,6 @@ class PaletteConstancy:
         near = [t for t, e in evidence.items() if (t - 1.0) * (best - 1.0) > 0 and e <= TONE_NEAR * evidence[best]]
         return float(min(near, key=lambda t: abs(math.log(t)))), settled
 
-    def estimate_tone(self, rgb: np.ndarray, candidates=TONE_CANDIDATES) -> float:
-        """The exponent ``t`` whose linearisation ``255 (x / 255) ^ t`` of ``rgb`` lets some
-        light's gains fit the palette best (a camera's tone curve ``out = in ^ (1 / gamma)`` is
-        undone by ``t = gamma``); 1 unless another fits clearly better (``MIN_TONE_GAIN``).
-        From one image; ``AcchServoEnv.perceive`` reads more while they disagree."""
-        evidence = self.tone_evidence(rgb, candidates)
-        return 1.0 if evidence is None else self.decide_tone(evidence)[0]
-
     def _straddles(self, gains) -> bool:
         """Some channels brightened past the clamp (gain below the floor), not all."""
         return bool(np.min(gains) < self.floor <= np.max(gains))

@@ -194,7 +194,8 @@ class AcchServoEnv(gym.Env):
 
     def set_view(self, smoothing_px: float = 0.0, tone_correction: bool = False) -> None:
         """How images become labels from now on: a Gaussian blur of ``smoothing_px`` before
-        labelling, and the tone curve read from each episode's first image and undone."""
+        labelling, and the tone curve read from each episode's first views (``_read_tone``) and
+        undone."""
         if not (math.isfinite(smoothing_px) and 0 <= smoothing_px <= 5):
             raise ValueError(f"smoothing_px must be a Gaussian sigma in 0..5 px, got {smoothing_px!r}")
         self.smoothing_px = float(smoothing_px)
@@ -235,9 +236,9 @@ class AcchServoEnv(gym.Env):
             for t, e in evidence.items():
                 self._tone_evidence[t] = self._tone_evidence.get(t, 0.0) + e
             self._tone_reads += 1
-        tone, self._tone_settled = (self.constancy.decide_tone(self._tone_evidence, self._tone_reads)
-                                    if self._tone_reads else (1.0, True))
-        self._tone_settled = self._tone_settled or self._tone_reads >= TONE_READS
+        tone, settled = (self.constancy.decide_tone(self._tone_evidence, self._tone_reads)
+                         if self._tone_reads else (1.0, True))
+        self._tone_settled = settled or self._tone_reads >= TONE_READS
         if tone != self._tone:
             if self._tone is not None:
                 self._gains = None      # another curve: the light is read afresh under it
