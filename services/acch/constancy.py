@@ -255,23 +255,19 @@ class PaletteConstancy:
                 return IDENTITY.copy()
             logs = np.log(np.asarray(previous[:3], np.float64))
             start = np.array([logs[0] - logs[1], logs[2] - logs[1], logs[1]])
-            floors = (0.0, self.floor) if self._straddles(previous[:3]) else (float(previous[3]),)
-            best = min((_refine(pixels, self.table, TABLE_BITS, f, start, fine) + (f,) for f in floors),
-                       key=lambda r: r[3])
+            if self._straddles(previous[:3]):
+                best = self._model(_refine(pixels, self.table, TABLE_BITS, 0.0, start, fine) + (0.0,),
+                                   _refine(pixels, self.table, TABLE_BITS, self.floor, start, fine) + (self.floor,))
+            else:
+                floor = float(previous[3])
+                best = _refine(pixels, self.table, TABLE_BITS, floor, start, fine) + (floor,)
             if best[3] < _fit_error(pixels, 0.0, 0.0, 0.0, self.table, TABLE_BITS, 0.0):
                 return self._correction(*best)
             return np.asarray(previous, np.float64).copy()
         identity = _fit_error(pixels, 0.0, 0.0, 0.0, self.table, TABLE_BITS, 0.0)
         plain = _search(pixels, self.table, TABLE_BITS, 0.0, CHROMA_RANGE, *BRIGHTNESS_RANGE) + (0.0,)
         clamped = _search(pixels, self.table, TABLE_BITS, self.floor, CHROMA_RANGE, *BRIGHTNESS_RANGE) + (self.floor,)
-        best = plain
-        # the clamped-surface model, when the light brightened some channels past the clamp and
-        # not all: where the plain gains say so and it fits better, or where it alone says so
-        # and fits far better (the plain search can settle on another cast)
-        if self._straddles(self._correction(*clamped)[:3]) and (
-                (self._straddles(self._correction(*plain)[:3]) and clamped[3] < plain[3])
-                or clamped[3] < CLAMPED_GAIN * plain[3]):
-            best = clamped
+        best = self._model(plain, clamped)
         if best[3] >= MIN_GAIN * identity:
             return IDENTITY.copy()       # no gain explains the image clearly better than none
         return self._correction(*best)
@@ -306,6 +302,17 @@ class PaletteConstancy:
         # gentlest, which undoes least when the image is unsure
         near = [t for t, e in evidence.items() if (t - 1.0) * (best - 1.0) > 0 and e <= TONE_NEAR * evidence[best]]
         return float(min(near, key=lambda t: abs(math.log(t)))), settled
+
+    def _model(self, plain, clamped):
+        """The clamped-surface model's fit when the light brightened some channels past the
+        clamp and not all, and it fits far better (``CLAMPED_GAIN``), else the plain one's. It
+        lets each pixel take the better of two gains, so it nearly always fits somewhat better:
+        through a camera's white balance (nothing clamps) taking it whenever it did (89-97% of
+        108 views) labelled 1.4-2.6% more of the disk wrong on average; under lights that clamp
+        it fits 0.10-0.5x the plain one where it is needed."""
+        if self._straddles(self._correction(*clamped)[:3]) and clamped[3] < CLAMPED_GAIN * plain[3]:
+            return clamped
+        return plain
 
     def _straddles(self, gains) -> bool:
         """Some channels brightened past the clamp (gain below the floor), not all."""
