@@ -4,7 +4,7 @@
 #
 #   docker compose up -d --build                      (or docker-compose 1.29: same verbs)
 #   docker compose up -d --scale sim_actor=4          (each replica takes its share of the rolls)
-#   docker compose exec monitor acch-servo watch --run-id compose     (live status)
+#   docker compose exec monitor acch-servo watch --run-id compose --secrets /runs/compose/secrets   (live status)
 #   docker compose down                               (the learner checkpoints on SIGTERM)
 #
 # Settings: environment variables (or a .env file beside this one; see .env.example), each with
@@ -27,6 +27,7 @@ x-settings: &settings
   ACCH_ACTOR_EPISODES: ${ACCH_ACTOR_EPISODES:-}     # episodes per actor replica; empty: until stopped
   ACCH_CHECKPOINT_EVERY: ${ACCH_CHECKPOINT_EVERY:-30}   # seconds between learner checkpoints
   ACCH_LEARNER_ARGS: ${ACCH_LEARNER_ARGS:-}         # extra learner flags, e.g. --alpha 0.3
+  ACCH_ACTOR_KEYS: ${ACCH_ACTOR_KEYS:-8}            # actor keys in the run's secrets: the most sim_actor replicas
   ACCH_SERVO_CACHE: /runs/cache                     # palette and compiled kernels, shared by all
   NUMBA_CACHE_DIR: /runs/cache/numba
 
@@ -41,13 +42,20 @@ x-service: &service
   environment: *settings
   volumes:
     - ${ACCH_RUNS:-./runs}:/runs                    # the run folder: checkpoints, status JSONL, figures
-  entrypoint: ["sh", "-c"]
+  # every service logs in to the router and signs as itself with the run's secrets, made by the
+  # first service to start (in ${ACCH_RUNS}/<run id>/secrets, mode 0700; services/secrets.py)
+  entrypoint:
+    - sh
+    - -c
+    - >-
+      acch-servo secrets --out "/runs/$$ACCH_RUN_ID/secrets" --run-id "$$ACCH_RUN_ID"
+      --actors "$$ACCH_ACTOR_KEYS" --if-missing && exec sh -c "$$0"
   stop_grace_period: 60s
 
 services:
   router:
     <<: *service
-    command: ['exec acch-servo router -l "$$ACCH_ROUTER_LISTEN" --run-id "$$ACCH_RUN_ID"']
+    command: ['exec acch-servo router -l "$$ACCH_ROUTER_LISTEN" --run-id "$$ACCH_RUN_ID" --secrets "/runs/$$ACCH_RUN_ID/secrets"']
 
   learner:
     <<: *service
@@ -57,7 +65,7 @@ services:
         exec acch-servo learner --out "/runs/$$ACCH_RUN_ID" --algo "$$ACCH_ALGO" --seed "$$ACCH_SEED"
         --checkpoint-every "$$ACCH_CHECKPOINT_EVERY"
         $$( [ -f "/runs/$$ACCH_RUN_ID/checkpoint.msgpack" ] && echo --resume )
-        -e "$$ACCH_ROUTER" --run-id "$$ACCH_RUN_ID" $$ACCH_LEARNER_ARGS
+        -e "$$ACCH_ROUTER" --run-id "$$ACCH_RUN_ID" --secrets "/runs/$$ACCH_RUN_ID/secrets" $$ACCH_LEARNER_ARGS
 
   sim_actor:
     <<: *service
@@ -69,9 +77,9 @@ services:
         --epsilon-episodes "$$ACCH_EPSILON_EPISODES" --camera-randomize "$$ACCH_CAMERA_RANDOMIZE"
         --smoothing-px "$$ACCH_SMOOTHING_PX" --tone-correction "$$ACCH_TONE_CORRECTION"
         $${ACCH_ACTOR_EPISODES:+--episodes "$$ACCH_ACTOR_EPISODES"}
-        -e "$$ACCH_ROUTER" --run-id "$$ACCH_RUN_ID"
+        -e "$$ACCH_ROUTER" --run-id "$$ACCH_RUN_ID" --secrets "/runs/$$ACCH_RUN_ID/secrets"
 
   monitor:
     <<: *service
     depends_on: [router]
-    command: ['exec acch-servo monitor --out "/runs/$$ACCH_RUN_ID" -e "$$ACCH_ROUTER" --run-id "$$ACCH_RUN_ID"']
+    command: ['exec acch-servo monitor --out "/runs/$$ACCH_RUN_ID" -e "$$ACCH_ROUTER" --run-id "$$ACCH_RUN_ID" --secrets "/runs/$$ACCH_RUN_ID/secrets"']

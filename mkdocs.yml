@@ -44,7 +44,8 @@ nav:
       - Actors, learner and messages: system.md
       - Scaling: scaling.md
       - Deployment (compose, several hosts): deployment.md
-      - Reliability and security: reliability.md
+      - Reliability: reliability.md
+      - Security: security.md
       - Monitoring and evaluation: monitoring.md
   - Results:
       - The default, every time: default.md

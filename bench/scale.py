@@ -2,7 +2,7 @@
 fixed rate the transitions and new ACCHs recorded from a real run (no rendering), against one
 router and the real learner with the default algorithm.
 
-    python bench/scale.py [--actors 1,2,4,8,16,32] [--rate 300] [--seconds 10]
+    python bench/scale.py [--actors 1,2,4,8,16,32] [--rate 300] [--seconds 10] [--secrets]
 
 The recording: ``--record-steps`` env steps of the in-process system (real MuJoCo renders, the
 actor's own loop, the default learner), cached in ``runs/scale/recording.npz``. The learner is
@@ -18,7 +18,10 @@ p50/p99 (the learner's stamp to an actor's arrival; p99 also without the first 2
 actors start at once and the codebook grows in a burst), bytes/s to each actor, the router's and
 the learner's and all actors' CPU (cores) and how busy the machine was, and, where a target
 (applied = offered, lag p50 <= 2, settled p99 latency <= 50 ms) is missed, which process was the
-bottleneck.
+bottleneck. ``--secrets``: every batch signed by its actor's own key and checked by the learner
+(``protocol/signing.py``, as ``acch-servo train`` runs by default); the line adds the share of
+the learner's ingest time spent checking signatures (``verify_seconds`` over it and
+``apply_seconds``: how much the checks lower the rate a saturated learner could ingest).
 """
 
 from __future__ import annotations
@@ -107,8 +110,11 @@ def preload_checkpoint(recording, out: Path) -> int:
 
 # -- one synthetic actor (a process of its own) -----------------------------------------------
 def synthetic_actor(endpoint: str, run: str, actor_id: str, offset: int, rate: float, seconds: float,
-                    known: int, recording_path: Path) -> None:
+                    known: int, recording_path: Path, secrets_dir: str = "-") -> None:
     import zenoh
+
+    from protocol.signing import Signer
+    signer = None if secrets_dir == "-" else Signer.load(Path(secrets_dir) / f"actor.{actor_id}.key")
 
     rec = dict(np.load(recording_path))
     n_rows, per_batch = len(rec["state"]), max(1, int(round(rate * FLUSH_S)))
@@ -155,14 +161,15 @@ def synthetic_actor(endpoint: str, run: str, actor_id: str, offset: int, rate: f
                 return refs[state]
             state = np.array([ref(s) for s in rec["state"][index].tolist()], np.int32)
             next_state = np.array([ref(s) for s in rec["next_state"][index].tolist()], np.int32)
-            pub.put(encode(TransitionBatch(
+            payload = encode(TransitionBatch(
                 run_id=run, actor_id=actor_id, incarnation="scale", palette=str(rec["palette"]),
                 step_cost=float(rec["step_cost"]), first_seq=seq,
                 episode_id=np.zeros(per_batch, np.int64), step=np.arange(per_batch, dtype=np.int32),
                 state=state, action=rec["action"][index], reward=rec["reward"][index], next_state=next_state,
                 terminated=rec["terminated"][index], truncated=rec["truncated"][index],
                 policy_version=np.full(per_batch, version[0], np.int64),
-                new_acchs=np.array(acchs, np.float32).reshape(len(acchs), rec["acchs"].shape[1]))))
+                new_acchs=np.array(acchs, np.float32).reshape(len(acchs), rec["acchs"].shape[1])))
+            pub.put(payload, attachment=signer.attachment(keys.transitions(run, actor_id), payload) if signer else None)
             seq += per_batch
             sent += per_batch
             next_flush += FLUSH_S
@@ -188,22 +195,27 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def measure(n_actors: int, rate: float, seconds: float, tmp: Path) -> dict:
+def measure(n_actors: int, rate: float, seconds: float, tmp: Path, signed: bool = False) -> dict:
     recording = dict(np.load(RECORDING))
     known = preload_checkpoint(recording, tmp / f"learner-{n_actors}")
     endpoint = f"tcp/127.0.0.1:{processes.free_port()}"
     run = f"scale-{n_actors}"
     statuses: list[LearnerStatus] = []
+    secrets_dir = "-"
+    if signed:       # the learner checks every batch's signature (the router stays open: the check is end to end)
+        from services import secrets
+        secrets_dir = str(secrets.make(tmp / f"secrets-{n_actors}", run, [f"s{k}" for k in range(n_actors)]))
     with processes.router(endpoint, tmp / f"router-{n_actors}.log") as router, \
             processes.running(["learner", "--out", tmp / f"learner-{n_actors}", "--resume", "-e", endpoint,
-                               "--run-id", run], tmp / f"learner-{n_actors}.log") as learner:
+                               "--run-id", run, *(["--secrets", secrets_dir] if signed else [])],
+                              tmp / f"learner-{n_actors}.log") as learner:
         session = processes.zenoh_client(endpoint)
         sub = session.declare_subscriber(keys.learner_status(run), lambda s: statuses.append(
             decode(s.payload.to_bytes(), LearnerStatus)))
         processes.wait_for(lambda: statuses, 60, message="the learner's first status")
         n_rows = len(recording["state"])
         actors = [subprocess.Popen([sys.executable, __file__, "actor", endpoint, run, f"s{k}",
-                                    str(k * n_rows // n_actors), str(rate), str(seconds), str(known)],
+                                    str(k * n_rows // n_actors), str(rate), str(seconds), str(known), secrets_dir],
                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
                   for k in range(n_actors)]
         try:
@@ -248,7 +260,9 @@ def measure(n_actors: int, rate: float, seconds: float, tmp: Path) -> dict:
               "bytes_per_actor": float(np.mean([r["bytes"] / r["elapsed"] for r in reports])),
               "router_cpu": (cpu1[0] - cpu0[0]) / wall, "learner_cpu": (cpu1[1] - cpu0[1]) / wall,
               "actors_cpu": (cpu1[3] - cpu0[3]) / wall,
-              "machine_busy": (cpu1[4][0] - cpu0[4][0]) / max(1e-9, cpu1[4][1] - cpu0[4][1])}
+              "machine_busy": (cpu1[4][0] - cpu0[4][0]) / max(1e-9, cpu1[4][1] - cpu0[4][1]),
+              "verify_share": (after.verify_seconds - before.verify_seconds) / max(1e-12, (
+                  after.verify_seconds - before.verify_seconds + after.apply_seconds - before.apply_seconds))}
     short = []
     if not result["all_applied"]:
         short.append(f"{after.transitions_applied - before.transitions_applied:,} of {sent:,} sent applied 120 s "
@@ -269,21 +283,24 @@ def measure(n_actors: int, rate: float, seconds: float, tmp: Path) -> dict:
 
 def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == "actor":
-        endpoint, run, actor_id, offset, rate, seconds, known = sys.argv[2:9]
-        synthetic_actor(endpoint, run, actor_id, int(offset), float(rate), float(seconds), int(known), RECORDING)
+        endpoint, run, actor_id, offset, rate, seconds, known, secrets_dir = sys.argv[2:10]
+        synthetic_actor(endpoint, run, actor_id, int(offset), float(rate), float(seconds), int(known), RECORDING,
+                        secrets_dir)
         return
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--actors", default="1,2,4,8,16,32", help="actor counts, comma-separated")
     parser.add_argument("--rate", type=float, default=300.0, help="transitions/s each actor offers")
     parser.add_argument("--seconds", type=float, default=10.0, help="measuring window per actor count")
     parser.add_argument("--record-steps", type=int, default=3000, help="env steps of the recording")
+    parser.add_argument("--secrets", action="store_true",
+                        help="every batch signed and checked (as train runs); adds the share of ingest time the checks take")
     args = parser.parse_args()
     if not RECORDING.is_file():
         print(f"scale: recording {args.record_steps} env steps of a real run into {RECORDING}", flush=True)
         record(args.record_steps, RECORDING)
     with tempfile.TemporaryDirectory() as tmp_name:
         for n in (int(x) for x in args.actors.split(",")):
-            r = measure(n, args.rate, args.seconds, Path(tmp_name))
+            r = measure(n, args.rate, args.seconds, Path(tmp_name), args.secrets)
             print(f"scale: {r['actors']:2d} actors x {args.rate:.0f} steps/s: offered {r['offered']:7,.0f}/s, "
                   f"applied {r['applied']:7,.0f}/s{'' if r['all_applied'] else ' (NOT all applied)'}"
                   f"{'' if not r['rejected'] else ', ' + str(r['rejected']) + ' rejected'}; "
@@ -293,6 +310,7 @@ def main() -> None:
                   f"{r['bytes_per_actor'] / 1e3:,.1f} kB/s to each actor; CPU router {r['router_cpu']:.2f} "
                   f"learner {r['learner_cpu']:.2f} actors {r['actors_cpu']:.2f} cores, machine "
                   f"{r['machine_busy']:.0%} busy"
+                  + (f"; signatures checked: {r['verify_share']:.1%} of the learner's ingest time" if args.secrets else "")
                   + (f"; bottleneck: {r['bottleneck']}" if r["bottleneck"] else ""), flush=True)
 
 

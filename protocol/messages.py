@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import json
 import math
+import secrets
+import time
 from typing import Annotated, Any, Literal
 
 from .keys import CHUNK_PATTERN
@@ -61,7 +63,10 @@ _DTYPES = {"<f4", "<f8", "<i1", "<i2", "<i4", "<i8", "<u1", "|u1", "|i1", "|b1",
 # Why a message is refused: the words the rejection counters use.
 REASONS = ("too_large", "msgpack", "not_a_map", "schema_version", "wrong_kind", "wrong_run", "type",
            "shape", "non_finite", "out_of_range", "invalid", "not_a_histogram", "bins", "state_out_of_range",
-           "palette_mismatch", "task_mismatch", "wrong_actor", "seq_jump", "too_many_actors", "not_the_learner")
+           "palette_mismatch", "task_mismatch", "wrong_actor", "seq_jump", "too_many_actors", "not_the_learner",
+           # who sent it (protocol/signing.py) and when (incarnations, versions, stamps)
+           "unsigned", "unknown_signer", "wrong_signer", "bad_signature", "stale_incarnation", "replayed",
+           "conflicting_version")
 
 # pydantic's own error types -> reasons
 _PYDANTIC_REASONS = {"finite_number": "non_finite", "missing": "type", "extra_forbidden": "type",
@@ -70,6 +75,23 @@ _PYDANTIC_REASONS = {"finite_number": "non_finite", "missing": "type", "extra_fo
                      "less_than_equal": "out_of_range", "string_too_long": "out_of_range",
                      "string_too_short": "out_of_range", "too_long": "out_of_range",
                      "string_pattern_mismatch": "invalid"}
+
+
+def new_incarnation() -> str:
+    """A service's incarnation: when it started (ns since the epoch, 16 hex digits) and 16 random
+    bits, so that incarnations of one service order by start (``newer_incarnation``)."""
+    return f"{time.time_ns():016x}{secrets.token_hex(2)}"
+
+
+def newer_incarnation(candidate: str, than: str) -> bool:
+    """Did ``candidate`` start after ``than``? Incarnations not made by ``new_incarnation`` (older
+    versions, tests) cannot say, and count as newer."""
+    if len(candidate) == len(than) == 20:
+        try:
+            return int(candidate[:16], 16) > int(than[:16], 16)
+        except ValueError:
+            pass
+    return True
 
 
 class ProtocolError(ValueError):
@@ -330,6 +352,7 @@ class LearnerCounters(BaseModel):
     episodes_dropped: Count = 0
     rejected: Reasons = Field(default_factory=dict)   # refused messages by reason
     apply_seconds: float = Field(0.0, ge=0, le=1e12)   # time spent applying batches (ingest = applied / this)
+    verify_seconds: float = Field(0.0, ge=0, le=1e12)  # and checking their signatures (--secrets)
 
 
 class LearnerStatus(Message, LearnerCounters):

@@ -7,20 +7,23 @@ in and the replica is at its ``base_version``. A delta that does not follow on (
 a late joiner) sets ``behind``: the owner then asks the learner's queryable for a full snapshot.
 A new learner incarnation is adopted only from a full snapshot. Versions advance by sane
 steps: a full snapshot of the same incarnation more than ``MAX_VERSIONS_PER_S`` a second ahead
-of the last version taken is refused (``offer`` returns None), as is a delta that does not
-advance by exactly one.
+of the last version taken is refused (``offer`` returns None, ``refusal`` says why), as is a
+delta that does not advance by exactly one, and a part that differs from one of the same
+version and part already taken (``conflicting_version``: a learner never sends two).
 """
 
 from __future__ import annotations
 
+import hashlib
 import time
 
 import numpy as np
 
-from .messages import N_ACTIONS, QTableSnapshot
+from .messages import N_ACTIONS, QTableSnapshot, newer_incarnation
 
 MAX_PENDING = 64           # versions of parts or deltas waiting to be usable
 MAX_VERSIONS_PER_S = 1000  # the learner broadcasts at most this often (its --broadcast-hz limit)
+MAX_SEEN = 4096            # parts whose digests a replica remembers
 
 
 class QTableReplica:
@@ -31,6 +34,16 @@ class QTableReplica:
         self.behind = False
         self._parts: dict[tuple[str, int, int], dict[int, QTableSnapshot]] = {}
         self._taken_at = time.monotonic()
+        self._seen: dict[tuple, bytes] = {}     # (incarnation, version, base, part) -> digest
+        self.refusal: str | None = None         # why the last refused message was refused
+
+    @staticmethod
+    def _digest(message: QTableSnapshot) -> bytes:
+        h = hashlib.blake2b(digest_size=16)
+        h.update(np.array([message.n_states, message.parts], np.int64).tobytes())
+        h.update(np.ascontiguousarray(message.rows).tobytes())
+        h.update(np.ascontiguousarray(message.q).tobytes())
+        return h.digest()
 
     def sane(self, message: QTableSnapshot) -> bool:
         """Does the version advance as a learner's can?"""
@@ -43,7 +56,15 @@ class QTableReplica:
     def offer(self, message: QTableSnapshot) -> bool | None:
         """Take one message; True when the table moved to a newer version, None when refused."""
         if not self.sane(message):
+            self.refusal = "out_of_range"      # a version no learner could have reached yet
             return None
+        part = (message.learner_incarnation, message.version, message.base_version, message.part)
+        digest = self._digest(message)
+        if self._seen.setdefault(part, digest) != digest:
+            self.refusal = "conflicting_version"
+            return None
+        if len(self._seen) > MAX_SEEN:
+            del self._seen[next(iter(self._seen))]
         if message.learner_incarnation != self.incarnation and not message.full:
             self.behind = True      # another learner's delta: its full table first
             return False
@@ -101,8 +122,10 @@ class QTableReplica:
 def from_followed_learner(incarnation: str, followed: str | None, live: set[str]) -> bool:
     """Whether an update from learner ``incarnation`` may be taken by a replica that follows
     ``followed``, given the live learners' incarnations (their liveliness tokens): only from a
-    live learner, and, while the followed one lives, from no other."""
-    return incarnation in live and (followed in (None, incarnation) or followed not in live)
+    live learner; while the followed one lives, from no other; and never from one that started
+    before it (an old learner's messages replayed)."""
+    return incarnation in live and (followed in (None, incarnation) or
+                                    (followed not in live and newer_incarnation(incarnation, followed)))
 
 
 def table_messages(run_id: str, incarnation: str, version: int, table: np.ndarray, rows: np.ndarray,

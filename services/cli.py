@@ -24,6 +24,7 @@ SUBCOMMANDS = {
     "watch": ("services.monitor.watch", "show the live status of a running system"),
     "sub": ("services.topics.sub", "print every sample on a key expression, one JSON line each"),
     "get": ("services.topics.get", "query a key expression (the Q-table, the codebook), one JSON line a reply"),
+    "secrets": ("services.secrets", "make a run's keys, logins and access rules (train makes its own)"),
 }
 
 

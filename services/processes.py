@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -85,12 +86,15 @@ def router(endpoint: str, log_path: Path | None = None):
         yield proc
 
 
-def zenoh_client(endpoint: str):
-    """A plain zenoh client session (not the project's flags), for tests and benchmarks."""
+def zenoh_client(endpoint: str, login: dict | None = None):
+    """A plain zenoh client session (not the project's flags), for tests and benchmarks;
+    ``login``: a run's user and password (``secrets.credentials``)."""
     import zenoh
 
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
     conf.insert_json5("scouting/multicast/enabled", "false")
+    if login is not None:
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(login))
     return zenoh.open(conf)

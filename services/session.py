@@ -15,6 +15,7 @@ import argparse
 import json
 import queue
 import re
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -22,8 +23,10 @@ from pathlib import Path
 from typing import Any, Callable
 
 from protocol import keys
-from protocol.messages import encode, encoding_of
+from protocol.messages import ProtocolError, count, encode, encoding_of
+from protocol.signing import Signer, Verifier
 from services.errors import UsageError, one_sentence
+from services.secrets import VIEWER, Identity
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 DROP_WAIT_US = 100
@@ -48,6 +51,10 @@ def add_session_arguments(parser: argparse.ArgumentParser, default_run_id: str =
                        help="enable multicast scouting (it reaches beyond this machine)")
     group.add_argument("--run-id", default=default_run_id,
                        help=f"run id: every key lives under acchservo/<run-id>/ (default {default_run_id!r})")
+    group.add_argument("--secrets", metavar="FOLDER", type=Path, default=None,
+                       help="the run's keys and logins (acch-servo train makes them in RUN/secrets; "
+                            "acch-servo secrets for a deployment): log in to the router, sign as this "
+                            "service, take only messages their signer may send; without it the run is open")
     parser.set_defaults(default_mode=default_mode)
 
 
@@ -119,19 +126,33 @@ def session_config(args: argparse.Namespace):
     return conf
 
 
-def open_session(args: argparse.Namespace, role: str, extra: dict[str, str] | None = None):
-    """Open a zenoh session from the flags (and ``extra`` config paths, JSON5 text), with one
-    clear sentence when it cannot."""
+def identity(args: argparse.Namespace, role: str, name: str | None = None) -> Identity:
+    """The identity ``--secrets`` gives this service: signing as ``name`` (None: a read-only
+    client, the viewer); one sentence when a file is missing, loose or malformed. Without
+    ``--secrets`` the run is open, and ``open_session`` warns of it."""
+    folder = getattr(args, "secrets", None)
+    try:
+        return Identity.load(folder, name or VIEWER, signs=name is not None)
+    except ValueError as exc:
+        raise UsageError(f"--secrets: {exc}") from None
+
+
+def open_session(args: argparse.Namespace, role: str, extra: dict[str, str] | None = None,
+                 login: Identity | None = None):
+    """Open a zenoh session from the flags (and ``extra`` config paths, JSON5 text; ``login``'s
+    user and password), with one clear sentence when it cannot."""
     import zenoh
 
     conf = session_config(args)
+    if login is not None and login.usrpwd is not None:
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(login.usrpwd))
     for path, value in (extra or {}).items():
         try:
             conf.insert_json5(path, value)
         except Exception as exc:  # noqa: BLE001 - zenoh reports one error type per cause
             raise UsageError(f"the {path} configuration could not be read: {one_sentence(exc)}") from None
     try:
-        return zenoh.open(conf)
+        session = zenoh.open(conf)
     except Exception as exc:  # noqa: BLE001
         where = ", ".join(args.connect or [DEFAULT_ROUTER]) if (args.mode or args.default_mode) == "client" \
             else ", ".join(args.listen or ["the default endpoint"])
@@ -139,18 +160,49 @@ def open_session(args: argparse.Namespace, role: str, extra: dict[str, str] | No
         if "Address already in use" in message:
             raise UsageError(f"{role} cannot listen on {where}: the port is in use (another router or "
                              "program listens there); stop it or give another -l") from None
-        raise UsageError(f"{role} could not open a zenoh session ({where}): {message}; "
-                         "is the router running (acch-servo router), and is the port free?") from None
+        hint = ("is the router running (acch-servo router), and is the port free?" if login is None or login.open
+                else "is the router running, and was it started with these --secrets?")
+        if login is None or login.open:
+            hint += " (a router started with --secrets admits only its run's users: give --secrets FOLDER)"
+        raise UsageError(f"{role} could not open a zenoh session ({where}): {message}; {hint}") from None
+    if login is not None and login.open and login.signs:
+        print(f"{role}: warning: no --secrets: this run is open (nothing is signed or checked; any process "
+              "that reaches the router can speak for any service)", file=sys.stderr, flush=True)
+    return session
 
 
-def put(publisher, message) -> None:
-    """Publish one message, with the encoding that names its format and kind."""
-    publisher.put(encode(message), encoding=zenoh_encoding(message.kind))
+def put(publisher, message, signer: Signer | None = None) -> None:
+    """Publish one message, with the encoding that names its format and kind (and, with a
+    ``signer``, its signature in the attachment)."""
+    payload = encode(message)
+    attachment = signer.attachment(str(publisher.key_expr), payload) if signer is not None else None
+    publisher.put(payload, encoding=zenoh_encoding(message.kind), attachment=attachment)
 
 
-def reply(query, key: str, message) -> None:
+def reply(query, key: str, message, signer: Signer | None = None) -> None:
     """Answer a query with one message (a snapshot in parts answers several times)."""
-    query.reply(key, encode(message), encoding=zenoh_encoding(message.kind))
+    payload = encode(message)
+    attachment = signer.attachment(key, payload) if signer is not None else None
+    query.reply(key, payload, encoding=zenoh_encoding(message.kind), attachment=attachment)
+
+
+def authentic(verifier: Verifier | None, key: str, payload: bytes, attachment: bytes | None,
+              rejected: dict | None) -> bool:
+    """Whether the run's keys vouch for this message (always, for an open run); a refusal is
+    counted in ``rejected`` by its reason."""
+    if verifier is None:
+        return True
+    try:
+        verifier.signer(key, payload, attachment)
+        return True
+    except ProtocolError as exc:
+        if rejected is not None:
+            count(rejected, exc.reason)
+        return False
+
+
+def attachment_of(sample) -> bytes | None:
+    return sample.attachment.to_bytes() if sample.attachment is not None else None
 
 
 def zenoh_encoding(kind: str):
@@ -165,15 +217,18 @@ def zenoh_encoding(kind: str):
 _ZENOH_ENCODINGS: dict = {}
 
 
-def query_payloads(session, key: str, timeout: float):
-    """Every reply's payload to ``session.get(key)``, none merged away: a snapshot answered in
+def query_payloads(session, key: str, timeout: float, verifier: Verifier | None = None,
+                   rejected: dict | None = None):
+    """Every reply's payload to ``session.get(key)``, none merged away (a snapshot answered in
     chunks or parts comes as several replies on one key, which zenoh's default consolidation
-    would reduce to the last."""
+    would reduce to the last); with a ``verifier``, only those its signer may send."""
     import zenoh
 
     for reply in session.get(key, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE):
         if reply.ok is not None:
-            yield reply.ok.payload.to_bytes()
+            payload = reply.ok.payload.to_bytes()
+            if authentic(verifier, str(reply.ok.key_expr), payload, attachment_of(reply.ok), rejected):
+                yield payload
 
 
 @dataclass(frozen=True)
@@ -190,6 +245,8 @@ class Item:
 class Inbox:
     """Subscriber and queryable callbacks put ``Item``s here; the service's loop dispatches them.
 
+    With a ``verifier`` (the run's keys), a message its signer may not send is dropped in the
+    callback and counted in ``rejected`` by its reason (liveliness changes carry no signature).
     Bounded in bytes (payload sizes, ``max_bytes``, 64 MiB by default). What a callback does
     when the inbox is full depends on its tag: a *lossless* tag (transitions) waits, so zenoh's
     receive path stops and reliable publishers with congestion control BLOCK wait, and nothing
@@ -197,7 +254,11 @@ class Inbox:
     statuses) drops the sample and counts it in ``dropped``; its owner catches up by version.
     """
 
-    def __init__(self, max_bytes: int = 64 * 1024 * 1024):
+    def __init__(self, max_bytes: int = 64 * 1024 * 1024, verifier: Verifier | None = None,
+                 rejected: dict | None = None):
+        self.verifier = verifier
+        self.rejected = rejected if rejected is not None else {}
+        self.verify_seconds = 0.0      # spent checking signatures (the learner reports it)
         self.queue: queue.Queue = queue.Queue()
         self.closed = threading.Event()
         self.max_bytes = int(max_bytes)
@@ -222,7 +283,14 @@ class Inbox:
         """For ``declare_subscriber`` (samples, liveliness changes included)."""
         def on_sample(sample) -> None:
             kind = "delete" if str(sample.kind).endswith("DELETE") else "put"
-            self._put(Item(tag, kind, str(sample.key_expr), sample.payload.to_bytes()), drop_when_full)
+            key, payload = str(sample.key_expr), sample.payload.to_bytes()
+            if self.verifier is not None and keys.parse_alive(key) is None:
+                started = time.perf_counter()
+                ok = authentic(self.verifier, key, payload, attachment_of(sample), self.rejected)
+                self.verify_seconds += time.perf_counter() - started
+                if not ok:
+                    return
+            self._put(Item(tag, kind, key, payload), drop_when_full)
         return on_sample
 
     def query_callback(self, tag: str):

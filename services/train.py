@@ -27,7 +27,9 @@ from services.errors import ServiceError, UsageError, from_validation
 from services.learner import checkpoint
 from services.learner.core import LearnerSettings
 from services.processes import port_open
-from services.session import DEFAULT_ROUTER, Inbox, Item, check_endpoint, open_session, session_args
+from services import secrets
+from services.session import (DEFAULT_ROUTER, Inbox, Item, check_endpoint, identity, open_session,
+                              session_args)
 from services.recipes import DEFAULT_ALGO, RECIPES, unless_off
 from services.sim_actor.camera import CameraRandomizer, describe, to_flags
 from services.sim_actor.camera import add_arguments as camera_flags
@@ -78,6 +80,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="extra argument for every actor (repeatable)")
     parser.add_argument("--no-eval", action="store_true",
                         help="skip the evaluation over the 360 object rolls at the end (about 20 s)")
+    parser.add_argument("--open", action="store_true",
+                        help="no secrets: a router that admits anyone and messages nobody signs (for "
+                             "debugging; by default the run's keys and logins are made in RUN/secrets)")
 
 
 def _wait_listening(endpoint: str, process: subprocess.Popen, timeout: float = 15.0) -> None:
@@ -219,7 +224,16 @@ def run(args: argparse.Namespace) -> int:
     if (out / checkpoint.CHECKPOINT_NAME).is_file():
         raise UsageError(f"{out} already holds a trained checkpoint; give another --out or --run-id "
                          "(to continue it, run the learner with --resume)")
-    session_flags = ["-e", endpoint, "--run-id", run_id]
+    if args.open:
+        secrets_dir = None
+        print("train: warning: --open: the router admits anyone and no message is signed; any process that "
+              "reaches it can speak for the learner", file=sys.stderr, flush=True)
+    else:
+        try:     # the run's keys and logins, one per service (services/secrets.py)
+            secrets_dir = secrets.make(out / "secrets", run_id, [str(k) for k in range(args.actors)])
+        except OSError as exc:
+            raise UsageError(f"--out {out}: the run's secrets cannot be written: {exc.strerror}") from None
+    session_flags = ["-e", endpoint, "--run-id", run_id, *(["--secrets", str(secrets_dir)] if secrets_dir else [])]
     budget_given = args.episodes is not None or args.steps is not None or args.minutes is not None
     episodes = args.episodes if budget_given else recipe.episodes
     steps = args.steps if budget_given else recipe.steps
@@ -236,6 +250,7 @@ def run(args: argparse.Namespace) -> int:
         "camera_randomize": camera_randomize, "camera": camera.changed(), "placement_offset_mm": list(placement),
         **view,
         "minutes": args.minutes, "seed": args.seed, "router": endpoint,
+        "secrets": str(secrets_dir) if secrets_dir else None,
         "learner_args": args.learner_arg, "actor_args": args.actor_arg, "started": time.time()}, indent=2))
     default = " (the default: the best measured, bench/repeatability.py)" if args.algo == DEFAULT_ALGO else ""
     light = f"randomised {light_randomize}" if light_randomize else "the scene's"
@@ -246,6 +261,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"train: run {run_id}, {args.actors} actors, algo {args.algo}{default}, "
           f"budget {_budget(episodes, steps, args.minutes)}, light {light}, camera {cell}, "
           f"router {endpoint}, out {out}", flush=True)
+    if secrets_dir:
+        print(f"train: the router admits only this run's services, and each signs what it sends; to look in, "
+              f"give watch, sub and get --secrets {secrets_dir}", flush=True)
 
     services = Services(out)
     progress = Progress(episodes)
@@ -259,12 +277,12 @@ def run(args: argparse.Namespace) -> int:
 
     previous = (signal.signal(signal.SIGINT, signal.default_int_handler), signal.signal(signal.SIGTERM, on_term))
     try:
-        router = services.start("router", ["router", "-l", endpoint, "--run-id", run_id])
+        router = services.start("router", ["router", "-l", endpoint, *session_flags[2:]])
         _wait_listening(endpoint, router)
         services.start("learner", ["learner", "--out", str(out), "--algo", args.algo, "--seed",
                                    str(args.seed), *session_flags, *args.learner_arg])
         monitor = services.start("monitor", ["monitor", "--out", str(out), *session_flags])
-        _wait_for_monitor(endpoint, run_id, monitor, services.logs / "monitor.log")
+        _wait_for_monitor(session_flags, run_id, monitor, services.logs / "monitor.log")
         actor_names = []
         for k in range(args.actors):
             argv = ["actor", "--actor-index", str(k), "--actors", str(args.actors), "--seed", str(args.seed),
@@ -285,7 +303,7 @@ def run(args: argparse.Namespace) -> int:
                 argv += ["--tone-correction", "on"]
             services.start(f"actor-{k}", argv)
             actor_names.append(f"actor-{k}")
-        status = _supervise(args, endpoint, run_id, services, actor_names, progress)
+        status = _supervise(args, session_flags, run_id, services, actor_names, progress)
     except KeyboardInterrupt as exc:
         interrupted = "SIGTERM" if isinstance(exc, Stopped) else "SIGINT"
         signal.signal(signal.SIGTERM, signal.SIG_IGN)     # a second one must not cut the stop path short
@@ -315,11 +333,19 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _wait_for_monitor(endpoint: str, run_id: str, monitor: subprocess.Popen, log: Path,
+def _viewer_session(session_flags: list[str]):
+    """train's own session: the run's read-only viewer (its secrets' login and keys, if any)."""
+    args = session_args(session_flags)
+    login = identity(args, "train")
+    return open_session(args, "train", login=login), login
+
+
+def _wait_for_monitor(session_flags: list[str], run_id: str, monitor: subprocess.Popen, log: Path,
                       timeout: float = 120.0) -> None:
     """Start no actor before the monitor listens (its liveliness token follows its subscribers),
     so it records every episode: short episodes were over before a slow monitor was up."""
-    with open_session(session_args(["-e", endpoint, "--run-id", run_id]), "train") as session:
+    opened, _ = _viewer_session(session_flags)
+    with opened as session:
         deadline = time.time() + timeout
         while time.time() < deadline:
             if monitor.poll() is not None:
@@ -331,12 +357,13 @@ def _wait_for_monitor(endpoint: str, run_id: str, monitor: subprocess.Popen, log
     raise ServiceError(f"the monitor was not up within {timeout:g} s; see {log}")
 
 
-def _supervise(args, endpoint, run_id, services: Services, actor_names, progress: "Progress"):
+def _supervise(args, session_flags, run_id, services: Services, actor_names, progress: "Progress"):
     """Show progress until the budget or convergence; then wait for the learner to catch up."""
-    inbox = Inbox()
     latest: dict[str, MonitorStatus | LearnerStatus | None] = {"monitor": None, "learner": None}
     sent: dict[str, int] = {}
     rejected: dict[str, int] = {}
+    opened, login = _viewer_session(session_flags)
+    inbox = Inbox(verifier=login.verifier, rejected=rejected)
 
     def on_episode(item: Item) -> None:
         summary = decode_counted(item.payload, EpisodeSummary, run_id, rejected)
@@ -352,7 +379,7 @@ def _supervise(args, endpoint, run_id, services: Services, actor_names, progress
 
     handlers = {"monitor": latest_of("monitor", MonitorStatus), "learner": latest_of("learner", LearnerStatus),
                 "episode": on_episode}
-    with open_session(session_args(["-e", endpoint, "--run-id", run_id]), "train") as session:
+    with opened as session:
         subs = [session.declare_subscriber(keys.monitor_status(run_id), inbox.callback("monitor")),
                 session.declare_subscriber(keys.learner_status(run_id), inbox.callback("learner")),
                 session.declare_subscriber(keys.all_episodes(run_id), inbox.callback("episode"))]

@@ -12,7 +12,7 @@ import sys
 
 import pytest
 
-from conftest import ROOT, free_port, router, service, wait_for, zenoh_client
+from conftest import ROOT, free_port, port_open, service, wait_for, zenoh_client
 
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 FENCE = re.compile(r"^```(\w*)\n(.*?)^```", re.S | re.M)
@@ -88,11 +88,15 @@ def test_the_output_shown_is_what_train_prints():
 
 @pytest.fixture
 def live(tmp_path, endpoint):
-    """A router, a learner and a monitor for the run the README's tour names."""
-    flags = ["-e", endpoint, "--run-id", RUN]
-    with router(endpoint, tmp_path), service("learner", "--out", tmp_path / "l", *flags), \
-            service("monitor", "--out", tmp_path / "m", *flags):
-        session = zenoh_client(endpoint)
+    """A router, a learner and a monitor for the run the README's tour names, secured as train
+    runs them (the run's secrets where the docs say: RUN/secrets)."""
+    from services import secrets
+    folder = secrets.make(tmp_path / "secrets", RUN, ["0"])
+    flags = ["-e", endpoint, "--run-id", RUN, "--secrets", str(folder)]
+    with service("router", "-l", endpoint, "--secrets", folder, log_path=tmp_path / "router.log") as rt, \
+            service("learner", "--out", tmp_path / "l", *flags), service("monitor", "--out", tmp_path / "m", *flags):
+        wait_for(lambda: port_open(endpoint) or rt.poll() is not None, 15, message="the router")
+        session = zenoh_client(endpoint, login=secrets.credentials(folder, secrets.VIEWER))
         seen = []
         sub = session.declare_subscriber(f"acchservo/{RUN}/monitor/status", lambda s: seen.append(1))
         wait_for(lambda: seen, 60, message="the monitor's status")
@@ -132,7 +136,8 @@ def test_every_example_runs(live, short_run, tmp_path):
     router or their own); ``docker compose`` lines are the compose test's (tests/compose),
     benchmarks take the flags written (their own tests run them), mkdocs is the build test's."""
     for text, page in {text: page for page, text in blocks("python")}.items():   # each distinct block once
-        code = text.replace("acchservo/<run>/", f"acchservo/{RUN}/").replace("tcp/127.0.0.1:7447", live)
+        code = text.replace("acchservo/<run>/", f"acchservo/{RUN}/").replace("tcp/127.0.0.1:7447", live) \
+            .replace("runs/<run>/", f"{tmp_path}/")
         proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=240,
                               env={**os.environ, "PYTHONPATH": str(ROOT)})
         assert proc.returncode == 0, f"{page.name}:\n{code}\n{proc.stderr[-3000:]}"

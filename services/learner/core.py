@@ -32,7 +32,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from protocol.messages import (MAX_ACTORS, MAX_SEQ_JUMP, N_ACTIONS, LearnerCounters, ProtocolError,
-                               TransitionBatch)
+                               TransitionBatch, newer_incarnation)
 from services.acch import DEFAULT_STATE_BUDGET, DEFAULT_STATE_METRIC, DEFAULT_STATE_THRESHOLD, Codebook
 from services.acch.codebook import METRICS
 from services.recipes import DEFAULT_ALGO
@@ -200,6 +200,10 @@ class TabularLearner:
         known = self.expected_seq.get(batch.actor_id)
         if known is None and len(self.expected_seq) >= MAX_ACTORS:
             raise ProtocolError("too_many_actors", f"this learner keeps {MAX_ACTORS} actors apart already")
+        if known is not None and known[0] != batch.incarnation and not newer_incarnation(batch.incarnation, known[0]):
+            # an actor restarts with a newer incarnation; an older one's batches are replays
+            raise ProtocolError("stale_incarnation", f"actor {batch.actor_id}'s incarnation {batch.incarnation} "
+                                f"started before the one it follows, {known[0]}")
         expected = known[1] if known is not None and known[0] == batch.incarnation else 0
         if batch.first_seq - expected > MAX_SEQ_JUMP:
             raise ProtocolError("seq_jump", f"sequence number {batch.first_seq} is {batch.first_seq - expected} "

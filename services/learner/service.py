@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import time
-import uuid
 from collections import deque
 from pathlib import Path
 
@@ -19,12 +18,14 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from protocol import keys
 from protocol.messages import (N_ACTIONS, CodebookUpdate, LearnerStatus, ProtocolError, QTableSnapshot,
-                               TransitionBatch, codebook_chunk_rows, count, decode, q_chunk_rows)
+                               TransitionBatch, codebook_chunk_rows, count, decode, new_incarnation,
+                               q_chunk_rows)
 from protocol.qtable import table_messages
+from protocol.signing import Signer, Verifier
 from services.config import add_field_flag, picked
 from services.errors import ServiceError, UsageError, from_validation, one_sentence
 from services.lifecycle import stop_on_signals
-from services.session import Inbox, Item, add_session_arguments, open_session, put, reply
+from services.session import Inbox, Item, add_session_arguments, identity, open_session, put, reply
 
 from . import checkpoint
 from .core import LearnerSettings, TabularLearner
@@ -70,12 +71,14 @@ def config_from_args(args: argparse.Namespace) -> LearnerConfig:
 
 
 class LearnerService:
-    def __init__(self, config: LearnerConfig, run_id: str):
+    def __init__(self, config: LearnerConfig, run_id: str, signer: Signer | None = None,
+                 verifier: Verifier | None = None):
         self.config = config
         self.run_id = run_id
+        self.signer, self.verifier = signer, verifier   # --secrets: sign what it sends, check what it takes
         self.learner = TabularLearner(config.learning)
         self.version = 0
-        self.incarnation = uuid.uuid4().hex[:12]   # replicas adopt a new learner's table and codebook
+        self.incarnation = new_incarnation()   # replicas adopt a newer learner's table and codebook
         self.broadcast_states = 0       # codebook rows already broadcast
         self.broadcast_q = np.zeros((0, N_ACTIONS), np.float32)   # the table at self.version, as sent
         self.lags: deque = deque(maxlen=LAG_WINDOW)   # policy lag of the transitions applied lately
@@ -187,7 +190,8 @@ class LearnerService:
         import zenoh
 
         run = self.run_id
-        inbox = Inbox()
+        inbox = Inbox(verifier=self.verifier, rejected=self.learner.counters.rejected)
+        self._verified_before = self.learner.counters.verify_seconds     # a resumed learner's, so far
         # latest wins: a slow subscriber loses broadcasts (and catches up by version through the
         # queryables) instead of slowing the learner, and through it every actor
         latest_wins = dict(congestion_control=zenoh.CongestionControl.DROP,
@@ -230,7 +234,7 @@ class LearnerService:
                 self._publish_latest_delta(pub_q)
                 last_broadcast = now
             if now - last_status >= 1.0 / self.config.status_hz:
-                put(pub_status, self.status_message())
+                put(pub_status, self.status_message(), self.signer)
                 last_status = now
             if now - last_checkpoint >= self.config.checkpoint_every_s:
                 self.save_checkpoint()
@@ -247,7 +251,7 @@ class LearnerService:
         if self.learner.changed:
             self.learner.plan()
             self._broadcast(pub_q, pub_codebook)
-        put(pub_status, self.status_message())
+        put(pub_status, self.status_message(), self.signer)
         self.save_checkpoint()
 
     def _stop_on_error(self, exc: Exception, pub_status) -> None:
@@ -255,7 +259,7 @@ class LearnerService:
         sentence = one_sentence(exc)
         print(f"learner: stopping on an error it cannot handle: {sentence}", flush=True)
         try:
-            put(pub_status, self.status_message(error=sentence))
+            put(pub_status, self.status_message(error=sentence), self.signer)
         except Exception:  # noqa: BLE001 - the status is a courtesy
             pass
         try:
@@ -266,6 +270,7 @@ class LearnerService:
 
     def _drain(self, inbox: Inbox, timeout: float) -> int:
         """Handle what has arrived, for at most one broadcast period (then broadcast and plan)."""
+        self.learner.counters.verify_seconds = self._verified_before + inbox.verify_seconds
         return inbox.dispatch({"transitions": self.handle_transitions, "alive": self._on_actor_alive,
                                "query_q": self._answer_qtable, "query_codebook": self._answer_codebook},
                               timeout, 1.0 / self.config.broadcast_hz)
@@ -277,12 +282,12 @@ class LearnerService:
 
     def _answer_qtable(self, item: Item) -> None:
         for message in self.qtable_messages():      # the table as broadcast at this version
-            reply(item.query, keys.qtable(self.run_id), message)
+            reply(item.query, keys.qtable(self.run_id), message, self.signer)
         item.query.drop()
 
     def _answer_codebook(self, item: Item) -> None:
         for message in self.codebook_messages(0):
-            reply(item.query, keys.codebook(self.run_id), message)
+            reply(item.query, keys.codebook(self.run_id), message, self.signer)
         item.query.drop()
 
     def _broadcast(self, pub_q, pub_codebook) -> None:
@@ -301,7 +306,7 @@ class LearnerService:
         self._publish_latest_delta(pub_q)
         if self.learner.n_states > self.broadcast_states:
             for message in self.codebook_messages(self.broadcast_states):
-                put(pub_codebook, message)
+                put(pub_codebook, message, self.signer)
             self.broadcast_states = self.learner.n_states
 
     def _publish_latest_delta(self, pub_q) -> None:
@@ -309,11 +314,12 @@ class LearnerService:
         stamp = time.time()
         for message in self.latest_delta:
             message.wall_time = stamp
-            put(pub_q, message)
+            put(pub_q, message, self.signer)
 
 
 def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
+    login = identity(args, "learner", "learner")
     existing = config.out / checkpoint.CHECKPOINT_NAME
     if config.resume and not existing.is_file():
         raise UsageError(f"--resume: no checkpoint at {existing}")
@@ -324,10 +330,10 @@ def run(args: argparse.Namespace) -> int:
         config.out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UsageError(f"--out {config.out} cannot be created: {exc.strerror}") from None
-    service = LearnerService(config, args.run_id)
+    service = LearnerService(config, args.run_id, login.signer, login.verifier)
 
     stop_on_signals(lambda: setattr(service, "stop_requested", True))
-    with open_session(args, "learner") as session:
+    with open_session(args, "learner", login=login) as session:
         where = f"resumed at version {service.version}" if service.resumed_from else "new"
         print(f"learner: run {args.run_id}, {config.learning.algo}, {where}; "
               f"keys {keys.all_transitions(args.run_id)} -> {keys.qtable(args.run_id)}", flush=True)

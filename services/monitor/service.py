@@ -37,7 +37,8 @@ from services.config import add_field_flag, picked
 from services.errors import UsageError, from_validation
 from services.lifecycle import stop_on_signals
 from services.events import EventLog, monitor_scalars
-from services.session import Inbox, Item, add_session_arguments, open_session, put, query_payloads
+from services.session import (Inbox, Item, add_session_arguments, identity, open_session, put,
+                              query_payloads)
 
 
 class MonitorConfig(BaseModel):
@@ -69,11 +70,16 @@ class Monitor:
         self.rejected: dict[str, int] = {}
         self.dropped: dict[str, int] = {}     # actor -> broadcasts its inbox dropped unread (latest summary)
         self.errors: dict[str, str] = {}   # service -> the error it stopped on
+        self.last_episode_at: dict[str, float] = {}   # actor -> its latest summary's stamp
 
     def on_episode(self, payload: bytes) -> EpisodeSummary | None:
         summary = decode_counted(payload, EpisodeSummary, self.run_id, self.rejected)
         if summary is None:
             return None
+        if summary.wall_time <= self.last_episode_at.get(summary.actor_id, 0.0):
+            count(self.rejected, "replayed")     # an actor's summaries are stamped one after another
+            return None
+        self.last_episode_at[summary.actor_id] = summary.wall_time
         self.episodes.append(summary)
         self.per_actor_steps[summary.actor_id].append((time.time(), summary.steps, summary.received_bytes))
         self.dropped[summary.actor_id] = sum(summary.dropped.values())
@@ -90,7 +96,7 @@ class Monitor:
         before, incarnation = self.table.q, self.table.incarnation
         moved = self.table.offer(snapshot)
         if moved is None:
-            count(self.rejected, "out_of_range")
+            count(self.rejected, self.table.refusal)
         elif moved and incarnation == self.table.incarnation and len(before):
             n = min(len(before), len(self.table.q))
             dq = float(np.abs(self.table.q[:n] - before[:n]).max()) if n else 0.0
@@ -98,7 +104,9 @@ class Monitor:
 
     def on_learner(self, payload: bytes) -> None:
         status = decode_counted(payload, LearnerStatus, self.run_id, self.rejected)
-        if status is not None:
+        if status is not None and self.learner is not None and status.wall_time < self.learner.wall_time:
+            count(self.rejected, "replayed")
+        elif status is not None:
             self.learner = status
             if status.error:
                 self.errors["learner"] = status.error
@@ -170,6 +178,7 @@ def run(args: argparse.Namespace) -> int:
         config = MonitorConfig(**picked(args, MonitorConfig.model_fields))
     except ValidationError as exc:
         raise from_validation(exc) from None
+    login = identity(args, "monitor", "monitor")
     monitor = Monitor(args.run_id, config)
     stop = {"now": False}
     stop_on_signals(lambda: stop.update(now=True))
@@ -183,8 +192,8 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(f"--out {args.out} cannot be written: {exc.strerror}") from None
         events = EventLog(args.out)       # TensorBoard: tensorboard --logdir runs
     run_id = args.run_id
-    inbox = Inbox()
-    with open_session(args, "monitor") as session:
+    inbox = Inbox(verifier=login.verifier, rejected=monitor.rejected)
+    with open_session(args, "monitor", login=login) as session:
         entities = [
             session.declare_subscriber(keys.all_episodes(run_id), inbox.callback("episode")),
             session.declare_subscriber(keys.qtable(run_id), inbox.callback("qtable", drop_when_full=True)),
@@ -202,7 +211,7 @@ def run(args: argparse.Namespace) -> int:
                 episodes_file.write(summary.model_dump_json(by_alias=True) + "\n")
 
         def catch_up() -> None:
-            for payload in query_payloads(session, keys.qtable(run_id), 2.0):
+            for payload in query_payloads(session, keys.qtable(run_id), 2.0, login.verifier, monitor.rejected):
                 monitor.on_qtable(payload)
 
         handlers = {"episode": on_episode, "qtable": lambda item: monitor.on_qtable(item.payload),
@@ -216,7 +225,7 @@ def run(args: argparse.Namespace) -> int:
                     if monitor.table.behind:
                         catch_up()      # a broadcast was lost (or a new learner): its full table
                     status = monitor.status()
-                    put(publisher, status)
+                    put(publisher, status, login.signer)
                     if status_file:
                         status_file.write(status.model_dump_json(by_alias=True) + "\n")
                         events.scalars(status.episodes, monitor_scalars(status))

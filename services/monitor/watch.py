@@ -14,7 +14,7 @@ import time
 from protocol import keys
 from protocol.messages import MonitorStatus, ProtocolError, decode
 from services.errors import UsageError
-from services.session import add_session_arguments, open_session
+from services.session import add_session_arguments, attachment_of, authentic, identity, open_session
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -52,13 +52,18 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--timeout must be > 0, got {args.timeout}")
     inbox: queue.Queue = queue.Queue(maxsize=100)
 
+    login = identity(args, "watch")
+
     def on_status(sample) -> None:
+        payload = sample.payload.to_bytes()
+        if not authentic(login.verifier, str(sample.key_expr), payload, attachment_of(sample), None):
+            return      # with --secrets: a status the monitor did not sign
         try:
-            inbox.put_nowait(sample.payload.to_bytes())
+            inbox.put_nowait(payload)
         except queue.Full:
             pass
     tty = sys.stdout.isatty() and not args.once
-    with open_session(args, "watch") as session:
+    with open_session(args, "watch", login=login) as session:
         sub = session.declare_subscriber(keys.monitor_status(args.run_id), on_status)
         try:
             last = time.time()

@@ -15,16 +15,18 @@ from __future__ import annotations
 
 import argparse
 import time
-import uuid
 import zlib
 
 import numpy as np
 
 from protocol import keys
-from protocol.messages import N_ACTIONS, EpisodeSummary, encode
+from protocol.messages import N_ACTIONS, EpisodeSummary, encode, new_incarnation
+from protocol.signing import Signer, Verifier
 from services.acch import Codebook
 from services.lifecycle import stop_on_signals
-from services.session import Inbox, open_session, put, query_payloads, zenoh_encoding
+from services.errors import UsageError
+from services.secrets import actor_name, claim_actor
+from services.session import Inbox, identity, open_session, put, query_payloads, zenoh_encoding
 
 from services.task.actions import InPlace, greedy_action, must_rise
 from .batches import BatchBuilder
@@ -40,7 +42,8 @@ FETCH_INTERVAL_S = 0.5   # the most often an actor that is out of step asks for 
 
 
 class Actor:
-    def __init__(self, config: ActorConfig, run_id: str, env=None):
+    def __init__(self, config: ActorConfig, run_id: str, env=None, signer: Signer | None = None,
+                 verifier: Verifier | None = None):
         from .env import AcchServoEnv
 
         self.config = config
@@ -53,7 +56,8 @@ class Actor:
         stream = config.actor_index if config.actor_index is not None else zlib.crc32(config.actor_id.encode())
         self.rng = np.random.default_rng([config.seed, stream])
         self.replica = Replica(run_id, self.env.observation_space.shape[0])
-        self.batches = BatchBuilder(run_id, config.actor_id, uuid.uuid4().hex[:12],
+        self.signer, self.verifier = signer, verifier   # --secrets: sign what it sends, check what it takes
+        self.batches = BatchBuilder(run_id, config.actor_id, new_incarnation(),
                                     self.env.view_digest, self.env.rewards.step_cost)
         self.transitions_sent = 0
         self.episodes_done = 0
@@ -138,7 +142,7 @@ class Actor:
         import zenoh
 
         run, cfg, replica = self.run_id, self.config, self.replica
-        inbox = self.inbox = Inbox()
+        inbox = self.inbox = Inbox(verifier=self.verifier, rejected=replica.rejected)
         reliable = dict(congestion_control=zenoh.CongestionControl.BLOCK,
                         reliability=zenoh.Reliability.RELIABLE)
         pub_transitions = session.declare_publisher(keys.transitions(run, cfg.actor_id), **reliable)
@@ -150,7 +154,10 @@ class Actor:
                                                         inbox.callback("learner_alive"), history=True)]
         token = session.liveliness().declare_token(keys.alive(run, "actor", cfg.actor_id))
         transitions_encoding = zenoh_encoding("transitions")
-        self.publish = lambda payload: pub_transitions.put(payload, encoding=transitions_encoding)
+        transitions_key, signer = keys.transitions(run, cfg.actor_id), self.signer
+        self.publish = lambda payload: pub_transitions.put(
+            payload, encoding=transitions_encoding,
+            attachment=signer.attachment(transitions_key, payload) if signer is not None else None)
         handlers = {"codebook": lambda item: replica.on_codebook(item.payload),
                     "qtable": lambda item: replica.on_qtable(item.payload),
                     "learner_alive": lambda item: replica.on_learner_alive(item.key, item.kind)}
@@ -190,7 +197,7 @@ class Actor:
                     summary = self.episode(episode_id, float(rolls[i]), poll, left)
                     if summary is None:
                         break
-                    put(pub_episodes, summary)
+                    put(pub_episodes, summary, self.signer)
                     self.episodes_done += 1
                     episode_id += 1
         finally:
@@ -253,7 +260,8 @@ class Actor:
         for key, handler, missing in ((keys.codebook(self.run_id), replica.on_codebook, lambda: replica.needs_codebook),
                                       (keys.qtable(self.run_id), replica.on_qtable, lambda: replica.needs_qtable)):
             for _ in range(attempts):
-                for payload in query_payloads(session, key, self.config.snapshot_timeout_s):
+                for payload in query_payloads(session, key, self.config.snapshot_timeout_s, self.verifier,
+                                              replica.rejected):
                     handler(payload)
                 if not missing() or self.stop_requested:
                     break
@@ -262,10 +270,17 @@ class Actor:
 
 def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
-    actor = Actor(config, args.run_id)
+    if args.secrets is not None and args.actor_id is None and config.actor_index is None:
+        try:     # --actor-index auto (compose's replicas): the first actor key no other process holds
+            claimed, _lock = claim_actor(args.secrets)
+        except (OSError, ValueError) as exc:
+            raise UsageError(f"--secrets: {exc}") from None
+        config = config.model_copy(update={"actor_id": claimed})
+    login = identity(args, "actor", actor_name(config.actor_id))
+    actor = Actor(config, args.run_id, signer=login.signer, verifier=login.verifier)
 
     stop_on_signals(lambda: setattr(actor, "stop_requested", True))
-    with open_session(args, "actor") as session:
+    with open_session(args, "actor", login=login) as session:
         if config.actor_index is None:
             share = "its share of the object rolls among the live actors"
         else:

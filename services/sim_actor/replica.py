@@ -116,7 +116,7 @@ class Replica:
     def on_qtable(self, payload: bytes) -> None:
         snapshot = self._from_our_learner(payload, QTableSnapshot)
         if snapshot is not None and self.table.offer(snapshot) is None:
-            self._count("out_of_range")      # a version no learner could have reached yet
+            self._count(self.table.refusal)
 
     def state_id(self, acch: np.ndarray) -> tuple[int, int]:
         """(state, nearest): the state id or -1 for a new state, and the nearest stored state."""

@@ -2,7 +2,8 @@
 
 Messages of the project are decoded and printed whole, arrays summarised (dtype, shape, min,
 max, mean, and the values when there are at most ``SMALL`` of them; ``--full`` prints every
-value); any other payload is shown as its size and encoding (and the text, if it is UTF-8).
+value); any other payload is shown as its size and encoding (and the text, if it is UTF-8). With
+``--secrets`` they log in as the run's read-only viewer and say who signed each sample.
 """
 
 from __future__ import annotations
@@ -45,9 +46,17 @@ def _plain(value, full: bool):
     return value
 
 
-def describe(key: str, payload: bytes, encoding: str, full: bool = False) -> dict:
-    """One sample as a JSON-ready dict: the decoded message, or what can be said of the bytes."""
+def describe(key: str, payload: bytes, encoding: str, full: bool = False, verifier=None,
+             attachment: bytes | None = None) -> dict:
+    """One sample as a JSON-ready dict: the decoded message, or what can be said of the bytes;
+    with a ``verifier`` (``--secrets``), who signed it (``signed_by``) or why the run's keys do
+    not vouch for it (``refused``)."""
     line = {"key": key, "encoding": encoding, "size": len(payload)}
+    if verifier is not None:
+        try:
+            line["signed_by"] = verifier.signer(key, payload, attachment)
+        except ProtocolError as exc:
+            line["refused"] = exc.reason
     try:
         message = decode(payload)
     except ProtocolError as exc:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from services.errors import UsageError
-from services.session import open_session
+from services.session import attachment_of, identity, open_session
 
 from . import add_common_arguments, describe, print_line
 
@@ -18,7 +18,8 @@ def run(args: argparse.Namespace) -> int:
     import zenoh
 
     replies = 0
-    with open_session(args, "get") as session:
+    login = identity(args, "get")
+    with open_session(args, "get", login=login) as session:
         try:
             answers = session.get(args.key, timeout=args.timeout or 10.0,
                                   consolidation=zenoh.ConsolidationMode.NONE)
@@ -27,7 +28,8 @@ def run(args: argparse.Namespace) -> int:
         for answer in answers:
             if answer.ok is not None:
                 sample = answer.ok
-                print_line(describe(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), args.full))
+                print_line(describe(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), args.full,
+                                    login.verifier, attachment_of(sample)))
             else:
                 print_line({"key": args.key, "error": answer.err.payload.to_string()[:500]})
             replies += 1

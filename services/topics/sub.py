@@ -9,7 +9,7 @@ import time
 
 from services.errors import UsageError
 from services.lifecycle import stop_on_signals
-from services.session import open_session
+from services.session import attachment_of, identity, open_session
 
 from . import add_common_arguments, describe, print_line
 
@@ -27,19 +27,20 @@ def run(args: argparse.Namespace) -> int:
     samples: queue.Queue = queue.Queue(maxsize=10_000)
     deadline = time.time() + args.timeout if args.timeout else float("inf")
     seen = 0
-    with open_session(args, "sub") as session:
+    login = identity(args, "sub")
+    with open_session(args, "sub", login=login) as session:
         try:
             subscriber = session.declare_subscriber(args.key, lambda s: samples.put(
-                (str(s.key_expr), s.payload.to_bytes(), str(s.encoding))))
+                (str(s.key_expr), s.payload.to_bytes(), str(s.encoding), attachment_of(s))))
         except Exception as exc:  # noqa: BLE001 - zenoh's error for a bad key expression
             raise UsageError(f"{args.key!r} is not a key expression zenoh accepts ({exc})") from None
         try:
             while not stop.is_set() and time.time() < deadline and (args.count is None or seen < args.count):
                 try:
-                    key, payload, encoding = samples.get(timeout=0.1)
+                    key, payload, encoding, attachment = samples.get(timeout=0.1)
                 except queue.Empty:
                     continue
-                print_line(describe(key, payload, encoding, args.full))
+                print_line(describe(key, payload, encoding, args.full, login.verifier, attachment))
                 seen += 1
         finally:
             subscriber.undeclare()
