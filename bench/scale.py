@@ -114,6 +114,7 @@ def synthetic_actor(endpoint: str, run: str, actor_id: str, offset: int, rate: f
     import zenoh
 
     from protocol.signing import Signer
+    from services import secrets
     signer = None if secrets_dir == "-" else Signer.load(Path(secrets_dir) / f"actor.{actor_id}.key")
 
     rec = dict(np.load(recording_path))
@@ -122,6 +123,8 @@ def synthetic_actor(endpoint: str, run: str, actor_id: str, offset: int, rate: f
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    if signer is not None:
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(secrets.credentials(secrets_dir, signer.name)))
     version, received, latencies, going = [0], [0], [], [0.0]
 
     def on_q(sample):
@@ -201,15 +204,16 @@ def measure(n_actors: int, rate: float, seconds: float, tmp: Path, signed: bool 
     endpoint = f"tcp/127.0.0.1:{processes.free_port()}"
     run = f"scale-{n_actors}"
     statuses: list[LearnerStatus] = []
-    secrets_dir = "-"
-    if signed:       # the learner checks every batch's signature (the router stays open: the check is end to end)
+    secrets_dir, login, secured = "-", None, []
+    if signed:       # as train runs: logins at the router, every batch signed, the learner checks each
         from services import secrets
         secrets_dir = str(secrets.make(tmp / f"secrets-{n_actors}", run, [f"s{k}" for k in range(n_actors)]))
-    with processes.router(endpoint, tmp / f"router-{n_actors}.log") as router, \
+        login, secured = secrets.credentials(secrets_dir, secrets.VIEWER), ["--secrets", secrets_dir]
+    with processes.running(["router", "-l", endpoint, *secured], tmp / f"router-{n_actors}.log") as router, \
             processes.running(["learner", "--out", tmp / f"learner-{n_actors}", "--resume", "-e", endpoint,
-                               "--run-id", run, *(["--secrets", secrets_dir] if signed else [])],
-                              tmp / f"learner-{n_actors}.log") as learner:
-        session = processes.zenoh_client(endpoint)
+                               "--run-id", run, *secured], tmp / f"learner-{n_actors}.log") as learner:
+        processes.wait_for(lambda: processes.port_open(endpoint), 15, message="the router")
+        session = processes.zenoh_client(endpoint, login=login)
         sub = session.declare_subscriber(keys.learner_status(run), lambda s: statuses.append(
             decode(s.payload.to_bytes(), LearnerStatus)))
         processes.wait_for(lambda: statuses, 60, message="the learner's first status")
@@ -308,7 +312,8 @@ def main() -> None:
                   f"Q latency p50 {r['latency_p50']:.1f} p99 {r['latency_p99']:.1f} ms "
                   f"(p99 {r['settled_p99']:.1f} after the first {SETTLE_S:g} s); "
                   f"{r['bytes_per_actor'] / 1e3:,.1f} kB/s to each actor; CPU router {r['router_cpu']:.2f} "
-                  f"learner {r['learner_cpu']:.2f} actors {r['actors_cpu']:.2f} cores, machine "
+                  f"learner {r['learner_cpu']:.2f} ({1e6 * r['learner_cpu'] / max(1.0, r['applied']):.1f} ms per "
+                  f"1,000 transitions applied) actors {r['actors_cpu']:.2f} cores, machine "
                   f"{r['machine_busy']:.0%} busy"
                   + (f"; signatures checked: {r['verify_share']:.1%} of the learner's ingest time" if args.secrets else "")
                   + (f"; bottleneck: {r['bottleneck']}" if r["bottleneck"] else ""), flush=True)

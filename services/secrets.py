@@ -3,7 +3,9 @@
 ``make(folder, run_id, actor_ids)`` writes, in a folder only its owner may enter (0700):
 
 * ``<name>.key``, one Ed25519 private key per party (``learner``, ``monitor``, ``actor.<id>``
-  for each actor), and ``trust.json``, every party's public key (``protocol/signing.py``);
+  for each actor; an actor's also holds the MAC key of its batches), ``trust.json``, every
+  party's public key, and ``macs.json``, the actors' MAC keys for the learner
+  (``protocol/signing.py``);
 * ``<name>.cred``, a random password per zenoh user (the parties, ``viewer`` for read-only
   clients such as ``acch-servo sub``, ``get``, ``watch`` and train's own session, and
   ``router``), and ``users.txt``, the router's dictionary of them;
@@ -29,6 +31,7 @@ from protocol import keys
 from protocol.signing import Signer, Verifier, check_private_file
 
 TRUST = "trust.json"
+MACS = "macs.json"          # the actors' batch MAC keys: the learner's alone
 USERS = "users.txt"
 ACCESS_CONTROL = "access-control.json5"
 VIEWER, ROUTER = "viewer", "router"
@@ -85,6 +88,7 @@ def make(folder: Path, run_id: str, actor_ids: list[str]) -> Path:
     signers = [Signer.generate(name) for name in parties]
     for signer in signers:
         signer.save(folder / f"{signer.name}.key")
+    _write_private(folder / MACS, json.dumps({"macs": {s.name: s.mac.hex() for s in signers if s.mac}}) + "\n")
     users = []
     for user in [*parties, VIEWER, ROUTER]:
         password = random.token_hex(16)
@@ -174,6 +178,9 @@ class Identity:
             if signer.name != name:
                 raise ValueError(f"{path} is the key of {signer.name}, not of {name}")
         verifier = Verifier.load(folder / TRUST)
+        if name == "learner":           # the one receiver of the actors' batches
+            verifier = Verifier({n: bytes.fromhex(verifier.public_hex(n)) for n in verifier.names},
+                                Verifier.load_macs(folder / MACS))
         if signer is not None and verifier.public_hex(name) != signer.public_hex:
             raise ValueError(f"{path} does not match {folder / TRUST}: the two are of different runs' secrets")
         return cls(signer, verifier, credentials(folder, user), signs)

@@ -258,7 +258,7 @@ class Inbox:
                  rejected: dict | None = None):
         self.verifier = verifier
         self.rejected = rejected if rejected is not None else {}
-        self.verify_seconds = 0.0      # spent checking signatures (the learner reports it)
+        self.verify_seconds = 0.0      # CPU spent checking signatures (the learner reports it)
         self.queue: queue.Queue = queue.Queue()
         self.closed = threading.Event()
         self.max_bytes = int(max_bytes)
@@ -285,9 +285,9 @@ class Inbox:
             kind = "delete" if str(sample.kind).endswith("DELETE") else "put"
             key, payload = str(sample.key_expr), sample.payload.to_bytes()
             if self.verifier is not None and keys.parse_alive(key) is None:
-                started = time.perf_counter()
+                started = time.thread_time()       # this thread's CPU: not its wait for the GIL
                 ok = authentic(self.verifier, key, payload, attachment_of(sample), self.rejected)
-                self.verify_seconds += time.perf_counter() - started
+                self.verify_seconds += time.thread_time() - started
                 if not ok:
                     return
             self._put(Item(tag, kind, key, payload), drop_when_full)

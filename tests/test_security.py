@@ -45,23 +45,37 @@ def permissive_router(endpoint, tmp_path, folder):
 
 
 def restamped(stream, run, actor, incarnation):
-    """The recorded stream as actor ``actor`` of ``run`` with this incarnation would send it."""
-    out = []
+    """The recorded stream as actor ``actor`` of ``run`` with this incarnation would send it (its
+    rows numbered from 0, as an actor's incarnation numbers them)."""
+    out, start = [], decode(stream[0]).first_seq
     for payload in stream:
         batch = decode(payload)
-        out.append(encode(batch.model_copy(update={"run_id": run, "actor_id": actor, "incarnation": incarnation})))
+        out.append(encode(batch.model_copy(update={"run_id": run, "actor_id": actor, "incarnation": incarnation,
+                                                   "first_seq": batch.first_seq - start})))
     return out
 
 
 # -- signatures ---------------------------------------------------------------------------
 def test_a_signature_vouches_for_one_payload_on_one_key_by_the_one_party_that_may_send_it():
     learner, actor, stranger = Signer.generate("learner"), Signer.generate("actor.a"), Signer.generate("learner")
-    verifier = Verifier({"learner": bytes.fromhex(learner.public_hex), "actor.a": bytes.fromhex(actor.public_hex)})
-    q, batch = keys.qtable("r"), keys.transitions("r", "a")
+    public = {"learner": bytes.fromhex(learner.public_hex), "actor.a": bytes.fromhex(actor.public_hex)}
+    verifier = Verifier(public, {"actor.a": actor.mac})          # the learner's: it checks batches' MACs
+    q, batch, episodes = keys.qtable("r"), keys.transitions("r", "a"), keys.episodes("r", "a")
     assert verifier.signer(q, b"table", learner.attachment(q, b"table")) == "learner"
     assert verifier.signer(batch, b"rows", actor.attachment(batch, b"rows")) == "actor.a"
+    assert verifier.signer(episodes, b"ep", actor.attachment(episodes, b"ep")) == "actor.a"   # signed
+    assert actor.attachment(batch, b"rows")[:1] == b"G" and learner.attachment(q, b"t")[:1] == b"S"
+    impostor = Signer("actor.a", os.urandom(32), os.urandom(32))     # a's name, not a's keys
+    mac_cases = [(Verifier(public), b"rows", actor.attachment(batch, b"rows"), "unsigned"),   # a monitor cannot check
+                 (verifier, b"rows", impostor.attachment(batch, b"rows"), "bad_signature"),
+                 (verifier, b"rows!", actor.attachment(batch, b"rows"), "bad_signature")]    # payload changed
+    for who, payload, attachment, reason in mac_cases:
+        with pytest.raises(ProtocolError) as info:
+            who.signer(batch, payload, attachment)
+        assert info.value.reason == reason
     cases = {"unsigned": (q, b"table", None),
              "unsigned ": (q, b"table", b"\x93garbage"),
+             "unsigned  ": (q, b"table", b"S" + b"\0" * 64),                               # no name
              "bad_signature": (q, b"table!", learner.attachment(q, b"table")),            # payload changed
              "bad_signature ": (q, b"table", stranger.attachment(q, b"table")),           # another key, same name
              "wrong_signer": (q, b"table", actor.attachment(q, b"table")),                # an actor as the learner

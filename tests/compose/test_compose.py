@@ -109,6 +109,9 @@ def test_compose_stack_trains_and_leaves_nothing_behind(docker_ready, tmp_path):
         per_actor = status["per_actor"]
         assert len(per_actor) == 2 and all(a["episodes"] == 40 for a in per_actor.values()), per_actor
         assert logs.count("now actor") >= 2 and "of 2, 180 object rolls" in logs
+        # secured: the run's secrets made once, every service logged in and signing with them
+        assert (out / "secrets" / "trust.json").is_file() and "no --secrets" not in logs, logs[-4000:]
+        assert not status["rejected"], status["rejected"]
     finally:
         down = run("down", "--remove-orphans", timeout=300)
     assert down.returncode == 0, down.stderr
