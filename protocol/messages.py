@@ -53,6 +53,7 @@ Real = Annotated[float, Field(ge=-1e12, le=1e12)]
 Stamp = Annotated[float, Field(ge=0, le=1e11)]                 # seconds since the epoch
 Word = Annotated[str, Field(min_length=1, max_length=40, pattern=r"^[A-Za-z0-9_.-]+$")]
 Name = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$")]  # run, actor and learner ids
+Incarnation = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]{0,64}$")]   # a service's start ("": unnamed)
 Reasons = Annotated[dict[Word, Count], Field(max_length=64)]
 Figures = Annotated[dict[Word, Real], Field(max_length=32)]
 FLOAT32_MAX = float(np.finfo(np.float32).max)
@@ -66,7 +67,7 @@ REASONS = ("too_large", "msgpack", "not_a_map", "schema_version", "wrong_kind", 
            "palette_mismatch", "task_mismatch", "wrong_actor", "seq_jump", "too_many_actors", "not_the_learner",
            # who sent it (protocol/signing.py) and when (incarnations, versions, stamps)
            "unsigned", "unknown_signer", "wrong_signer", "bad_signature", "stale_incarnation", "replayed",
-           "conflicting_version")
+           "conflicting_version", "ahead")
 
 # pydantic's own error types -> reasons
 _PYDANTIC_REASONS = {"finite_number": "non_finite", "missing": "type", "extra_forbidden": "type",
@@ -181,7 +182,7 @@ class TransitionBatch(Message):
     """
     kind: Literal["transitions"] = "transitions"
     actor_id: str = Field(pattern=CHUNK_PATTERN)
-    incarnation: str = Field("", pattern=r"^[A-Za-z0-9_.-]{0,64}$")   # changes when an actor with this id restarts
+    incarnation: Incarnation = ""   # changes when an actor with this id restarts
     palette: str = Field("", pattern=r"^[0-9a-f]{0,64}$")   # digest of the palette the actor labels with
     step_cost: float = Field(0.0, ge=0, le=1)  # the task's cost per step, already in ``reward``
     first_seq: int = Field(ge=0, le=MAX_INT - MAX_BATCH)
@@ -196,12 +197,17 @@ class TransitionBatch(Message):
     policy_version: Array
     new_acchs: Array
     final_views: Array = Field(default_factory=lambda: np.zeros((0, 0), np.float32))
+    # the first row the actor can still send again (its outbox's oldest): rows before it that
+    # the learner never applied are lost, and it counts them as gaps
+    oldest_kept: int = Field(0, ge=0, le=MAX_INT)
 
     @model_validator(mode="after")
     def _check(self) -> "TransitionBatch":
         n = self.state.shape[0] if self.state.ndim == 1 else -1
         if not 1 <= n <= MAX_BATCH:
             raise reject("shape", f"a batch holds 1..{MAX_BATCH} transitions, got shape {self.state.shape}")
+        if self.oldest_kept > self.first_seq:
+            raise reject("invalid", "oldest_kept must not be past first_seq (a batch is kept until applied)")
         for name in ("episode_id", "step", "state", "action", "reward", "next_state", "terminated",
                      "truncated", "policy_version"):
             column = getattr(self, name)
@@ -268,6 +274,9 @@ class EpisodeSummary(Message):
     shard_index: int = Field(0, ge=0, le=MAX_ACTORS)  # the share of the rolls this episode's roll came from:
     shard_count: int = Field(1, ge=0, le=MAX_ACTORS)  # rolls r with r mod count == index
     received_bytes: Count = 0   # Q-table and codebook bytes this actor received so far
+    outbox_bytes: Count = 0     # what it keeps until a learner checkpoint holds it (services/sim_actor/outbox.py)
+    resent: Count = 0           # transitions it sent again (a learner restarted, or messages were lost)
+    outbox_waits: Count = 0     # times it paused because its outbox was full
 
 
 class QTableSnapshot(Message):
@@ -366,6 +375,15 @@ class LearnerStatus(Message, LearnerCounters):
     policy_lag: Figures = Field(default_factory=dict)
     error: str | None = Field(None, max_length=400)   # the learner's last words, when it must stop
     wall_time: Stamp
+    # what actors need to lose nothing: per actor (id -> incarnation, next sequence number), what
+    # it has applied and what its latest checkpoint holds, and that checkpoint's states (ids
+    # below it stay the same states in every learner resumed from it)
+    learner_incarnation: Incarnation = ""
+    expected_seq: Annotated[dict[Name, tuple[Incarnation, Count]], Field(max_length=MAX_ACTORS)] = \
+        Field(default_factory=dict)
+    checkpointed_seq: Annotated[dict[Name, tuple[Incarnation, Count]], Field(max_length=MAX_ACTORS)] = \
+        Field(default_factory=dict)
+    checkpoint_states: int = Field(0, ge=0, le=MAX_STATES)
 
 
 class MonitorStatus(Message):

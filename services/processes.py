@@ -41,15 +41,16 @@ def wait_for(condition, timeout: float = 30.0, interval: float = 0.05, message: 
     raise TimeoutError(f"timed out after {timeout:g} s waiting for {message}")
 
 
-def start(argv: list[str], log_path: Path | None = None) -> subprocess.Popen:
+def start(argv: list[str], log_path: Path | None = None, env: dict | None = None) -> subprocess.Popen:
     """``acch-servo ARGV`` in its own process (and session, so a terminal's Ctrl-C reaches the
     parent only, which stops the children in order), stopped with SIGTERM if this process dies
-    first (``lifecycle.die_with_parent``)."""
+    first (``lifecycle.die_with_parent``); ``env``: its environment (default this one's)."""
     log = open(log_path, "w") if log_path else subprocess.DEVNULL
     try:
         return subprocess.Popen([sys.executable, "-m", "services.cli", *map(str, argv)],
                                 stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-                                env=dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())}))
+                                env=dict(env if env is not None else os.environ, PYTHONUNBUFFERED="1",
+                                         **{PARENT_ENV: str(os.getpid())}))
     finally:
         if log_path:
             log.close()

@@ -145,10 +145,14 @@ def test_learner_counts_gaps_duplicates_and_bad_batches():
     stream = [decode(p) for p in recorded_stream(3)]
     learner.apply(stream[0])
     assert learner.apply(stream[0]) == 0 and learner.counters.duplicates == len(stream[0])
-    learner.apply(stream[2])
+    with pytest.raises(ProtocolError) as info:       # rows ahead of the expected: the actor sends them again
+        learner.apply(stream[2])
+    assert info.value.reason == "ahead" and learner.counters.transitions_applied == len(stream[0])
+    # the actor no longer keeps stream[1] (its outbox's oldest row is stream[2]'s first): lost, counted
+    learner.apply(stream[2].model_copy(update={"oldest_kept": stream[2].first_seq}))
     assert learner.counters.gaps == len(stream[1])
     bad = stream[1].model_copy(update={"state": np.full(len(stream[1]), 999, np.int32),
-                                       "first_seq": 10_000})
+                                       "first_seq": 10_000, "oldest_kept": 10_000})
     with pytest.raises(ProtocolError) as info:
         learner.apply(bad)
     assert info.value.reason == "state_out_of_range"
@@ -464,7 +468,6 @@ def test_state_dict_round_trip_continues_exactly():
         restored = TabularLearner(LearnerSettings(algo=algo, seed=1))
         restored.load_state_dict(arrays, {**meta, "version": 0})
         assert restored.counters == original.counters and restored.palette == original.palette
-        original.rng = np.random.default_rng([1, 0])          # the restored one reseeds so
         for batch in stream[3:]:
             original.apply(batch)
             restored.apply(batch)

@@ -9,6 +9,7 @@ import threading
 import time
 from collections import defaultdict
 
+import numpy as np
 import pytest
 
 from conftest import router, service, wait_for, zenoh_client
@@ -180,16 +181,16 @@ def test_kill_learner_and_resume(tmp_path, endpoint, observe):
             processes.stop(learner)
     counters = final["counters"]
     assert final["expected_seq"]["a"][1] >= sent_at_term
-    # every row the actor sent is applied or reported lost (the gaps): nothing vanishes unseen
+    # every row the actor sent is applied, once: what the killed learner had not checkpointed and
+    # what was sent during the outage came again from the actor's outbox
     end = final["expected_seq"]["a"][1]
-    assert counters["applied_per_actor"]["a"] + counters["gaps"] == end
-    lost = counters["gaps"]
+    assert counters["gaps"] == 0 and counters["applied_per_actor"]["a"] == end
     unsaved = sent_at_kill - meta["counters"]["applied_per_actor"]["a"]
-    print(f"\nkill -9 learner: resumed at v{meta['version']} (it had reached v{v_kill}); "
-          f"{lost} transitions lost and reported ({unsaved} applied after the last checkpoint, "
-          f"{lost - unsaved} sent during the {restarted - killed:.1f} s outage); actor on the new "
-          f"broadcasts {recovered:.2f} s after the restart")
-    assert lost >= unsaved > 0
+    again = (tmp_path / "actor.log").read_text().count("again from row")
+    print(f"\nkill -9 learner: resumed at v{meta['version']} (it had reached v{v_kill}); 0 transitions lost "
+          f"({unsaved} applied after the last checkpoint and those sent during the {restarted - killed:.1f} s "
+          f"outage were sent again, {again} time(s)); actor on the new broadcasts {recovered:.2f} s after the restart")
+    assert unsaved > 0 and again >= 1
 
 
 def test_router_restart_reconnects_everyone(tmp_path, endpoint, observe):
@@ -268,3 +269,69 @@ def test_learner_refuses_to_overwrite_a_checkpoint(tmp_path, endpoint):
     proc = subprocess.run([sys.executable, "-m", "services.cli", "learner", "--out", str(out), "-e", endpoint],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "--resume" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.timeout(600)
+def test_a_learner_killed_three_times_loses_no_transition(tmp_path, endpoint):
+    """kill -9 the learner three times in one run, each at a failpoint (services/failpoints.py):
+    mid-batch, mid-checkpoint-write and in a planning round; restarted with --resume each time.
+    At the end every transition the actor generated is applied once (no gaps), and the Q-table
+    is bit for bit a replay of the actor's stream in one learner that never died (q)."""
+    import os
+    from services.learner.core import LearnerSettings, TabularLearner
+    run = "t-exactly-once"
+    flags = ["-e", endpoint, "--run-id", run]
+    out = tmp_path / "l"
+    ckpt = out / checkpoint.CHECKPOINT_NAME
+    learner_argv = ["learner", "--out", out, "--algo", "q", "--seed", "0", "--checkpoint-every", "1", *flags]
+    stream = {}     # first_seq -> the batch as first sent (a resend converts states, so keep the first)
+
+    def on_batch(sample):
+        batch = decode(sample.payload.to_bytes(), TransitionBatch)
+        stream.setdefault((batch.incarnation, batch.first_seq), batch)
+
+    def start(failpoint, name):
+        env = {**os.environ, "ACCH_FAILPOINT": failpoint}
+        log = tmp_path / f"{name}.log"
+        return processes.start([*learner_argv, *([] if name == "learner-1" else ["--resume"])], log, env=env), log
+    kills = []
+    with router(endpoint, tmp_path):
+        session = zenoh_client(endpoint)
+        sub = session.declare_subscriber(keys.all_transitions(run), on_batch)
+        learner, log = start("apply:40", "learner-1")
+        try:
+            with service("actor", "--actor-id", "a", "--steps", "1500", "--batch-size", "16", *flags,
+                         log_path=tmp_path / "actor.log") as actor:
+                for k, point in enumerate(("checkpoint:3", "plan:1", "")):
+                    wait_for(lambda: "failpoint" in log.read_text() and ckpt.is_file(), 240,
+                             message=f"learner {k + 1} at its failpoint")
+                    kills.append(log.read_text().split("failpoint ")[1].split(":")[0])
+                    learner.kill()
+                    learner.wait()
+                    learner, log = start(point, f"learner-{k + 2}")
+                assert actor.wait(400) == 0
+            sent = int((tmp_path / "actor.log").read_text().split(" transitions sent")[0].rsplit(" ", 1)[1])
+            statuses = []
+            s2 = session.declare_subscriber(keys.learner_status(run), lambda smp: statuses.append(
+                decode(smp.payload.to_bytes(), LearnerStatus)))
+            wait_for(lambda: statuses and statuses[-1].transitions_applied >= sent, 120, message="every row applied")
+            s2.undeclare()
+            learner.send_signal(signal.SIGTERM)
+            assert learner.wait(60) == 0
+        finally:
+            processes.stop(learner)
+            sub.undeclare()
+            session.close()
+    assert kills == ["apply", "checkpoint", "plan"]
+    arrays, meta = checkpoint.load(ckpt)
+    counters = meta["counters"]
+    assert counters["transitions_applied"] == sent and counters["gaps"] == 0, counters
+    assert counters["applied_per_actor"] == {"a": sent}
+    replay = TabularLearner(LearnerSettings(algo="q", seed=0))
+    for key in sorted(stream, key=lambda k: k[1]):
+        replay.apply(stream[key])
+    assert replay.counters.transitions_applied == sent
+    assert np.array_equal(arrays["q"], replay.q) and np.array_equal(arrays["codebook"], replay.codebook.acchs)
+    again = (tmp_path / "actor.log").read_text().count("again from row")
+    print(f"\nkill -9 the learner 3 times ({', '.join(kills)}): {sent} transitions generated, {sent} applied, "
+          f"0 lost, none twice; the actor sent from its outbox again {again} times; Q bit-equal to a replay")

@@ -23,6 +23,7 @@ import numpy as np
 
 from protocol.messages import N_ACTIONS, decode_array, encode_array
 from services.acch import Codebook
+from services.failpoints import failpoint
 
 CHECKPOINT_FORMAT = 1
 CHECKPOINT_NAME = "checkpoint.msgpack"
@@ -40,7 +41,9 @@ def save(path: Path, arrays: dict[str, np.ndarray], meta: dict) -> Path:
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "wb") as handle:
-        handle.write(blob)
+        handle.write(blob[:len(blob) // 2])
+        failpoint("checkpoint")          # a test's kill -9 lands here: half a file, not yet in place
+        handle.write(blob[len(blob) // 2:])
         handle.flush()
         os.fsync(handle.fileno())
     if path.is_file():

@@ -26,6 +26,7 @@ or returns).
 
 from __future__ import annotations
 
+import json
 from typing import Literal
 
 import numpy as np
@@ -35,6 +36,7 @@ from protocol.messages import (MAX_ACTORS, MAX_SEQ_JUMP, N_ACTIONS, LearnerCount
                                TransitionBatch, newer_incarnation)
 from services.acch import DEFAULT_STATE_BUDGET, DEFAULT_STATE_METRIC, DEFAULT_STATE_THRESHOLD, Codebook
 from services.acch.codebook import METRICS
+from services.failpoints import failpoint
 from services.recipes import DEFAULT_ALGO
 
 from .hindsight import HindsightLabels
@@ -172,6 +174,7 @@ class TabularLearner:
                    batch.reward[rows].astype(np.float64), next_states,
                    batch.terminated[rows].astype(bool), batch.truncated[rows].astype(bool),
                    batch.step[rows].astype(np.int64), self._final_views(batch, skip))
+        failpoint("apply")           # rows applied, their bookkeeping not yet
         applied = n - skip
         counters = self.counters
         counters.gaps += max(0, batch.first_seq - expected)
@@ -208,6 +211,11 @@ class TabularLearner:
         if batch.first_seq - expected > MAX_SEQ_JUMP:
             raise ProtocolError("seq_jump", f"sequence number {batch.first_seq} is {batch.first_seq - expected} "
                                 f"past the expected {expected}")
+        if batch.first_seq > max(expected, batch.oldest_kept):
+            # rows before it are on their way again (the actor's outbox sends from what this learner
+            # announces it applied); rows the actor no longer keeps are lost, and counted as gaps
+            raise ProtocolError("ahead", f"rows from {batch.first_seq} of actor {batch.actor_id}, this learner "
+                                f"expects {expected} first")
         skip = min(len(batch), max(0, expected - batch.first_seq))
         for refs in (batch.state[skip:], batch.next_state[skip:]):
             if refs.size and int(refs.max()) >= self.codebook.size:
@@ -313,6 +321,7 @@ class TabularLearner:
 
     def plan(self) -> int:
         """Dyna: sweep the model's backups over Q (a no-op for q and mc); returns the sweeps run."""
+        failpoint("plan")
         if self.model is None or not self.changed:
             return 0
         fixed = None
@@ -341,7 +350,9 @@ class TabularLearner:
             arrays.update(self.hindsight.arrays(self.codebook.size))
         meta = {"settings": self.settings.model_dump(), "counters": self.counters.model_dump(),
                 "expected_seq": {a: list(v) for a, v in self.expected_seq.items()},
-                "palette": self.palette, "step_cost": self.step_cost}
+                "palette": self.palette, "step_cost": self.step_cost,
+                # where the new states' initialisation stands: a resumed learner draws what this one would
+                "rng": json.dumps(self.rng.bit_generator.state)}
         return arrays, meta
 
     def load_state_dict(self, arrays: dict[str, np.ndarray], meta: dict) -> None:
@@ -370,5 +381,7 @@ class TabularLearner:
         self.palette = palette if isinstance(palette, str) else None
         self.step_cost = meta.get("step_cost")
         self.rng = np.random.default_rng([self.settings.seed, int(meta.get("version", 0))])
+        if isinstance(meta.get("rng"), str):
+            self.rng.bit_generator.state = json.loads(meta["rng"])
         self._episodes = {}
         self.changed = True

@@ -85,6 +85,8 @@ class LearnerService:
         self.latest_delta: list[QTableSnapshot] = []   # repeated while idle, so no replica stays behind
         self.stop_requested = False
         self.resumed_from: dict | None = None
+        self.checkpointed_seq: dict[str, tuple[str, int]] = {}
+        self.checkpoint_states = 0
         self._rate_t, self._rate_n, self.updates_per_s = time.time(), 0, 0.0
         self.path = config.out / checkpoint.CHECKPOINT_NAME
         if config.resume:
@@ -118,6 +120,7 @@ class LearnerService:
         except (KeyError, TypeError, ValueError) as exc:
             raise UsageError(f"cannot resume from {self.path}: it does not fit these settings ({exc})") from None
         self.version = int(meta["version"])
+        self._checkpointed(meta)
         self.broadcast_states = 0       # broadcast the resumed table and codebook at once
         self.broadcast_q = self.learner.q.astype(np.float32)
         self.resumed_from = {"version": self.version,
@@ -129,7 +132,15 @@ class LearnerService:
         meta.update({"run_id": self.run_id, "version": self.version, "saved_at": time.time(),
                      "config": self.config.model_dump(mode="json")})
         self.config.out.mkdir(parents=True, exist_ok=True)
-        return checkpoint.save(self.path, arrays, meta)
+        path = checkpoint.save(self.path, arrays, meta)
+        self._checkpointed(meta)
+        return path
+
+    def _checkpointed(self, meta: dict) -> None:
+        """What the latest checkpoint holds, announced in every status: actors drop from their
+        outboxes what it covers (``services/sim_actor/outbox.py``)."""
+        self.checkpointed_seq = {a: (str(inc), int(seq)) for a, (inc, seq) in meta["expected_seq"].items()}
+        self.checkpoint_states = self.learner.n_states
 
     # -- messages -------------------------------------------------------------------------
     def handle_transitions(self, item: Item) -> None:
@@ -183,7 +194,9 @@ class LearnerService:
         return LearnerStatus(run_id=self.run_id, algo=self.config.learning.algo, version=self.version,
                              n_states=self.learner.n_states, updates_per_s=self.updates_per_s,
                              policy_lag=policy_lag, error=error, wall_time=now,
-                             **self.learner.counters.model_dump())
+                             learner_incarnation=self.incarnation,
+                             expected_seq=dict(self.learner.expected_seq), checkpointed_seq=self.checkpointed_seq,
+                             checkpoint_states=self.checkpoint_states, **self.learner.counters.model_dump())
 
     # -- the loop -------------------------------------------------------------------------
     def run(self, session) -> None:

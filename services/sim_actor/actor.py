@@ -20,7 +20,7 @@ import zlib
 import numpy as np
 
 from protocol import keys
-from protocol.messages import N_ACTIONS, EpisodeSummary, encode, new_incarnation
+from protocol.messages import N_ACTIONS, EpisodeSummary, LearnerStatus, decode_counted, encode, new_incarnation
 from protocol.signing import Signer, Verifier
 from services.acch import Codebook
 from services.lifecycle import stop_on_signals
@@ -30,6 +30,7 @@ from services.session import Inbox, identity, open_session, put, query_payloads,
 
 from services.task.actions import InPlace, greedy_action, must_rise
 from .batches import BatchBuilder
+from .outbox import RESEND_AFTER_S, Outbox
 from .config import ActorConfig, add_arguments, config_from_args  # noqa: F401 (the CLI's entry points)
 from .camera import CameraRandomizer, describe
 from .physics import LightRandomizer
@@ -38,6 +39,7 @@ from .shard import Shard
 from services.task import Rewards
 
 LEARNING_WAIT_S = 30.0   # the longest an actor waits for a table that learned from anything
+FINAL_WAIT_S = 120.0     # ... and, its budget spent, for the learner to apply every row it sent
 FETCH_INTERVAL_S = 0.5   # the most often an actor that is out of step asks for the full snapshots
 
 
@@ -67,6 +69,9 @@ class Actor:
         self.stop_requested = False
         self.publish = None   # set by run(): callable(batch bytes)
         self.inbox: Inbox | None = None   # set by run(): its dropped broadcasts go into each summary
+        self.outbox: Outbox | None = None   # set by run(): what it sent, until a learner checkpoint holds it
+        self._learner_seen = None           # (learner incarnation, expected row, since when) of the last status
+        self._floors: dict[str, int] = {}   # learner incarnation -> states of its latest checkpoint
         Codebook.compile_search(self.replica.codebook.n_bins)   # now, not in the first step
 
     # -- the loop -------------------------------------------------------------------------
@@ -80,9 +85,85 @@ class Actor:
 
     def flush(self) -> None:
         batch = self.batches.take()
-        if batch is not None:
+        if batch is None:
+            return
+        outbox = self.outbox
+        self.transitions_sent += len(batch)
+        if outbox is None:
             self.publish(encode(batch))
-            self.transitions_sent += len(batch)
+            return
+        batch.oldest_kept = batch.first_seq if outbox.oldest is None else outbox.oldest
+        lineage = self.replica.learner_incarnation or ""     # whose state ids the batch holds
+        payload = encode(batch)
+        kept = outbox.add(batch, self.replica.codebook.acchs, self._floors.get(lineage, 0), lineage, len(payload))
+        learner = self._learner_seen[0] if self._learner_seen is not None else lineage
+        if learner == lineage:
+            self.publish(payload)
+        else:   # a learner restarted and this replica holds its predecessor's states yet: send them as ACCHs
+            for part in Outbox.for_learner(kept, learner):
+                self.publish(encode(part))
+
+    # -- exactly once across a learner crash (outbox.py) -----------------------------------
+    def on_learner_status(self, payload: bytes) -> None:
+        """The learner's status: drop what its checkpoint holds; send again what it lacks."""
+        status = decode_counted(payload, LearnerStatus, self.run_id, self.replica.rejected)
+        if status is None or self.outbox is None:
+            return
+        me, incarnation = self.config.actor_id, self.batches.incarnation
+        self._floors[status.learner_incarnation] = status.checkpoint_states
+        done = status.checkpointed_seq.get(me)
+        if done is not None and done[0] == incarnation:
+            self.outbox.ack(done[1])
+        mine = status.expected_seq.get(me)
+        expected = mine[1] if mine is not None and mine[0] == incarnation else 0
+        now = time.monotonic()
+        seen = self._learner_seen
+        if expected >= self.batches.next_seq or seen is None:
+            self._learner_seen = (status.learner_incarnation, expected, now)
+            return
+        if seen[0] != status.learner_incarnation or (seen[1] == expected and now - seen[2] >= RESEND_AFTER_S):
+            self.resend(expected, status.learner_incarnation)      # a new learner, or rows lost on the way
+            self._learner_seen = (status.learner_incarnation, expected, time.monotonic())
+        elif seen[1] != expected:
+            self._learner_seen = (status.learner_incarnation, expected, now)
+
+    def resend(self, expected: int, learner: str) -> None:
+        """Everything kept from row ``expected`` on, again, in order (states as ``learner`` can read them)."""
+        pending = self.outbox.pending(expected)
+        for kept in pending:
+            for batch in Outbox.for_learner(kept, learner):
+                self.publish(encode(batch))
+                self.outbox.resent += len(batch)
+        if pending:
+            print(f"actor {self.config.actor_id}: sent {sum(len(k.batch) for k in pending)} transitions again "
+                  f"from row {max(expected, pending[0].batch.first_seq)} (learner {learner} expects row {expected})",
+                  flush=True)
+
+    def _wait_until_applied(self, poll, timeout: float = FINAL_WAIT_S) -> None:
+        """The budget spent: stay (sending again what a restarted learner lacks) until the learner
+        has applied every row, so none is lost with this process; not when asked to stop."""
+        waited = time.monotonic()
+        while not self.stop_requested and self._learner_behind():
+            if time.monotonic() - waited > timeout:
+                print(f"actor {self.config.actor_id}: the learner has not applied rows "
+                      f"{self._learner_seen[1] if self._learner_seen else 0}..{self.batches.next_seq - 1} within "
+                      f"{timeout:g} s of the last episode; stopping without them", flush=True)
+                return
+            poll(0.1)
+
+    def _learner_behind(self) -> bool:
+        seen = self._learner_seen
+        return self.outbox is not None and self.batches.next_seq > 0 and (seen is None or seen[1] < self.batches.next_seq)
+
+    def _wait_for_room(self, poll) -> None:
+        """A full outbox: step no more until a learner checkpoint makes room (nothing is dropped)."""
+        if self.outbox is None or not self.outbox.full:
+            return
+        self.outbox.waits += 1
+        print(f"actor {self.config.actor_id}: outbox full ({self.outbox.bytes / 1e6:.0f} MB not yet in a learner "
+              "checkpoint); pausing until one holds it", flush=True)
+        while self.outbox.full and not self.stop_requested:
+            poll(0.1)
 
     def episode(self, episode_id: int, object_roll: float, poll,
                 step_limit: int | None = None) -> EpisodeSummary | None:
@@ -123,6 +204,7 @@ class Actor:
             self.steps_done += 1
             if batches.due(self.config.batch_size):
                 self.flush()
+                self._wait_for_room(poll)
         self.flush()
         if not (terminated or truncated):
             return None
@@ -135,6 +217,8 @@ class Actor:
             policy_version=replica.version, epsilon=epsilon, transitions_sent=self.transitions_sent,
             env_steps_per_s=steps / elapsed if elapsed > 0 else 0.0, wall_time=time.time(),
             rejected=dict(self.replica.rejected), received_bytes=self.replica.received_bytes,
+            **({} if self.outbox is None else {"outbox_bytes": self.outbox.bytes, "resent": self.outbox.resent,
+                                               "outbox_waits": self.outbox.waits}),
             dropped=dict(self.inbox.dropped) if self.inbox is not None else {},
             shard_index=self.shard.index, shard_count=self.shard.count)
 
@@ -143,6 +227,7 @@ class Actor:
 
         run, cfg, replica = self.run_id, self.config, self.replica
         inbox = self.inbox = Inbox(verifier=self.verifier, rejected=replica.rejected)
+        self.outbox = Outbox(int(cfg.outbox_mb * 1e6))
         reliable = dict(congestion_control=zenoh.CongestionControl.BLOCK,
                         reliability=zenoh.Reliability.RELIABLE)
         pub_transitions = session.declare_publisher(keys.transitions(run, cfg.actor_id), **reliable)
@@ -151,7 +236,9 @@ class Actor:
         subs = [session.declare_subscriber(keys.codebook(run), inbox.callback("codebook", drop_when_full=True)),
                 session.declare_subscriber(keys.qtable(run), inbox.callback("qtable", drop_when_full=True)),
                 session.liveliness().declare_subscriber(keys.alive_role(run, "learner"),
-                                                        inbox.callback("learner_alive"), history=True)]
+                                                        inbox.callback("learner_alive"), history=True),
+                session.declare_subscriber(keys.learner_status(run), inbox.callback("learner_status",
+                                                                                    drop_when_full=True))]
         token = session.liveliness().declare_token(keys.alive(run, "actor", cfg.actor_id))
         transitions_encoding = zenoh_encoding("transitions")
         transitions_key, signer = keys.transitions(run, cfg.actor_id), self.signer
@@ -160,7 +247,8 @@ class Actor:
             attachment=signer.attachment(transitions_key, payload) if signer is not None else None)
         handlers = {"codebook": lambda item: replica.on_codebook(item.payload),
                     "qtable": lambda item: replica.on_qtable(item.payload),
-                    "learner_alive": lambda item: replica.on_learner_alive(item.key, item.kind)}
+                    "learner_alive": lambda item: replica.on_learner_alive(item.key, item.kind),
+                    "learner_status": lambda item: self.on_learner_status(item.payload)}
 
         last_fetch = [0.0]
 
@@ -200,6 +288,8 @@ class Actor:
                     put(pub_episodes, summary, self.signer)
                     self.episodes_done += 1
                     episode_id += 1
+            self.flush()
+            self._wait_until_applied(poll)
         finally:
             self.flush()
             inbox.close()
