@@ -51,6 +51,9 @@ x-service: &service
       acch-servo secrets --out "/runs/$$ACCH_RUN_ID/secrets" --run-id "$$ACCH_RUN_ID"
       --actors "$$ACCH_ACTOR_KEYS" --if-missing && exec sh -c "$$0"
   stop_grace_period: 60s
+  # a service that dies unexpectedly starts again (the learner with --resume: its command adds it
+  # when a checkpoint is there; actors keep what the learner has not checkpointed and send it again)
+  restart: on-failure:5
 
 services:
   router:

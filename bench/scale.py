@@ -216,7 +216,11 @@ def measure(n_actors: int, rate: float, seconds: float, tmp: Path, signed: bool 
         session = processes.zenoh_client(endpoint, login=login)
         sub = session.declare_subscriber(keys.learner_status(run), lambda s: statuses.append(
             decode(s.payload.to_bytes(), LearnerStatus)))
-        processes.wait_for(lambda: statuses, 60, message="the learner's first status")
+        try:
+            processes.wait_for(lambda: statuses, 60, message="the learner's first status")
+        except TimeoutError:
+            raise SystemExit(f"scale: {n_actors} actors: the learner sent no status within 60 s; see "
+                             f"{tmp / f'learner-{n_actors}.log'}") from None
         n_rows = len(recording["state"])
         actors = [subprocess.Popen([sys.executable, __file__, "actor", endpoint, run, f"s{k}",
                                     str(k * n_rows // n_actors), str(rate), str(seconds), str(known), secrets_dir],

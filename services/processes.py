@@ -41,11 +41,13 @@ def wait_for(condition, timeout: float = 30.0, interval: float = 0.05, message: 
     raise TimeoutError(f"timed out after {timeout:g} s waiting for {message}")
 
 
-def start(argv: list[str], log_path: Path | None = None, env: dict | None = None) -> subprocess.Popen:
+def start(argv: list[str], log_path: Path | None = None, env: dict | None = None,
+          append: bool = False) -> subprocess.Popen:
     """``acch-servo ARGV`` in its own process (and session, so a terminal's Ctrl-C reaches the
     parent only, which stops the children in order), stopped with SIGTERM if this process dies
-    first (``lifecycle.die_with_parent``); ``env``: its environment (default this one's)."""
-    log = open(log_path, "w") if log_path else subprocess.DEVNULL
+    first (``lifecycle.die_with_parent``); ``env``: its environment (default this one's);
+    ``append``: to the log (a service started again)."""
+    log = open(log_path, "a" if append else "w") if log_path else subprocess.DEVNULL
     try:
         return subprocess.Popen([sys.executable, "-m", "services.cli", *map(str, argv)],
                                 stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
@@ -99,3 +101,19 @@ def zenoh_client(endpoint: str, login: dict | None = None):
     if login is not None:
         conf.insert_json5("transport/auth/usrpwd", json.dumps(login))
     return zenoh.open(conf)
+
+
+def children_by_role(parent: int) -> dict[str, list[int]]:
+    """The ``acch-servo`` services ``parent`` started (its child processes), by subcommand."""
+    found: dict[str, list[int]] = {}
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            ppid = int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            argv = (proc / "cmdline").read_bytes().split(b"\0")
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid == parent and b"services.cli" in argv[:-1]:
+            found.setdefault(argv[argv.index(b"services.cli") + 1].decode(), []).append(int(proc.name))
+    return found

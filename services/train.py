@@ -95,6 +95,9 @@ def _wait_listening(endpoint: str, process: subprocess.Popen, timeout: float = 1
         raise UsageError(f"the router exited at start-up (code {process.returncode}); see its log")
 
 
+MAX_RESTARTS = 3     # per service: train restarts one that dies unexpectedly at most this often
+
+
 class Services:
     """The child processes, started and stopped in order."""
 
@@ -102,11 +105,33 @@ class Services:
         self.logs = out / "logs"
         self.logs.mkdir(parents=True, exist_ok=True)
         self.procs: dict[str, subprocess.Popen] = {}
+        self.argv: dict[str, list[str]] = {}
+        self.restarts: dict[str, int] = {}
 
     def start(self, name: str, argv: list[str]) -> subprocess.Popen:
-        proc = processes.start(argv, self.logs / f"{name}.log")
-        self.procs[name] = proc
+        proc = processes.start(argv, self.logs / f"{name}.log", append=name in self.procs)
+        self.procs[name], self.argv[name] = proc, list(argv)
         return proc
+
+    def failed(self, name: str) -> bool:
+        """Did ``name`` exit unexpectedly (not 0, not from a SIGTERM)?"""
+        code = self.procs[name].poll()
+        return code is not None and code not in (0, -signal.SIGTERM)
+
+    def restart(self, name: str, argv: list[str], why: str) -> bool:
+        """Start ``name`` again with ``argv``, at most ``MAX_RESTARTS`` times; says so in one
+        sentence. False when its restarts are spent."""
+        done = self.restarts.get(name, 0)
+        code = self.procs[name].returncode
+        if done >= MAX_RESTARTS:
+            print(f"\ntrain: {name} exited unexpectedly (code {code}) and has been restarted {MAX_RESTARTS} "
+                  "times already; not again", flush=True)
+            return False
+        self.restarts[name] = done + 1
+        print(f"\ntrain: {name} exited unexpectedly (code {code}); restarted {why} "
+              f"({done + 1} of {MAX_RESTARTS}; see {self.logs / (name + '.log')})", flush=True)
+        self.start(name, argv)
+        return True
 
     def stop(self, names: list[str], timeout: float = 30.0) -> None:
         for name in names:
@@ -281,8 +306,8 @@ def run(args: argparse.Namespace) -> int:
         _wait_listening(endpoint, router)
         services.start("learner", ["learner", "--out", str(out), "--algo", args.algo, "--seed",
                                    str(args.seed), *session_flags, *args.learner_arg])
-        monitor = services.start("monitor", ["monitor", "--out", str(out), *session_flags])
-        _wait_for_monitor(session_flags, run_id, monitor, services.logs / "monitor.log")
+        services.start("monitor", ["monitor", "--out", str(out), *session_flags])
+        _wait_for_monitor(session_flags, run_id, services)
         actor_names = []
         for k in range(args.actors):
             argv = ["actor", "--actor-index", str(k), "--actors", str(args.actors), "--seed", str(args.seed),
@@ -340,21 +365,44 @@ def _viewer_session(session_flags: list[str]):
     return open_session(args, "train", login=login), login
 
 
-def _wait_for_monitor(session_flags: list[str], run_id: str, monitor: subprocess.Popen, log: Path,
-                      timeout: float = 120.0) -> None:
+def _wait_for_monitor(session_flags: list[str], run_id: str, services: "Services", timeout: float = 120.0) -> None:
     """Start no actor before the monitor listens (its liveliness token follows its subscribers),
-    so it records every episode: short episodes were over before a slow monitor was up."""
+    so it records every episode: short episodes were over before a slow monitor was up. A
+    monitor killed meanwhile is started again; one that fails by itself ends the run."""
+    log = services.logs / "monitor.log"
     opened, _ = _viewer_session(session_flags)
     with opened as session:
         deadline = time.time() + timeout
         while time.time() < deadline:
-            if monitor.poll() is not None:
+            monitor = services.procs["monitor"]
+            if monitor.poll() is not None and not (monitor.returncode < 0 and services.restart(
+                    "monitor", services.argv["monitor"], "as it was")):
                 raise ServiceError(f"the monitor exited at start-up (code {monitor.returncode}); see {log}")
             if any(reply.ok is not None for reply in
                    session.liveliness().get(keys.alive(run_id, "monitor", "0"), timeout=1.0)):
                 return
             time.sleep(0.1)
     raise ServiceError(f"the monitor was not up within {timeout:g} s; see {log}")
+
+
+def _resuming(argv: list[str]) -> list[str]:
+    """A learner's argv, continuing from its checkpoint when it wrote one."""
+    argv = [a for a in argv if a != "--resume"]
+    out = Path(argv[argv.index("--out") + 1])
+    return [*argv, "--resume"] if (out / checkpoint.CHECKPOINT_NAME).is_file() else argv
+
+
+def _rest_of(argv: list[str], episodes_done: int, steps_done: int) -> list[str] | None:
+    """An actor's argv for what is left of its share (None: nothing is)."""
+    argv = list(argv)
+    for flag, done in (("--episodes", episodes_done), ("--steps", steps_done)):
+        if flag in argv:
+            i = argv.index(flag) + 1
+            left = int(argv[i]) - done
+            if left <= 0:
+                return None
+            argv[i] = str(left)
+    return argv
 
 
 def _supervise(args, session_flags, run_id, services: Services, actor_names, progress: "Progress"):
@@ -365,10 +413,15 @@ def _supervise(args, session_flags, run_id, services: Services, actor_names, pro
     opened, login = _viewer_session(session_flags)
     inbox = Inbox(verifier=login.verifier, rejected=rejected)
 
+    episodes: dict[str, int] = {}     # actor id -> its episodes so far (a restarted actor runs the rest)
+    steps: dict[str, int] = {}
+
     def on_episode(item: Item) -> None:
         summary = decode_counted(item.payload, EpisodeSummary, run_id, rejected)
         if summary is not None:
             sent[summary.actor_id] = max(sent.get(summary.actor_id, 0), summary.transitions_sent)
+            episodes[summary.actor_id] = episodes.get(summary.actor_id, 0) + 1
+            steps[summary.actor_id] = steps.get(summary.actor_id, 0) + summary.steps
 
     def latest_of(kind, cls):
         def on_status(item: Item) -> None:
@@ -393,8 +446,23 @@ def _supervise(args, session_flags, run_id, services: Services, actor_names, pro
                 if services.procs["learner"].poll() is not None:
                     inbox.dispatch(handlers, 0.5)       # its last status says why, when it could
                     said = latest["learner"].error if latest["learner"] else None
-                    raise ServiceError(f"the learner exited (code {services.procs['learner'].returncode})"
-                                       f"{': ' + said if said else ''}; see {services.logs / 'learner.log'}")
+                    # killed, or dead without a word: again, from its checkpoint (the actors' outboxes
+                    # send it what that lacks); stopped on an error it names, or too often: the end
+                    if said or not (services.failed("learner") and services.restart(
+                            "learner", _resuming(services.argv["learner"]), "from its checkpoint")):
+                        raise ServiceError(f"the learner exited (code {services.procs['learner'].returncode})"
+                                           f"{': ' + said if said else ''}; see {services.logs / 'learner.log'}")
+                    latest["learner"] = None
+                for name in ("router", "monitor"):
+                    if services.failed(name) and services.restart(name, services.argv[name], "as it was"):
+                        if name == "router":
+                            _wait_listening(session_flags[1], services.procs["router"])
+                for name in actor_names:
+                    if services.failed(name):
+                        argv = _rest_of(services.argv[name], episodes.get(name.split("-", 1)[1], 0),
+                                        steps.get(name.split("-", 1)[1], 0))
+                        if argv is not None:
+                            services.restart(name, argv, "for the rest of its share")
                 if all(services.procs[n].poll() is not None for n in actor_names):
                     break
                 if time.time() >= deadline:

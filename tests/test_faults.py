@@ -17,6 +17,7 @@ from protocol import keys
 from protocol.messages import LearnerStatus, MonitorStatus, QTableSnapshot, TransitionBatch, decode
 from services import processes
 from services.learner import checkpoint
+from test_actor_learner import recorded_stream
 
 
 class Observer:
@@ -335,3 +336,95 @@ def test_a_learner_killed_three_times_loses_no_transition(tmp_path, endpoint):
     again = (tmp_path / "actor.log").read_text().count("again from row")
     print(f"\nkill -9 the learner 3 times ({', '.join(kills)}): {sent} transitions generated, {sent} applied, "
           f"0 lost, none twice; the actor sent from its outbox again {again} times; Q bit-equal to a replay")
+
+
+@pytest.mark.timeout(500)
+def test_train_heals_a_killed_learner_actor_and_router(tmp_path):
+    """kill -9 the learner, then an actor, then the router of a running ``acch-servo train``:
+    each is started again (the learner from its checkpoint, the actor for the rest of its share),
+    one sentence each; train still ends with its checkpoint, and the learner applied every row
+    the surviving actor sent."""
+    import json
+    import os
+    out = tmp_path / "run"
+    endpoint = f"tcp/127.0.0.1:{processes.free_port()}"
+    train = subprocess.Popen([sys.executable, "-m", "services.cli", "train", "--steps", "900", "--actors", "2",
+                              "--no-eval", "--out", str(out), "-l", endpoint, "--run-id", "t-heal",
+                              "--learner-arg=--checkpoint-every=1"], cwd=processes.ROOT,
+                             stdout=open(tmp_path / "train.log", "w"), stderr=subprocess.STDOUT)
+    try:
+        applied = lambda: json.loads((out / "status.jsonl").read_text().splitlines()[-1])["transitions_applied"] \
+            if (out / "status.jsonl").is_file() and (out / "status.jsonl").read_text().strip() else 0  # noqa: E731
+        for k, role in enumerate(("learner", "actor", "router")):
+            wait_for(lambda: applied() > 100 * (k + 1) and (out / checkpoint.CHECKPOINT_NAME).is_file(), 240,
+                     message=f"training under way before killing the {role}")
+            pid = sorted(processes.children_by_role(train.pid)[role])[0]
+            os.kill(pid, signal.SIGKILL)
+            wait_for(lambda: role in (tmp_path / "train.log").read_text().split("exited unexpectedly")[-2]
+                     if (tmp_path / "train.log").read_text().count("exited unexpectedly") > k else False, 60,
+                     message=f"train restarting the {role}")
+        assert train.wait(400) == 0, (tmp_path / "train.log").read_text()[-3000:]
+    finally:
+        if train.poll() is None:
+            train.kill()
+    log = (tmp_path / "train.log").read_text()
+    assert "learner exited unexpectedly (code -9); restarted from its checkpoint (1 of 3" in log, log
+    assert "actor-0 exited unexpectedly (code -9); restarted for the rest of its share" in log, log
+    assert "router exited unexpectedly (code -9); restarted as it was" in log, log
+    _, meta = checkpoint.load(out / checkpoint.CHECKPOINT_NAME)
+    assert "train: done" in log and meta["counters"]["gaps"] == 0
+    print(f"\ntrain healed: learner, actor and router each killed once and restarted; "
+          f"{meta['counters']['transitions_applied']} transitions applied, 0 gaps")
+
+
+def test_the_outbox_keeps_rows_until_a_checkpoint_and_sends_states_a_new_learner_lacks_as_acchs():
+    from services.sim_actor.outbox import Outbox
+    stream = [decode(p) for p in recorded_stream(3)]
+    acchs = np.random.default_rng(0).dirichlet(np.ones(2100), 40).astype(np.float32)
+    box = Outbox(max_bytes=10**9)
+    for batch in stream:      # as sent to learner "A", whose checkpoint held 5 states
+        batch = batch.model_copy(update={"state": np.arange(len(batch), dtype=np.int32) % 20,
+                                         "next_state": (np.arange(len(batch), dtype=np.int32) + 1) % 20})
+        box.add(batch, acchs, 5, "A", 1000)
+    assert box.oldest == 0 and len(box.pending(0)) == 3 and len(box.pending(stream[1].first_seq)) == 2
+    same = Outbox.for_learner(box.kept[1], "A")[0]
+    assert same is box.kept[1].batch                      # to the same learner: as sent
+    other = Outbox.for_learner(box.kept[1], "B")          # to a restarted one: ids >= 5 as their ACCHs
+    rows = np.concatenate([b.state for b in other] + [b.next_state for b in other])
+    assert rows.max() < 5 and sum(len(b) for b in other) == len(box.kept[1].batch)
+    for part in other:
+        for ref, original in zip(part.state.tolist(), np.arange(len(part)) % 20):
+            if original >= 5:
+                assert np.array_equal(part.new_acchs[-ref - 1], acchs[original])
+            else:
+                assert ref == original
+    box.ack(stream[1].first_seq + 1)                      # a checkpoint holding the first batch only
+    assert box.oldest == stream[1].first_seq and box.bytes < 3000 + 3 * 20 * 8400
+    box.ack(10**6)
+    assert box.oldest is None and box.bytes == 0 and not box.full
+
+
+@pytest.mark.timeout(300)
+def test_a_full_outbox_pauses_the_actor_until_a_checkpoint_makes_room(tmp_path, endpoint, observe):
+    """An outbox of 0.1 MB fills in a second; the actor says so, pauses (counted in its
+    summaries), goes on after each learner checkpoint, and every row it sent is applied."""
+    run = "t-outbox"
+    flags = ["-e", endpoint, "--run-id", run]
+    with router(endpoint, tmp_path), service("learner", "--out", tmp_path / "l", "--checkpoint-every", "2", *flags):
+        obs = observe(endpoint, run)
+        summaries = []
+        sub = obs.session.declare_subscriber(keys.all_episodes(run), lambda s: summaries.append(
+            decode(s.payload.to_bytes())))
+        try:
+            with service("actor", "--actor-id", "a", "--episodes", "2", "--outbox-mb", "0.1", *flags,
+                         log_path=tmp_path / "actor.log") as actor:
+                assert actor.wait(240) == 0
+            wait_for(lambda: obs.learner and obs.applied("a") >= summaries[-1].transitions_sent, 30,
+                     message="every row applied")
+        finally:
+            sub.undeclare()
+    log = (tmp_path / "actor.log").read_text()
+    assert "outbox full" in log and summaries[-1].outbox_waits >= 1, log
+    assert obs.learner.gaps == 0 and obs.applied("a") == summaries[-1].transitions_sent
+    print(f"\nfull outbox: the actor paused {summaries[-1].outbox_waits} times, every one of its "
+          f"{summaries[-1].transitions_sent} rows applied")
