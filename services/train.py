@@ -95,7 +95,8 @@ def _wait_listening(endpoint: str, process: subprocess.Popen, timeout: float = 1
         raise UsageError(f"the router exited at start-up (code {process.returncode}); see its log")
 
 
-MAX_RESTARTS = 3     # per service: train restarts one that dies unexpectedly at most this often
+MAX_RESTARTS, RESTART_WINDOW_S = 3, 300.0   # a service dying more often than 3 times in 5 minutes is not
+                                            # restarted again (systemd's StartLimitBurst / IntervalSec)
 
 
 class Services:
@@ -106,7 +107,8 @@ class Services:
         self.logs.mkdir(parents=True, exist_ok=True)
         self.procs: dict[str, subprocess.Popen] = {}
         self.argv: dict[str, list[str]] = {}
-        self.restarts: dict[str, int] = {}
+        self.restarts: dict[str, list[float]] = {}   # when each was restarted
+        self.given_up: set[str] = set()
 
     def start(self, name: str, argv: list[str]) -> subprocess.Popen:
         proc = processes.start(argv, self.logs / f"{name}.log", append=name in self.procs)
@@ -114,22 +116,26 @@ class Services:
         return proc
 
     def failed(self, name: str) -> bool:
-        """Did ``name`` exit unexpectedly (not 0, not from a SIGTERM)?"""
+        """Did ``name`` exit unexpectedly (not 0, not from a SIGTERM), and not given up on?"""
         code = self.procs[name].poll()
-        return code is not None and code not in (0, -signal.SIGTERM)
+        return code is not None and code not in (0, -signal.SIGTERM) and name not in self.given_up
 
     def restart(self, name: str, argv: list[str], why: str) -> bool:
-        """Start ``name`` again with ``argv``, at most ``MAX_RESTARTS`` times; says so in one
-        sentence. False when its restarts are spent."""
-        done = self.restarts.get(name, 0)
+        """Start ``name`` again with ``argv``, unless it was restarted ``MAX_RESTARTS`` times in
+        the last ``RESTART_WINDOW_S`` (then it is given up on); says so in one sentence."""
+        now = time.time()
+        recent = [t for t in self.restarts.get(name, []) if now - t < RESTART_WINDOW_S]
         code = self.procs[name].returncode
-        if done >= MAX_RESTARTS:
-            print(f"\ntrain: {name} exited unexpectedly (code {code}) and has been restarted {MAX_RESTARTS} "
-                  "times already; not again", flush=True)
+        if len(recent) >= MAX_RESTARTS:
+            self.given_up.add(name)
+            print(f"\ntrain: {name} exited unexpectedly (code {code}), its {MAX_RESTARTS + 1}th time in "
+                  f"{RESTART_WINDOW_S / 60:g} minutes; not restarted again (see {self.logs / (name + '.log')})",
+                  flush=True)
             return False
-        self.restarts[name] = done + 1
-        print(f"\ntrain: {name} exited unexpectedly (code {code}); restarted {why} "
-              f"({done + 1} of {MAX_RESTARTS}; see {self.logs / (name + '.log')})", flush=True)
+        self.restarts[name] = [*recent, now]
+        print(f"\ntrain: {name} exited unexpectedly (code {code}); restarted {why} ({len(recent) + 1} of at "
+              f"most {MAX_RESTARTS} in {RESTART_WINDOW_S / 60:g} minutes; see {self.logs / (name + '.log')})",
+              flush=True)
         self.start(name, argv)
         return True
 
@@ -454,9 +460,12 @@ def _supervise(args, session_flags, run_id, services: Services, actor_names, pro
                                            f"{': ' + said if said else ''}; see {services.logs / 'learner.log'}")
                     latest["learner"] = None
                 for name in ("router", "monitor"):
-                    if services.failed(name) and services.restart(name, services.argv[name], "as it was"):
-                        if name == "router":
-                            _wait_listening(session_flags[1], services.procs["router"])
+                    if services.failed(name):
+                        if services.restart(name, services.argv[name], "as it was"):
+                            if name == "router":
+                                _wait_listening(session_flags[1], services.procs["router"])
+                        elif name == "router":
+                            raise ServiceError(f"the router keeps dying; see {services.logs / 'router.log'}")
                 for name in actor_names:
                     if services.failed(name):
                         argv = _rest_of(services.argv[name], episodes.get(name.split("-", 1)[1], 0),
