@@ -299,22 +299,27 @@ def test_a_learner_killed_three_times_loses_no_transition(tmp_path, endpoint):
     with router(endpoint, tmp_path):
         session = zenoh_client(endpoint)
         sub = session.declare_subscriber(keys.all_transitions(run), on_batch)
+        statuses = []
+        s2 = session.declare_subscriber(keys.learner_status(run), lambda smp: statuses.append(
+            decode(smp.payload.to_bytes(), LearnerStatus)))
         learner, log = start("apply:40", "learner-1")
         try:
-            with service("actor", "--actor-id", "a", "--steps", "1500", "--batch-size", "16", *flags,
+            # the actor runs until stopped, so every learner dies while it sends
+            with service("actor", "--actor-id", "a", "--batch-size", "16", *flags,
                          log_path=tmp_path / "actor.log") as actor:
-                for k, point in enumerate(("checkpoint:3", "plan:1", "")):
+                for k, point in enumerate(("checkpoint:2", "plan:1", "")):
                     wait_for(lambda: "failpoint" in log.read_text() and ckpt.is_file(), 240,
                              message=f"learner {k + 1} at its failpoint")
                     kills.append(log.read_text().split("failpoint ")[1].split(":")[0])
                     learner.kill()
                     learner.wait()
                     learner, log = start(point, f"learner-{k + 2}")
-                assert actor.wait(400) == 0
+                at_restart = max(stream, key=lambda key: key[1])[1] if stream else 0
+                wait_for(lambda: statuses and statuses[-1].transitions_applied > at_restart + 100, 240,
+                         message="the last learner caught up and going on")
+                actor.send_signal(signal.SIGTERM)
+                assert actor.wait(120) == 0
             sent = int((tmp_path / "actor.log").read_text().split(" transitions sent")[0].rsplit(" ", 1)[1])
-            statuses = []
-            s2 = session.declare_subscriber(keys.learner_status(run), lambda smp: statuses.append(
-                decode(smp.payload.to_bytes(), LearnerStatus)))
             wait_for(lambda: statuses and statuses[-1].transitions_applied >= sent, 120, message="every row applied")
             s2.undeclare()
             learner.send_signal(signal.SIGTERM)

@@ -232,7 +232,8 @@ class LearnerService:
 
     def _loop(self, inbox, subscriber, pub_q, pub_codebook, pub_status) -> None:
         period = 1.0 / self.config.broadcast_hz
-        last_broadcast = last_status = last_plan = time.time()
+        last_broadcast = last_status = time.time()
+        last_plan = 0.0       # the first change is planned on at once
         last_checkpoint = time.time()
         while not self.stop_requested:
             self._drain(inbox, timeout=0.005)
