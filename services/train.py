@@ -95,8 +95,8 @@ def _wait_listening(endpoint: str, process: subprocess.Popen, timeout: float = 1
         raise UsageError(f"the router exited at start-up (code {process.returncode}); see its log")
 
 
-MAX_RESTARTS, RESTART_WINDOW_S = 3, 300.0   # a service dying more often than 3 times in 5 minutes is not
-                                            # restarted again (systemd's StartLimitBurst / IntervalSec)
+MAX_RESTARTS, RESTART_WINDOW_S = 5, 60.0    # a service dying a 6th time within a minute (a crash loop) is
+                                            # not restarted again (systemd's StartLimitBurst / IntervalSec)
 
 
 class Services:
@@ -128,14 +128,12 @@ class Services:
         code = self.procs[name].returncode
         if len(recent) >= MAX_RESTARTS:
             self.given_up.add(name)
-            print(f"\ntrain: {name} exited unexpectedly (code {code}), its {MAX_RESTARTS + 1}th time in "
-                  f"{RESTART_WINDOW_S / 60:g} minutes; not restarted again (see {self.logs / (name + '.log')})",
-                  flush=True)
+            print(f"\ntrain: {name} exited unexpectedly (code {code}), its {MAX_RESTARTS + 1}th time within "
+                  f"{RESTART_WINDOW_S:g} s; not restarted again (see {self.logs / (name + '.log')})", flush=True)
             return False
         self.restarts[name] = [*recent, now]
         print(f"\ntrain: {name} exited unexpectedly (code {code}); restarted {why} ({len(recent) + 1} of at "
-              f"most {MAX_RESTARTS} in {RESTART_WINDOW_S / 60:g} minutes; see {self.logs / (name + '.log')})",
-              flush=True)
+              f"most {MAX_RESTARTS} within {RESTART_WINDOW_S:g} s; see {self.logs / (name + '.log')})", flush=True)
         self.start(name, argv)
         return True
 

@@ -373,7 +373,7 @@ def test_train_heals_a_killed_learner_actor_and_router(tmp_path):
         if train.poll() is None:
             train.kill()
     log = (tmp_path / "train.log").read_text()
-    assert "learner exited unexpectedly (code -9); restarted from its checkpoint (1 of at most 3" in log, log
+    assert "learner exited unexpectedly (code -9); restarted from its checkpoint (1 of at most 5 within 60 s" in log, log
     assert "actor-0 exited unexpectedly (code -9); restarted for the rest of its share" in log, log
     assert "router exited unexpectedly (code -9); restarted as it was" in log, log
     _, meta = checkpoint.load(out / checkpoint.CHECKPOINT_NAME)
