@@ -3,8 +3,8 @@
     python bench/chaos.py [--seed 0] [--out runs/chaos] [--baseline runs/<run>/eval/eval.json]
 
 Runs ``acch-servo train --seed S`` (the README's first command) and, from 20 s in, every U(20, 60)
-s (seeded) sends SIGKILL to one of its services, the kind drawn among actor, learner, router and
-monitor; ``train`` restarts each (``services/train.py``). A viewer session counts every row each
+s (seeded) sends SIGKILL to one of its services, each of actor, learner, router and monitor once
+a round in a seeded order; ``train`` restarts each (``services/train.py``). A viewer session counts every row each
 actor incarnation published (the last sequence number seen on the wire, resends included).
 One line: kills by kind; transitions generated / applied / lost (target 0 lost: what a killed
 actor had published is counted as generated, so rows it had not yet got to a learner are lost);
@@ -116,6 +116,7 @@ def main() -> None:
     kills, recoveries, peak = [], [], {}
     next_kill = time.time() + 20.0     # and not before the run's first status
     pending = None       # (kill time, status lines then, applied then)
+    order: list = []
     while proc.poll() is None:
         time.sleep(0.5)
         roles = processes.children_by_role(proc.pid)
@@ -126,7 +127,9 @@ def main() -> None:
             recoveries.append(time.time() - pending[0])
             pending = None
         if time.time() >= next_kill and pending is None and lines > 0:      # training under way
-            kind = KINDS[int(rng.integers(len(KINDS)))]
+            if not order:        # every kind once a round, in a seeded order
+                order = list(rng.permutation(KINDS))
+            kind = str(order.pop(0))
             if roles.get(kind):
                 victim = roles[kind][int(rng.integers(len(roles[kind])))]
                 try:
