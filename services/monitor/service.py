@@ -61,7 +61,11 @@ class Monitor:
     def __init__(self, run_id: str, config: MonitorConfig = MonitorConfig()):
         self.run_id, self.window = run_id, config.window
         self.min_episodes, self.dq_bound = config.min_episodes, config.dq_bound
-        self.episodes: list[EpisodeSummary] = []
+        # the latest episodes (what the windows and the convergence rule read), and counts of all:
+        # a long run's monitor stays the same size
+        self.episodes: deque = deque(maxlen=max(self.window, self.CONVERGENCE_WINDOWS * self.CONVERGENCE_WINDOW))
+        self.n_episodes = 0
+        self.actor_episodes: dict[str, int] = defaultdict(int)
         self.alive: set[str] = set()
         self.learner: LearnerStatus | None = None
         self.table = QTableReplica()
@@ -81,6 +85,8 @@ class Monitor:
             return None
         self.last_episode_at[summary.actor_id] = summary.wall_time
         self.episodes.append(summary)
+        self.n_episodes += 1
+        self.actor_episodes[summary.actor_id] += 1
         self.per_actor_steps[summary.actor_id].append((time.time(), summary.steps, summary.received_bytes))
         self.dropped[summary.actor_id] = sum(summary.dropped.values())
         return summary
@@ -123,13 +129,14 @@ class Monitor:
 
     def converged(self) -> bool:
         n, w, k = len(self.episodes), self.CONVERGENCE_WINDOW, self.CONVERGENCE_WINDOWS
-        if n < max(self.min_episodes, k * w):
+        if self.n_episodes < max(self.min_episodes, k * w):
             return False
+        episodes = list(self.episodes)
         now = time.time()
         recent = [dq for t, dq in self.dq_history if now - t <= self.DQ_SECONDS]
         if not recent or max(recent) >= self.dq_bound:
             return False
-        windows = [self.episodes[n - (i + 1) * w:n - i * w] for i in range(k)]
+        windows = [episodes[n - (i + 1) * w:n - i * w] for i in range(k)]
         rates = [np.mean([e.outcome == "goal" for e in win]) for win in windows]
         errors = [np.mean([e.roll_error_deg for e in win]) for win in windows]
         return (max(abs(r - np.mean(rates)) for r in rates) <= 0.05
@@ -139,7 +146,7 @@ class Monitor:
         now = time.time()
         while self.dq_history and now - self.dq_history[0][0] > 2 * self.DQ_SECONDS:
             self.dq_history.popleft()
-        recent = self.episodes[-self.window:]
+        recent = list(self.episodes)[-self.window:]
         learner_version = self.learner.version if self.learner else self.table.version
         per_actor = {}
         total_steps_per_s = 0.0
@@ -154,10 +161,10 @@ class Monitor:
             per_actor[actor] = {"env_steps_per_s": steps_per_s, "episodes_per_s": eps_per_s,
                                 "received_bytes_per_s": bytes_per_s,
                                 "dropped_broadcasts": float(self.dropped.get(actor, 0)),
-                                "episodes": float(sum(1 for e in self.episodes if e.actor_id == actor))}
+                                "episodes": float(self.actor_episodes.get(actor, 0))}
             total_steps_per_s += steps_per_s
         return MonitorStatus(
-            run_id=self.run_id, episodes=len(self.episodes),
+            run_id=self.run_id, episodes=self.n_episodes,
             success_rate=float(np.mean([e.outcome == "goal" for e in recent])) if recent else None,
             mean_roll_error_deg=float(np.mean([e.roll_error_deg for e in recent])) if recent else None,
             window=self.window, n_states=self.learner.n_states if self.learner else 0,
@@ -241,8 +248,8 @@ def run(args: argparse.Namespace) -> int:
         from .plots import learning_curve
         figure = learning_curve(args.out, args.window)
         if figure is not None:
-            events.image("figures/learning_curve", figure, len(monitor.episodes))
+            events.image("figures/learning_curve", figure, monitor.n_episodes)
             print(f"monitor: wrote {figure}", flush=True)
         events.close()
-    print(f"monitor: stopped after {len(monitor.episodes)} episodes", flush=True)
+    print(f"monitor: stopped after {monitor.n_episodes} episodes", flush=True)
     return 0
