@@ -72,6 +72,7 @@ class Actor:
         self.outbox: Outbox | None = None   # set by run(): what it sent, until a learner checkpoint holds it
         self._learner_seen = None           # (learner incarnation, expected row, since when) of the last status
         self._floors: dict[str, int] = {}   # learner incarnation -> states of its latest checkpoint
+        self._batch_lineage = ""            # the learner whose state ids the batch being filled holds
         Codebook.compile_search(self.replica.codebook.n_bins)   # now, not in the first step
 
     # -- the loop -------------------------------------------------------------------------
@@ -93,9 +94,15 @@ class Actor:
             self.publish(encode(batch))
             return
         batch.oldest_kept = batch.first_seq if outbox.oldest is None else outbox.oldest
-        lineage = self.replica.learner_incarnation or ""     # whose state ids the batch holds
+        lineage = self._batch_lineage          # whose state ids the batch holds (its first row's learner)
+        current = self.replica.learner_incarnation or ""
         payload = encode(batch)
-        kept = outbox.add(batch, self.replica.codebook.acchs, self._floors.get(lineage, 0), lineage, len(payload))
+        # the replica moved to another learner while the batch filled: its ids are of the one before,
+        # whose codebook is gone; every state goes by the view it was read from
+        same = lineage == current
+        kept = outbox.add(batch, self.replica.codebook.acchs if same else None,
+                          self._floors.get(lineage, 0) if same else 0, lineage, len(payload),
+                          self.batches.taken_id_acchs)
         learner = self._learner_seen[0] if self._learner_seen is not None else lineage
         if learner == lineage:
             self.publish(payload)
@@ -192,6 +199,8 @@ class Actor:
             action = self.choose(state if state >= 0 else nearest, epsilon, in_place, rise)
             in_place = in_place.after(action)
             version = replica.version
+            if not batches.rows:
+                self._batch_lineage = replica.learner_incarnation or ""
             next_obs, reward, terminated, truncated, info = env.step(action)
             next_state, next_nearest = replica.state_id(next_obs)
             looked_up_at = replica.codebook.size

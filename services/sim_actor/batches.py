@@ -24,11 +24,14 @@ class BatchBuilder:
         self.new_acchs: list[np.ndarray] = []
         self.final_views: list[np.ndarray] = []   # one per terminated row, when given
         self._new_ref: dict[int, int] = {}
+        self.id_acchs: dict[int, np.ndarray] = {}   # the views the batch's states by id were read from
+        self.taken_id_acchs: dict[int, np.ndarray] = {}   # ... of the batch take() returned last
         self.first_time = 0.0
 
     def ref(self, state_id: int, acch: np.ndarray) -> int:
         """A state as the batch refers to it: its id, or -(k + 1) for row k of new_acchs."""
         if state_id >= 0:
+            self.id_acchs.setdefault(state_id, acch)
             return state_id
         key = id(acch)
         if key not in self._new_ref:
@@ -71,5 +74,6 @@ class BatchBuilder:
             new_acchs=np.array(self.new_acchs, np.float32).reshape(len(self.new_acchs), n_bins),
             final_views=np.array(views, np.float32).reshape(len(views), views[0].shape[0] if views else 0))
         self.next_seq += len(self.rows)
+        self.taken_id_acchs, self.id_acchs = self.id_acchs, {}
         self.rows, self.new_acchs, self.final_views, self._new_ref = [], [], [], {}
         return batch

@@ -62,12 +62,20 @@ class Outbox:
     def oldest(self) -> int | None:
         return self.kept[0].batch.first_seq if self.kept else None
 
-    def add(self, batch: TransitionBatch, codebook_acchs: np.ndarray, floor: int, learner: str,
-            payload_bytes: int) -> Kept:
-        """Keep a batch whose state ids are ``learner``'s (its codebook: ``codebook_acchs``)."""
+    def add(self, batch: TransitionBatch, codebook_acchs: np.ndarray | None, floor: int, learner: str,
+            payload_bytes: int, views: dict[int, np.ndarray] | None = None) -> Kept:
+        """Keep a batch whose state ids are ``learner``'s: each state at or above ``floor`` as
+        that learner's codebook row (``codebook_acchs``; None when the replica moved to another
+        learner while the batch filled), else as the view it was read from (``views``)."""
         refs = np.concatenate([batch.state, batch.next_state])
-        ids = np.unique(refs[(refs >= floor) & (refs < len(codebook_acchs))])
-        rows = {int(i): codebook_acchs[i].copy() for i in ids.tolist()}
+        ids = np.unique(refs[refs >= floor]).tolist()
+        views = views or {}
+        rows = {}
+        for i in ids:
+            if codebook_acchs is not None and i < len(codebook_acchs):
+                rows[i] = codebook_acchs[i].copy()
+            elif i in views:
+                rows[i] = np.asarray(views[i], np.float32).copy()
         kept = Kept(batch, rows, floor, learner, payload_bytes + sum(r.nbytes for r in rows.values()))
         self.kept.append(kept)
         self.bytes += kept.nbytes
@@ -112,7 +120,7 @@ def _rows(batch: TransitionBatch, lo: int, hi: int) -> TransitionBatch:
 
 def _self_contained(batch: TransitionBatch, rows: dict[int, np.ndarray], floor: int) -> list[TransitionBatch]:
     refs = np.concatenate([batch.state, batch.next_state])
-    converted = sorted({int(r) for r in refs.tolist() if r >= floor})
+    converted = sorted({int(r) for r in refs.tolist() if r >= floor and int(r) in rows})
     if batch.new_acchs.shape[0] + len(converted) > MAX_NEW_ACCHS and len(batch) > 1:
         half = len(batch) // 2
         return _self_contained(_rows(batch, 0, half), rows, floor) + _self_contained(_rows(batch, half, len(batch)),
