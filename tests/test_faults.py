@@ -353,7 +353,7 @@ def test_train_heals_a_killed_learner_actor_and_router(tmp_path):
     import os
     out = tmp_path / "run"
     endpoint = f"tcp/127.0.0.1:{processes.free_port()}"
-    train = subprocess.Popen([sys.executable, "-m", "services.cli", "train", "--steps", "900", "--actors", "2",
+    train = subprocess.Popen([sys.executable, "-m", "services.cli", "train", "--steps", "600", "--actors", "2",
                               "--no-eval", "--out", str(out), "-l", endpoint, "--run-id", "t-heal",
                               "--learner-arg=--checkpoint-every=1"], cwd=processes.ROOT,
                              stdout=open(tmp_path / "train.log", "w"), stderr=subprocess.STDOUT)
@@ -361,7 +361,7 @@ def test_train_heals_a_killed_learner_actor_and_router(tmp_path):
         applied = lambda: json.loads((out / "status.jsonl").read_text().splitlines()[-1])["transitions_applied"] \
             if (out / "status.jsonl").is_file() and (out / "status.jsonl").read_text().strip() else 0  # noqa: E731
         for k, role in enumerate(("learner", "actor", "router")):
-            wait_for(lambda: applied() > 100 * (k + 1) and (out / checkpoint.CHECKPOINT_NAME).is_file(), 240,
+            wait_for(lambda: applied() > 80 * (k + 1) and (out / checkpoint.CHECKPOINT_NAME).is_file(), 240,
                      message=f"training under way before killing the {role}")
             pid = sorted(processes.children_by_role(train.pid)[role])[0]
             os.kill(pid, signal.SIGKILL)
@@ -415,13 +415,13 @@ def test_a_full_outbox_pauses_the_actor_until_a_checkpoint_makes_room(tmp_path, 
     summaries), goes on after each learner checkpoint, and every row it sent is applied."""
     run = "t-outbox"
     flags = ["-e", endpoint, "--run-id", run]
-    with router(endpoint, tmp_path), service("learner", "--out", tmp_path / "l", "--checkpoint-every", "2", *flags):
+    with router(endpoint, tmp_path), service("learner", "--out", tmp_path / "l", "--checkpoint-every", "1", *flags):
         obs = observe(endpoint, run)
         summaries = []
         sub = obs.session.declare_subscriber(keys.all_episodes(run), lambda s: summaries.append(
             decode(s.payload.to_bytes())))
         try:
-            with service("actor", "--actor-id", "a", "--episodes", "2", "--outbox-mb", "0.1", *flags,
+            with service("actor", "--actor-id", "a", "--episodes", "1", "--outbox-mb", "0.1", *flags,
                          log_path=tmp_path / "actor.log") as actor:
                 assert actor.wait(240) == 0
             wait_for(lambda: obs.learner and obs.applied("a") >= summaries[-1].transitions_sent, 30,

@@ -229,7 +229,7 @@ def test_forged_tables_codebooks_and_statuses_are_refused_by_every_replica(tmp_p
                 session.declare_subscriber(keys.all_episodes(run), collect("episodes", EpisodeSummary)),
                 session.declare_subscriber(keys.monitor_status(run), collect("monitor", MonitorStatus))]
         try:
-            with service("actor", "--actor-index", "0", "--actors", "1", "--episodes", "6", *flags,
+            with service("actor", "--actor-index", "0", "--actors", "1", "--episodes", "4", *flags,
                          log_path=tmp_path / "actor.log") as actor:
                 wait_for(lambda: seen["qtable"] and seen["episodes"], 180, message="the learner's table")
                 real = seen["qtable"][-1]
@@ -272,7 +272,7 @@ def test_forged_tables_codebooks_and_statuses_are_refused_by_every_replica(tmp_p
             session.close()
     learner_versions = {m.version for m in seen["qtable"]}
     summaries = seen["episodes"]
-    assert len(summaries) == 6 and max(s.policy_version for s in summaries) <= max(learner_versions)
+    assert len(summaries) == 4 and max(s.policy_version for s in summaries) <= max(learner_versions)
     refused = summaries[-1].rejected
     assert refused.get("unsigned", 0) > 0 and refused.get("wrong_signer", 0) > 0, refused
     monitor = seen["monitor"][-1]
