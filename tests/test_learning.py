@@ -65,8 +65,8 @@ class SignFlipped(TabularLearner):
 @pytest.mark.timeout(600)
 def test_a_broken_rule_fails():
     """The bounds above are ones a broken rule misses (so the regression test can fail), even
-    on the easier task of the ideal camera (half the time of the random one) and half the steps."""
-    errors = held_out_errors(*train(seed=0, learner=SignFlipped(LearnerSettings(seed=0)), steps=STEPS // 2,
+    on the easier task of the ideal camera (half the time of the random one) and a quarter of the steps."""
+    errors = held_out_errors(*train(seed=0, learner=SignFlipped(LearnerSettings(seed=0)), steps=STEPS // 4,
                                     camera_randomize=None))
     print(f"\nlearning: the reward's sign flipped in the update: mean {np.mean(errors):.2f} "
           f"max {np.max(errors):.2f} deg")
