@@ -37,16 +37,6 @@ from services.learner import checkpoint  # noqa: E402
 KINDS = ("actor", "learner", "router", "monitor")
 
 
-def rss_mb(pid: int) -> float:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return 0.0
-
-
 def status_applied(run: Path) -> tuple[int, int]:
     """(status lines, transitions applied in the last) of the run's status.jsonl."""
     try:
@@ -121,7 +111,7 @@ def main() -> None:
         time.sleep(0.5)
         roles = processes.children_by_role(proc.pid)
         for role, pids in roles.items():
-            peak[role] = max(peak.get(role, 0.0), max(rss_mb(p) for p in pids))
+            peak[role] = max(peak.get(role, 0.0), max((processes.rss_mb(p) or 0.0) for p in pids))
         lines, applied = status_applied(run)
         if pending is not None and lines > pending[1] and applied > pending[2]:
             recoveries.append(time.time() - pending[0])

@@ -26,16 +26,6 @@ from services import processes  # noqa: E402
 SERVICES = ("router", "learner", "monitor", "actor")
 
 
-def rss_mb(pid: int) -> float | None:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        return None
-    return None
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=60.0)
@@ -58,7 +48,7 @@ def main() -> None:
         roles = processes.children_by_role(train.pid)
         sample = {"t": time.time() - started}
         for role, pids in roles.items():
-            values = [v for v in (rss_mb(p) for p in pids) if v is not None]
+            values = [v for v in (processes.rss_mb(p) for p in pids) if v is not None]
             if values:
                 sample[role] = max(values)
         logs = {name: (run / name).stat().st_size if (run / name).exists() else 0

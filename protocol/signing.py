@@ -73,8 +73,7 @@ def _gmac(secret: bytes):
 
 def macs_transitions(key: str) -> bool:
     """Batches on ``key`` are authenticated with their actor's MAC (see the module docstring)."""
-    parts = str(key).split("/")
-    return len(parts) == 4 and parts[0] == keys.ROOT and parts[2] == "transitions"
+    return keys.parse_transitions(key) is not None
 
 
 _RULES: dict[str, tuple[str | None, bool]] = {}
@@ -212,12 +211,14 @@ class Verifier:
                                                          serialization.PublicFormat.Raw).hex()
 
     @classmethod
-    def load(cls, path: Path) -> "Verifier":
+    def load(cls, path: Path, macs: Path | None = None) -> "Verifier":
+        """From a trust file (and, for the learner, the actors' MAC key file)."""
         path = Path(path)
         table = _read_json(path, "the trust file").get("keys")
         if not isinstance(table, dict) or "learner" not in table:
             raise ValueError(f"the trust file {path} has no \"keys\" with the learner's public key")
-        return cls({str(name): _raw(value, f"the public key of {name}", path) for name, value in table.items()})
+        return cls({str(name): _raw(value, f"the public key of {name}", path) for name, value in table.items()},
+                   cls.load_macs(macs) if macs is not None else None)
 
     @staticmethod
     def save(path: Path, signers: list[Signer]) -> None:

@@ -117,3 +117,14 @@ def children_by_role(parent: int) -> dict[str, list[int]]:
         if ppid == parent and b"services.cli" in argv[:-1]:
             found.setdefault(argv[argv.index(b"services.cli") + 1].decode(), []).append(int(proc.name))
     return found
+
+
+def rss_mb(pid: int) -> float | None:
+    """A process's resident memory (VmRSS) in MB, or None when it is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        return None
+    return None

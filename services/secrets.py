@@ -177,10 +177,8 @@ class Identity:
             signer = Signer.load(path)
             if signer.name != name:
                 raise ValueError(f"{path} is the key of {signer.name}, not of {name}")
-        verifier = Verifier.load(folder / TRUST)
-        if name == "learner":           # the one receiver of the actors' batches
-            verifier = Verifier({n: bytes.fromhex(verifier.public_hex(n)) for n in verifier.names},
-                                Verifier.load_macs(folder / MACS))
+        # the learner, the one receiver of the actors' batches, checks their MACs too
+        verifier = Verifier.load(folder / TRUST, folder / MACS if name == "learner" else None)
         if signer is not None and verifier.public_hex(name) != signer.public_hex:
             raise ValueError(f"{path} does not match {folder / TRUST}: the two are of different runs' secrets")
         return cls(signer, verifier, credentials(folder, user), signs)
