@@ -94,15 +94,9 @@ class Actor:
             self.publish(encode(batch))
             return
         batch.oldest_kept = batch.first_seq if outbox.oldest is None else outbox.oldest
-        lineage = self._batch_lineage          # whose state ids the batch holds (its first row's learner)
-        current = self.replica.learner_incarnation or ""
+        lineage = self._batch_lineage          # whose state ids the batch holds (a batch holds one learner's)
         payload = encode(batch)
-        # the replica moved to another learner while the batch filled: its ids are of the one before,
-        # whose codebook is gone; every state goes by the view it was read from
-        same = lineage == current
-        kept = outbox.add(batch, self.replica.codebook.acchs if same else None,
-                          self._floors.get(lineage, 0) if same else 0, lineage, len(payload),
-                          self.batches.taken_id_acchs)
+        kept = outbox.add(batch, self.batches.taken_stored, self._floors.get(lineage, 0), lineage, len(payload))
         learner = self._learner_seen[0] if self._learner_seen is not None else lineage
         if learner == lineage:
             self.publish(payload)
@@ -187,25 +181,34 @@ class Actor:
         obs, info = env.reset(seed=int(self.rng.integers(2**31)), options={"object_roll_deg": object_roll})
         state, nearest = replica.state_id(obs)
         looked_up_at = replica.codebook.size   # the codebook size that lookup searched
+        looked_up_in = replica.learner_incarnation   # ... and whose codebook it was
         total, t0, steps = 0.0, time.perf_counter(), 0
         terminated = truncated = False
         in_place = InPlace()
         while not (terminated or truncated) and not self.stop_requested and \
                 (step_limit is None or steps < step_limit):
             poll()
-            if state < 0 and replica.codebook.size > looked_up_at:
+            if replica.learner_incarnation != looked_up_in:
+                # the replica took a restarted learner's codebook: its ids may name other states, so
+                # the batch so far goes as it is, and the state is looked up again
+                self.flush()
+                state, nearest = replica.state_id(obs)
+                looked_up_in = replica.learner_incarnation
+            elif state < 0 and replica.codebook.size > looked_up_at:
                 state, nearest = replica.state_id(obs)    # the learner added states meanwhile
             rise = must_rise(steps, env.max_steps, info["commanded_elevation_deg"])
             action = self.choose(state if state >= 0 else nearest, epsilon, in_place, rise)
             in_place = in_place.after(action)
             version = replica.version
             if not batches.rows:
-                self._batch_lineage = replica.learner_incarnation or ""
+                self._batch_lineage = looked_up_in or ""
             next_obs, reward, terminated, truncated, info = env.step(action)
             next_state, next_nearest = replica.state_id(next_obs)
             looked_up_at = replica.codebook.size
-            batches.add(episode_id, steps, batches.ref(state, obs), action, reward,
-                        batches.ref(next_state, next_obs), terminated, truncated, version,
+            stored = replica.codebook.acchs
+            batches.add(episode_id, steps, batches.ref(state, stored[state] if state >= 0 else obs), action, reward,
+                        batches.ref(next_state, stored[next_state] if next_state >= 0 else next_obs),
+                        terminated, truncated, version,
                         getattr(env, "final_view", None) if terminated else None)
             obs, state, nearest = next_obs, next_state, next_nearest
             total += reward

@@ -24,14 +24,18 @@ class BatchBuilder:
         self.new_acchs: list[np.ndarray] = []
         self.final_views: list[np.ndarray] = []   # one per terminated row, when given
         self._new_ref: dict[int, int] = {}
-        self.id_acchs: dict[int, np.ndarray] = {}   # the views the batch's states by id were read from
-        self.taken_id_acchs: dict[int, np.ndarray] = {}   # ... of the batch take() returned last
+        self.stored: dict[int, np.ndarray] = {}   # the codebook rows of the batch's states by id
+        self.taken_stored: dict[int, np.ndarray] = {}   # ... of the batch take() returned last
         self.first_time = 0.0
 
     def ref(self, state_id: int, acch: np.ndarray) -> int:
-        """A state as the batch refers to it: its id, or -(k + 1) for row k of new_acchs."""
+        """A state as the batch refers to it: its id, or -(k + 1) for row k of new_acchs.
+
+        ``acch``: for a new state (``state_id`` < 0) the view; for a stored one its codebook row,
+        exactly, kept (``stored``) so that a restarted learner, which may hold other states under
+        that id, can be sent the state itself (outbox.py) and match it to the same state."""
         if state_id >= 0:
-            self.id_acchs.setdefault(state_id, acch)
+            self.stored.setdefault(state_id, np.array(acch, np.float32))
             return state_id
         key = id(acch)
         if key not in self._new_ref:
@@ -74,6 +78,6 @@ class BatchBuilder:
             new_acchs=np.array(self.new_acchs, np.float32).reshape(len(self.new_acchs), n_bins),
             final_views=np.array(views, np.float32).reshape(len(views), views[0].shape[0] if views else 0))
         self.next_seq += len(self.rows)
-        self.taken_id_acchs, self.id_acchs = self.id_acchs, {}
+        self.taken_stored, self.stored = self.stored, {}
         self.rows, self.new_acchs, self.final_views, self._new_ref = [], [], [], {}
         return batch

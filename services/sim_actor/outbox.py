@@ -62,20 +62,11 @@ class Outbox:
     def oldest(self) -> int | None:
         return self.kept[0].batch.first_seq if self.kept else None
 
-    def add(self, batch: TransitionBatch, codebook_acchs: np.ndarray | None, floor: int, learner: str,
-            payload_bytes: int, views: dict[int, np.ndarray] | None = None) -> Kept:
-        """Keep a batch whose state ids are ``learner``'s: each state at or above ``floor`` as
-        that learner's codebook row (``codebook_acchs``; None when the replica moved to another
-        learner while the batch filled), else as the view it was read from (``views``)."""
+    def add(self, batch: TransitionBatch, stored, floor: int, learner: str, payload_bytes: int) -> Kept:
+        """Keep a batch whose state ids are ``learner``'s, with the codebook row (``stored[id]``)
+        of each state at or above ``floor`` that it refers to."""
         refs = np.concatenate([batch.state, batch.next_state])
-        ids = np.unique(refs[refs >= floor]).tolist()
-        views = views or {}
-        rows = {}
-        for i in ids:
-            if codebook_acchs is not None and i < len(codebook_acchs):
-                rows[i] = codebook_acchs[i].copy()
-            elif i in views:
-                rows[i] = np.asarray(views[i], np.float32).copy()
+        rows = {i: np.asarray(stored[i], np.float32) for i in np.unique(refs[refs >= floor]).tolist()}
         kept = Kept(batch, rows, floor, learner, payload_bytes + sum(r.nbytes for r in rows.values()))
         self.kept.append(kept)
         self.bytes += kept.nbytes
