@@ -52,7 +52,8 @@ x-service: &service
       --actors "$$ACCH_ACTOR_KEYS" --if-missing && exec sh -c "$$0"
   stop_grace_period: 60s
   # a service that dies unexpectedly starts again (the learner with --resume: its command adds it
-  # when a checkpoint is there; actors keep what the learner has not checkpointed and send it again)
+  # when a checkpoint is there; actors keep what the learner has not checkpointed, on disk, and send
+  # it again, a restarted actor too)
   restart: on-failure:5
 
 services:
@@ -79,7 +80,7 @@ services:
         --step-cost "$$ACCH_STEP_COST" --light-randomize "$$ACCH_LIGHT_RANDOMIZE"
         --epsilon-episodes "$$ACCH_EPSILON_EPISODES" --camera-randomize "$$ACCH_CAMERA_RANDOMIZE"
         --smoothing-px "$$ACCH_SMOOTHING_PX" --tone-correction "$$ACCH_TONE_CORRECTION"
-        $${ACCH_ACTOR_EPISODES:+--episodes "$$ACCH_ACTOR_EPISODES"}
+        $${ACCH_ACTOR_EPISODES:+--episodes "$$ACCH_ACTOR_EPISODES"} --outbox-dir "/runs/$$ACCH_RUN_ID/outbox"
         -e "$$ACCH_ROUTER" --run-id "$$ACCH_RUN_ID" --secrets "/runs/$$ACCH_RUN_ID/secrets"
 
   monitor:

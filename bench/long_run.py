@@ -22,6 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from services import processes  # noqa: E402
+from services.monitor.jsonl import DEFAULT_KEEP, DEFAULT_MAX_MB, read_lines  # noqa: E402
 
 SERVICES = ("router", "learner", "monitor", "actor")
 
@@ -51,7 +52,7 @@ def main() -> None:
             values = [v for v in (processes.rss_mb(p) for p in pids) if v is not None]
             if values:
                 sample[role] = max(values)
-        logs = {name: (run / name).stat().st_size if (run / name).exists() else 0
+        logs = {name: sum(p.stat().st_size for p in run.glob(name + "*"))       # with its rotated files
                 for name in ("status.jsonl", "episodes.jsonl")}
         sample.update(logs)
         samples.append(sample)
@@ -67,9 +68,10 @@ def main() -> None:
             parts.append(f"{role} {first:.0f} -> {values[-1]:.0f} MB (peak {max(values):.0f})")
     hours = max(span / 3600, 1e-9)
     growth = ", ".join(f"{name} {samples[-1][name] / 1e6 / hours:.1f} MB/h" for name in ("status.jsonl", "episodes.jsonl"))
-    episodes = sum(1 for _ in open(run / "episodes.jsonl")) if (run / "episodes.jsonl").exists() else 0
+    episodes = len(read_lines(run / "episodes.jsonl"))
     print(f"long run ({span / 60:.0f} min, {episodes} episodes; train exit {train.returncode}): RSS after the first "
-          f"tenth -> at the end: {'; '.join(parts)}; logs grow {growth}", flush=True)
+          f"tenth -> at the end: {'; '.join(parts)}; logs grow {growth} (each rotates at {DEFAULT_MAX_MB:g} MB, "
+          f"at most {(DEFAULT_KEEP + 1) * DEFAULT_MAX_MB:g} MB kept)", flush=True)
     try:
         import matplotlib
         matplotlib.use("Agg")

@@ -316,7 +316,7 @@ def run(args: argparse.Namespace) -> int:
         for k in range(args.actors):
             argv = ["actor", "--actor-index", str(k), "--actors", str(args.actors), "--seed", str(args.seed),
                     "--step-cost", str(step_cost), "--epsilon-episodes", str(recipe.epsilon_episodes),
-                    *session_flags, *args.actor_arg]
+                    "--outbox-dir", str(out / "outbox"), *session_flags, *args.actor_arg]
             if shares[k] is not None:
                 argv += ["--episodes", str(shares[k])]
             if step_shares[k] is not None:

@@ -15,16 +15,13 @@ from protocol import keys
 from protocol.messages import CodebookUpdate, LearnerStatus, ProtocolError, TransitionBatch, decode, encode
 from services.learner import checkpoint
 from services.learner.core import LearnerSettings, TabularLearner
-
-
-def read_jsonl(path):
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+from services.monitor.jsonl import read_lines
 
 
 def test_short_train_with_two_actors(short_run):
     out = short_run
     arrays, meta = checkpoint.load(out / "checkpoint.msgpack")
-    episodes = read_jsonl(out / "episodes.jsonl")
+    episodes = read_lines(out / "episodes.jsonl")
     assert len(episodes) == 8
     by_actor = {}
     for e in episodes:
@@ -332,21 +329,39 @@ def test_monitor_tracks_actors_leaving_and_joining(tmp_path, endpoint):
             session.close()
 
 
+def test_the_monitor_logs_rotate_and_stay_bounded(tmp_path):
+    from services.monitor.jsonl import RotatingJsonl
+    log = RotatingJsonl(tmp_path / "status.jsonl", max_bytes=1000, keep=2)
+    for k in range(200):
+        log.write(json.dumps({"k": k, "pad": "x" * 80}))
+    log.close()
+    files = sorted(p.name for p in tmp_path.iterdir())
+    assert files == ["status.jsonl", "status.jsonl.1", "status.jsonl.2"]
+    assert all(p.stat().st_size <= 1000 for p in tmp_path.iterdir())
+    ks = [r["k"] for r in read_lines(tmp_path / "status.jsonl")]
+    assert ks == list(range(ks[0], 200)) and ks[0] > 150          # the newest, in order, none twice
+    again = RotatingJsonl(tmp_path / "status.jsonl", max_bytes=1000, keep=2)   # a restarted monitor appends
+    again.write(json.dumps({"k": 200}))
+    again.close()
+    assert read_lines(tmp_path / "status.jsonl")[-1] == {"k": 200}
+
+
 def test_auto_actors_share_the_rolls_among_themselves(tmp_path, endpoint):
     """Replicas started alike (compose --scale) split the rolls by their live peers."""
     run = "t-auto"
     flags = ["-e", endpoint, "--run-id", run]
     actor = ["actor", "--actor-index", "auto", "--episodes", "20", *flags]
     with router(endpoint, tmp_path), service("learner", "--out", tmp_path / "l", *flags), \
-            service("monitor", "--out", tmp_path / "m", *flags):
+            service("monitor", "--out", tmp_path / "m", "--log-mb", "0.02", *flags):   # logs rotate at 20 kB
         # the monitor's first status line comes after its subscribers: from then on no summary is missed
         wait_for(lambda: (tmp_path / "m" / "status.jsonl").is_file() and (tmp_path / "m" / "status.jsonl").stat().st_size,
                  120, message="the monitor up")
         with service(*actor, log_path=tmp_path / "a1.log") as a1, service(*actor, log_path=tmp_path / "a2.log") as a2:
             assert a1.wait(180) == 0 and a2.wait(180) == 0
-        wait_for(lambda: len(read_jsonl(tmp_path / "m" / "episodes.jsonl")) >= 40, 20, message="40 episodes")
+        wait_for(lambda: len(read_lines(tmp_path / "m" / "episodes.jsonl")) >= 40, 20, message="40 episodes")
+    assert (tmp_path / "m" / "episodes.jsonl.1").is_file()
     by_actor = {}
-    for e in read_jsonl(tmp_path / "m" / "episodes.jsonl"):
+    for e in read_lines(tmp_path / "m" / "episodes.jsonl"):      # the rotated files too, oldest first
         by_actor.setdefault(e["actor_id"], []).append(e)
     assert len(by_actor) == 2 and all(len(r) == 20 for r in by_actor.values())
     # every episode's roll is in the share its actor held then (events, not times: the summary

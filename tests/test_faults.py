@@ -14,7 +14,7 @@ import pytest
 
 from conftest import router, service, wait_for, zenoh_client
 from protocol import keys
-from protocol.messages import LearnerStatus, MonitorStatus, QTableSnapshot, TransitionBatch, decode
+from protocol.messages import LearnerStatus, MonitorStatus, QTableSnapshot, TransitionBatch, decode, encode
 from services import processes
 from services.learner import checkpoint
 from test_actor_learner import recorded_stream
@@ -273,23 +273,125 @@ def test_learner_refuses_to_overwrite_a_checkpoint(tmp_path, endpoint):
 
 
 @pytest.mark.timeout(600)
+def assert_a_replay(arrays, stream, sent):
+    """The checkpoint's Q-table and codebook are bit for bit those of one q learner that never
+    died, fed the stream (its batches as first sent) in order."""
+    from services.learner.core import LearnerSettings, TabularLearner
+    replay = TabularLearner(LearnerSettings(algo="q", seed=0))
+    for key in sorted(stream, key=lambda k: k[1]):
+        replay.apply(stream[key])
+    assert replay.counters.transitions_applied == sent
+    assert np.array_equal(arrays["codebook"], replay.codebook.acchs)
+    assert np.array_equal(arrays["q"], replay.q)
+
+
+def first_sent(stream):
+    """A subscriber callback keeping each batch as first sent (a resend converts states)."""
+    def on_batch(sample):
+        batch = decode(sample.payload.to_bytes(), TransitionBatch)
+        stream.setdefault((batch.incarnation, batch.first_seq), batch)
+    return on_batch
+
+
+@pytest.mark.timeout(600)
+def test_a_killed_actor_restarted_takes_over_its_outbox_and_loses_nothing(tmp_path, endpoint):
+    """kill -9 an actor whose rows no learner checkpoint holds yet (the learner is stuck in a
+    checkpoint write, then killed too): the actor restarted with the same id and --outbox-dir
+    takes its outbox over (same incarnation, numbering on), the resumed learner gets every row
+    the dead one had published, none is lost or applied twice, and Q is a replay of the stream."""
+    import os
+    run = "t-actor-outbox"
+    flags = ["-e", endpoint, "--run-id", run]
+    out = tmp_path / "l"
+    ckpt = out / checkpoint.CHECKPOINT_NAME
+    learner_argv = ["learner", "--out", out, "--algo", "q", "--seed", "0", "--checkpoint-every", "1", *flags]
+    actor_argv = ["actor", "--actor-id", "a", "--batch-size", "16", "--outbox-dir", tmp_path / "outbox", *flags]
+    stream, statuses = {}, []
+    with router(endpoint, tmp_path):
+        session = zenoh_client(endpoint)
+        subs = [session.declare_subscriber(keys.all_transitions(run), first_sent(stream)),
+                session.declare_subscriber(keys.learner_status(run), lambda smp: statuses.append(
+                    decode(smp.payload.to_bytes(), LearnerStatus)))]
+        log1 = tmp_path / "learner-1.log"
+        learner = processes.start(learner_argv, log1, env={**os.environ, "ACCH_FAILPOINT": "checkpoint:2"})
+        try:
+            actor = processes.start(actor_argv, tmp_path / "actor-1.log")
+            wait_for(lambda: "failpoint" in log1.read_text() and ckpt.is_file(), 240, message="learner stuck")
+            stuck_at = max((k[1] for k in stream), default=0)
+            wait_for(lambda: max(k[1] for k in stream) > stuck_at + 64, 60, message="rows the learner lacks")
+            actor.kill()
+            actor.wait()
+            learner.kill()
+            learner.wait()
+            published = max(k[1] + len(b) for k, b in stream.items())
+            learner = processes.start([*learner_argv, "--resume"], tmp_path / "learner-2.log")
+            with service(*actor_argv, log_path=tmp_path / "actor-2.log") as actor:
+                wait_for(lambda: statuses and statuses[-1].transitions_applied > published + 100, 240,
+                         message="the restarted actor's rows applied")
+                actor.send_signal(signal.SIGTERM)
+                assert actor.wait(120) == 0
+            log2 = (tmp_path / "actor-2.log").read_text()
+            sent = int(log2.split(" transitions sent")[0].rsplit(" ", 1)[1])
+            wait_for(lambda: statuses and statuses[-1].transitions_applied >= sent, 120, message="every row applied")
+            learner.send_signal(signal.SIGTERM)
+            assert learner.wait(60) == 0
+        finally:
+            processes.stop(learner)
+            for sub in subs:
+                sub.undeclare()
+            session.close()
+    assert "took over its outbox" in log2, log2
+    kept = int(log2.split(" of them not yet in a learner checkpoint")[0].rsplit(" ", 1)[1])
+    assert kept > 64, log2      # the rows published while the learner was stuck at least
+    assert len({inc for inc, _ in stream}) == 1           # one incarnation across both processes
+    arrays, meta = checkpoint.load(ckpt)
+    counters = meta["counters"]
+    assert counters["transitions_applied"] == sent and counters["gaps"] == 0 and sent > published, counters
+    assert_a_replay(arrays, stream, sent)
+    print(f"\nkill -9 an actor, then its stuck learner: the restarted actor took over its outbox; "
+          f"{published} rows published by the dead one, {sent} in all, every one applied once")
+
+
+def test_an_outbox_folder_it_cannot_take_over_is_one_sentence(tmp_path):
+    from services.sim_actor.outbox import Outbox, OutboxError
+    folder = tmp_path / "a"
+    box, taken = Outbox.open(folder, "r1", "inc-1")
+    assert taken is None
+    with pytest.raises(OutboxError, match=r"another process \(pid \d+\) keeps the outbox"):
+        Outbox.open(folder, "r1", "inc-2")
+    batch = decode(recorded_stream(1)[0]).model_copy(update={"run_id": "r1", "incarnation": "inc-1"})
+    box.add(batch, {}, 0, "L", encode(batch))
+    box.close()
+    again, taken = Outbox.open(folder, "r1", "inc-2")
+    assert taken.incarnation == "inc-1" and taken.next_seq == batch.first_seq + len(batch) and taken.rows == len(batch)
+    again.close()
+    with pytest.raises(OutboxError, match="holds run r1's transitions, not run r2's"):
+        Outbox.open(folder, "r2", "inc-3")
+    (path,) = folder.glob("*.batch")
+    path.write_bytes(path.read_bytes()[:40])
+    with pytest.raises(OutboxError, match=f"{path} is damaged .*; move it away to start without it"):
+        Outbox.open(folder, "r1", "inc-3")
+    # the actor's command says it in one sentence, before it connects to anything
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "actor", "--actor-id", "a", "--run-id", "r1",
+                           "--outbox-dir", str(tmp_path), "-e", "tcp/127.0.0.1:9"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert f"--outbox-dir: {path} is damaged" in proc.stderr, proc.stderr
+
+
+@pytest.mark.timeout(600)
 def test_a_learner_killed_three_times_loses_no_transition(tmp_path, endpoint):
     """kill -9 the learner three times in one run, each at a failpoint (services/failpoints.py):
     mid-batch, mid-checkpoint-write and in a planning round; restarted with --resume each time.
     At the end every transition the actor generated is applied once (no gaps), and the Q-table
     is bit for bit a replay of the actor's stream in one learner that never died (q)."""
     import os
-    from services.learner.core import LearnerSettings, TabularLearner
     run = "t-exactly-once"
     flags = ["-e", endpoint, "--run-id", run]
     out = tmp_path / "l"
     ckpt = out / checkpoint.CHECKPOINT_NAME
     learner_argv = ["learner", "--out", out, "--algo", "q", "--seed", "0", "--checkpoint-every", "1", *flags]
-    stream = {}     # first_seq -> the batch as first sent (a resend converts states, so keep the first)
-
-    def on_batch(sample):
-        batch = decode(sample.payload.to_bytes(), TransitionBatch)
-        stream.setdefault((batch.incarnation, batch.first_seq), batch)
+    stream = {}     # (incarnation, first_seq) -> the batch as first sent
 
     def start(failpoint, name):
         env = {**os.environ, "ACCH_FAILPOINT": failpoint}
@@ -298,7 +400,7 @@ def test_a_learner_killed_three_times_loses_no_transition(tmp_path, endpoint):
     kills = []
     with router(endpoint, tmp_path):
         session = zenoh_client(endpoint)
-        sub = session.declare_subscriber(keys.all_transitions(run), on_batch)
+        sub = session.declare_subscriber(keys.all_transitions(run), first_sent(stream))
         statuses = []
         s2 = session.declare_subscriber(keys.learner_status(run), lambda smp: statuses.append(
             decode(smp.payload.to_bytes(), LearnerStatus)))
@@ -333,11 +435,7 @@ def test_a_learner_killed_three_times_loses_no_transition(tmp_path, endpoint):
     counters = meta["counters"]
     assert counters["transitions_applied"] == sent and counters["gaps"] == 0, counters
     assert counters["applied_per_actor"] == {"a": sent}
-    replay = TabularLearner(LearnerSettings(algo="q", seed=0))
-    for key in sorted(stream, key=lambda k: k[1]):
-        replay.apply(stream[key])
-    assert replay.counters.transitions_applied == sent
-    assert np.array_equal(arrays["q"], replay.q) and np.array_equal(arrays["codebook"], replay.codebook.acchs)
+    assert_a_replay(arrays, stream, sent)
     again = (tmp_path / "actor.log").read_text().count("again from row")
     print(f"\nkill -9 the learner 3 times ({', '.join(kills)}): {sent} transitions generated, {sent} applied, "
           f"0 lost, none twice; the actor sent from its outbox again {again} times; Q bit-equal to a replay")
@@ -390,7 +488,7 @@ def test_the_outbox_keeps_rows_until_a_checkpoint_and_sends_states_a_new_learner
     for batch in stream:      # as sent to learner "A", whose checkpoint held 5 states
         batch = batch.model_copy(update={"state": np.arange(len(batch), dtype=np.int32) % 20,
                                          "next_state": (np.arange(len(batch), dtype=np.int32) + 1) % 20})
-        box.add(batch, acchs, 5, "A", 1000)
+        box.add(batch, acchs, 5, "A", b"x" * 1000)
     assert box.oldest == 0 and len(box.pending(0)) == 3 and len(box.pending(stream[1].first_seq)) == 2
     same = Outbox.for_learner(box.kept[1], "A")[0]
     assert same is box.kept[1].batch                      # to the same learner: as sent

@@ -9,7 +9,7 @@ import pytest
 
 from conftest import ROOT, router, service, wait_for, zenoh_client
 from protocol import keys
-from test_actor_learner import read_jsonl
+from services.monitor.jsonl import read_lines
 
 STOCK_SUBSCRIBER = """
 import json, sys, zenoh
@@ -91,8 +91,8 @@ def test_tensorboard_reads_the_runs_scalars_and_figures(short_run):
     """The monitor's event file and the eval's (train evaluates at the end), read back with
     TensorBoard's own loader."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-    episodes = read_jsonl(short_run / "episodes.jsonl")
-    statuses = read_jsonl(short_run / "status.jsonl")
+    episodes = read_lines(short_run / "episodes.jsonl")
+    statuses = read_lines(short_run / "status.jsonl")
     monitor = EventAccumulator(str(short_run), size_guidance={"scalars": 0, "images": 0}).Reload()
     tags = monitor.Tags()
     expected = ["train/success_rate", "train/mean_grasp_error_deg", "learner/states", "actors/env_steps_per_s",

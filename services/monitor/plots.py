@@ -2,20 +2,19 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from services.plotting import pyplot as _pyplot
 
+from .jsonl import read_lines
+
 
 def learning_curve(run_dir: Path, window: int = 50) -> Path | None:
     """Success rate and mean grasp error against episodes, and the number of states."""
     episodes_file, status_file = run_dir / "episodes.jsonl", run_dir / "status.jsonl"
-    if not episodes_file.is_file():
-        return None
-    episodes = [json.loads(line) for line in episodes_file.read_text().splitlines() if line.strip()]
+    episodes = read_lines(episodes_file)
     if not episodes:
         return None
     plt = _pyplot()
@@ -37,8 +36,8 @@ def learning_curve(run_dir: Path, window: int = 50) -> Path | None:
     ax2.set_ylim(bottom=0)
     lines = ax1.get_legend_handles_labels()[0] + ax2.get_legend_handles_labels()[0]
     ax1.legend(lines, [line.get_label() for line in lines], loc="center right", fontsize=8)
-    if status_file.is_file():
-        statuses = [json.loads(line) for line in status_file.read_text().splitlines() if line.strip()]
+    statuses = read_lines(status_file)
+    if statuses:
         ax3.plot([s["episodes"] for s in statuses], [s["n_states"] for s in statuses], color="tab:purple")
     ax3.set_ylabel("states (codebook size)")
     ax3.set_xlabel("episodes")

@@ -37,6 +37,7 @@ from services.config import add_field_flag, picked
 from services.errors import UsageError, from_validation
 from services.lifecycle import stop_on_signals
 from services.events import EventLog, monitor_scalars
+from .jsonl import DEFAULT_KEEP, DEFAULT_MAX_MB, RotatingJsonl
 from services.session import (Inbox, Item, add_session_arguments, identity, open_session, put,
                               query_payloads)
 
@@ -46,6 +47,8 @@ class MonitorConfig(BaseModel):
     window: int = Field(50, ge=1, le=100_000, description="episodes per rolling window")
     min_episodes: int = Field(1000, ge=0, description="no convergence before this many episodes")
     dq_bound: float = Field(0.01, gt=0, description="max |dQ| bound of the convergence rule")
+    log_mb: float = Field(DEFAULT_MAX_MB, gt=0, le=1e6, description="MB of each JSONL log before it rotates "
+                          f"(NAME.1 .. NAME.{DEFAULT_KEEP} kept, older ones removed; jsonl.py)")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -193,8 +196,8 @@ def run(args: argparse.Namespace) -> int:
     if args.out is not None:
         try:
             args.out.mkdir(parents=True, exist_ok=True)
-            status_file = open(args.out / "status.jsonl", "a", buffering=1)
-            episodes_file = open(args.out / "episodes.jsonl", "a", buffering=1)
+            status_file, episodes_file = (RotatingJsonl(args.out / name, int(config.log_mb * 1e6))
+                                          for name in ("status.jsonl", "episodes.jsonl"))
         except OSError as exc:
             raise UsageError(f"--out {args.out} cannot be written: {exc.strerror}") from None
         events = EventLog(args.out)       # TensorBoard: tensorboard --logdir runs
@@ -215,7 +218,7 @@ def run(args: argparse.Namespace) -> int:
         def on_episode(item: Item) -> None:
             summary = monitor.on_episode(item.payload)
             if summary is not None and episodes_file:
-                episodes_file.write(summary.model_dump_json(by_alias=True) + "\n")
+                episodes_file.write(summary.model_dump_json(by_alias=True))
 
         def catch_up() -> None:
             for payload in query_payloads(session, keys.qtable(run_id), 2.0, login.verifier, monitor.rejected):
@@ -234,7 +237,7 @@ def run(args: argparse.Namespace) -> int:
                     status = monitor.status()
                     put(publisher, status, login.signer)
                     if status_file:
-                        status_file.write(status.model_dump_json(by_alias=True) + "\n")
+                        status_file.write(status.model_dump_json(by_alias=True))
                         events.scalars(status.episodes, monitor_scalars(status))
                     last = time.time()
         finally:

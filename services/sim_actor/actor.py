@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 import zlib
 
 import numpy as np
@@ -30,7 +31,7 @@ from services.session import Inbox, identity, open_session, put, query_payloads,
 
 from services.task.actions import InPlace, greedy_action, must_rise
 from .batches import BatchBuilder
-from .outbox import RESEND_AFTER_S, Outbox
+from .outbox import RESEND_AFTER_S, Outbox, OutboxError
 from .config import ActorConfig, add_arguments, config_from_args  # noqa: F401 (the CLI's entry points)
 from .camera import CameraRandomizer, describe
 from .physics import LightRandomizer
@@ -70,6 +71,7 @@ class Actor:
         self.publish = None   # set by run(): callable(batch bytes)
         self.inbox: Inbox | None = None   # set by run(): its dropped broadcasts go into each summary
         self.outbox: Outbox | None = None   # set by run(): what it sent, until a learner checkpoint holds it
+        self.first_episode = 0              # the id of its first episode (after a predecessor's, on disk)
         self._learner_seen = None           # (learner incarnation, expected row, since when) of the last status
         self._floors: dict[str, int] = {}   # learner incarnation -> states of its latest checkpoint
         self._batch_lineage = ""            # the learner whose state ids the batch being filled holds
@@ -96,8 +98,8 @@ class Actor:
         batch.oldest_kept = batch.first_seq if outbox.oldest is None else outbox.oldest
         lineage = self._batch_lineage          # whose state ids the batch holds (a batch holds one learner's)
         payload = encode(batch)
-        kept = outbox.add(batch, self.batches.taken_stored, self._floors.get(lineage, 0), lineage, len(payload))
-        learner = self._learner_seen[0] if self._learner_seen is not None else lineage
+        kept = outbox.add(batch, self.batches.taken_stored, self._floors.get(lineage, 0), lineage, payload)
+        learner = (self._learner_seen[0] if self._learner_seen is not None else "") or lineage
         if learner == lineage:
             self.publish(payload)
         else:   # a learner restarted and this replica holds its predecessor's states yet: send them as ACCHs
@@ -239,7 +241,8 @@ class Actor:
 
         run, cfg, replica = self.run_id, self.config, self.replica
         inbox = self.inbox = Inbox(verifier=self.verifier, rejected=replica.rejected)
-        self.outbox = Outbox(int(cfg.outbox_mb * 1e6))
+        if self.outbox is None:
+            self.outbox = Outbox(int(cfg.outbox_mb * 1e6))
         reliable = dict(congestion_control=zenoh.CongestionControl.BLOCK,
                         reliability=zenoh.Reliability.RELIABLE)
         pub_transitions = session.declare_publisher(keys.transitions(run, cfg.actor_id), **reliable)
@@ -294,7 +297,7 @@ class Actor:
                     if episode_id == 1:
                         self._wait_for_learning(poll, joined)
                     left = None if cfg.steps is None else cfg.steps - self.steps_done
-                    summary = self.episode(episode_id, float(rolls[i]), poll, left)
+                    summary = self.episode(self.first_episode + episode_id, float(rolls[i]), poll, left)
                     if summary is None:
                         break
                     put(pub_episodes, summary, self.signer)
@@ -307,6 +310,20 @@ class Actor:
             inbox.close()
             for entity in (*subs, token):
                 entity.undeclare()
+
+    def take_outbox(self, folder: Path) -> None:
+        """Keep the outbox in ``folder`` (outbox.py), taking over what a predecessor with this id left
+        there: its incarnation and numbering, and what no learner checkpoint holds yet (sent again
+        as soon as a learner's status says what it lacks). Raises OutboxError."""
+        self.outbox, taken = Outbox.open(folder, self.run_id, self.batches.incarnation, int(self.config.outbox_mb * 1e6))
+        if taken is None:
+            return
+        self.batches.incarnation, self.batches.next_seq = taken.incarnation, taken.next_seq
+        self.transitions_sent, self.first_episode = taken.next_seq, taken.next_episode
+        self._learner_seen = ("", -1, 0.0)     # the first status sends what that learner lacks
+        print(f"actor {self.config.actor_id}: took over its outbox {folder}: rows 0..{taken.next_seq - 1} of "
+              f"incarnation {taken.incarnation} sent, {taken.rows} of them not yet in a learner checkpoint",
+              flush=True)
 
     def budget_spent(self, episodes_done: int) -> bool:
         cfg = self.config
@@ -380,6 +397,11 @@ def run(args: argparse.Namespace) -> int:
         config = config.model_copy(update={"actor_id": claimed})
     login = identity(args, "actor", actor_name(config.actor_id))
     actor = Actor(config, args.run_id, signer=login.signer, verifier=login.verifier)
+    if config.outbox_dir is not None:
+        try:
+            actor.take_outbox(Path(config.outbox_dir) / config.actor_id)
+        except OutboxError as exc:
+            raise UsageError(f"--outbox-dir: {exc}") from None
 
     stop_on_signals(lambda: setattr(actor, "stop_requested", True))
     with open_session(args, "actor", login=login) as session:
@@ -392,7 +414,11 @@ def run(args: argparse.Namespace) -> int:
               f"light {'randomised ' + config.light_randomize if config.light_randomize else 'fixed'}, camera "
               f"{'randomised ' + config.camera_randomize if config.camera_randomize else describe(config.camera, config.placement_offset_mm)}, "
               f"publishing {keys.transitions(args.run_id, config.actor_id)}", flush=True)
-        actor.run(session)
+        try:
+            actor.run(session)
+        finally:
+            if actor.outbox is not None:
+                actor.outbox.close()
     print(f"actor {config.actor_id}: stopped after {actor.episodes_done} episodes, "
           f"{actor.transitions_sent} transitions sent", flush=True)
     actor.env.close()

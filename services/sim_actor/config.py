@@ -23,7 +23,7 @@ from services.task import DEFAULT_JOINT_NOISE_DEG, DEFAULT_STEP_COST
 # Exploration by learning rule (services/recipes.py): the one-step rules need more of it than
 # the planning ones. train passes it to every actor; an actor alone takes the default rule's.
 
-FLAGS = ("episodes", "steps", "light_randomize", "camera_randomize", "smoothing_px", "tone_correction", "seed", "epsilon_start", "epsilon_end", "epsilon_episodes", "batch_size", "outbox_mb",
+FLAGS = ("episodes", "steps", "light_randomize", "camera_randomize", "smoothing_px", "tone_correction", "seed", "epsilon_start", "epsilon_end", "epsilon_episodes", "batch_size", "outbox_mb", "outbox_dir",
          "joint_noise_deg", "step_cost")
 
 
@@ -43,6 +43,9 @@ class ActorConfig(BaseModel):
     batch_size: int = Field(64, ge=1, le=4096, description="transitions per message (flushed within 50 ms anyway)")
     outbox_mb: float = Field(256.0, gt=0, le=65536, description="MB of sent transitions kept until a learner "
                              "checkpoint holds them (full: the actor pauses; outbox.py)")
+    outbox_dir: str | None = Field(None, description="keep the outbox on disk in DIR/<actor id>: an actor "
+                                   "restarted with the same id takes over what its predecessor had not yet got "
+                                   "into a learner checkpoint (default: in memory only)")
     joint_noise_deg: float = Field(DEFAULT_JOINT_NOISE_DEG, ge=0, le=10, allow_inf_nan=False,
                                    description="joint noise sigma, deg")
     step_cost: float = Field(DEFAULT_STEP_COST, ge=0, le=1, description="the task's cost per step, "
