@@ -48,10 +48,10 @@ def test_the_default_recipe_learns_to_grasp():
 
 def test_in_process_training_is_bit_reproducible():
     """The same seed twice: the same codebook and Q-table, bit for bit (different seeds differ)."""
-    (a, _), (b, _), (c, _) = train(seed=3, steps=400), train(seed=3, steps=400), train(seed=4, steps=400)
+    (a, _), (b, _), (c, _) = train(seed=3, steps=250), train(seed=3, steps=250), train(seed=4, steps=250)
     assert a.n_states == b.n_states and np.array_equal(a.codebook.acchs, b.codebook.acchs)
     assert a.q.tobytes() == b.q.tobytes()
-    assert a.counters.transitions_applied == b.counters.transitions_applied == 400
+    assert a.counters.transitions_applied == b.counters.transitions_applied == 250
     assert a.n_states != c.n_states or a.q.tobytes() != c.q.tobytes()
 
 

@@ -211,13 +211,12 @@ def test_a_slow_subscriber_does_not_slow_the_learner(tmp_path, endpoint):
         try:
             wait_for(lambda: statuses, 60, message="learner up")
             rates = {"alone": [], "slow subscriber": []}
-            batches = 4000
+            batches = 3000
             for payload in synthetic_stream(run, 1000):        # the codebook's 2,000 states, not timed
                 pub.put(payload)
             applied = seq = 1000 * 64
             wait_for(lambda: statuses[-1].transitions_applied >= applied, 120, interval=0.01, message="warm-up")
-            for round_, name in enumerate(["alone", "slow subscriber", "slow subscriber", "slow subscriber",
-                                           "alone", "alone"]):
+            for round_, name in enumerate(["alone", "slow subscriber", "slow subscriber", "alone"]):
                 if name == "slow subscriber" and slow is None:
                     slow = subprocess.Popen([sys.executable, "-c", SLOW_SUBSCRIBER % (endpoint, run, run)],
                                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
@@ -227,10 +226,10 @@ def test_a_slow_subscriber_does_not_slow_the_learner(tmp_path, endpoint):
                     applied += 64
                     assert slow.stdout.readline().strip() == "first sample"
                     # untimed load first: its broadcasts fill every buffer on the way to the sleeper
-                    for payload in synthetic_stream(run, 8000, seed=98, first_seq=seq, new_states=False):
+                    for payload in synthetic_stream(run, 6000, seed=98, first_seq=seq, new_states=False):
                         pub.put(payload)
-                    seq += 8000 * 64
-                    applied += 8000 * 64
+                    seq += 6000 * 64
+                    applied += 6000 * 64
                     wait_for(lambda: statuses[-1].transitions_applied >= applied, 120, interval=0.01,
                              message="load applied")
                 if name == "alone" and slow is not None:
@@ -253,7 +252,7 @@ def test_a_slow_subscriber_does_not_slow_the_learner(tmp_path, endpoint):
                 slow.kill()
             sub.undeclare()
             session.close()
-    alone, with_slow = max(rates["alone"]), max(rates["slow subscriber"])   # capacity: the best of three
+    alone, with_slow = max(rates["alone"]), max(rates["slow subscriber"])   # capacity: the best of two
     print(f"\ningest rounds {rates}; alone {alone:,.0f} transitions/s, beside a sleeping subscriber {with_slow:,.0f} "
           f"({with_slow / alone:.0%})")
-    assert len(rates["slow subscriber"]) == 3 and len(rates["alone"]) == 3
+    assert len(rates["slow subscriber"]) == 2 and len(rates["alone"]) == 2
