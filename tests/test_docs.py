@@ -141,7 +141,7 @@ def test_every_example_runs(live, short_run, tmp_path):
         proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=240,
                               env={**os.environ, "PYTHONPATH": str(ROOT)})
         assert proc.returncode == 0, f"{page.name}:\n{code}\n{proc.stderr[-3000:]}"
-    ran, from_elsewhere = [], []
+    ran, from_elsewhere, usages = [], [], {}
     for page, line in commands():
         argv = shlex.split(line)
         if argv[0] in (".venv/bin/acch-servo", "acch-servo"):
@@ -154,8 +154,10 @@ def test_every_example_runs(live, short_run, tmp_path):
             ran.append(argv[0])
         elif "bench/" in line:
             script = next(a for a in argv if a.startswith("bench/"))
-            usage = subprocess.run([sys.executable, script, "--help"], cwd=ROOT, capture_output=True, text=True,
-                                   timeout=120)
+            if script not in usages:      # each script's --help once
+                usages[script] = subprocess.run([sys.executable, script, "--help"], cwd=ROOT, capture_output=True,
+                                                text=True, timeout=120)
+            usage = usages[script]
             assert usage.returncode == 0, f"{page.name}: {line}\n{usage.stderr}"
             for flag in (a.split("=")[0] for a in argv if a.startswith("--")):
                 assert flag in usage.stdout, f"{page.name}: {line}: {script} has no {flag}"

@@ -273,16 +273,24 @@ def test_learner_refuses_to_overwrite_a_checkpoint(tmp_path, endpoint):
 
 
 @pytest.mark.timeout(600)
-def assert_a_replay(arrays, stream, sent):
-    """The checkpoint's Q-table and codebook are bit for bit those of one q learner that never
-    died, fed the stream (its batches as first sent) in order."""
+def assert_a_replay(arrays, stream, sent, algo="q"):
+    """The checkpoint is what one learner that never died makes of the stream (its batches as
+    first sent, in order): for q its Q-table and codebook bit for bit; for dyna and hindsight,
+    whose planning rounds fall where the clock puts them, everything but Q (the codebook, the
+    visit counts, the model's counts and sums, hindsight's labels)."""
     from services.learner.core import LearnerSettings, TabularLearner
-    replay = TabularLearner(LearnerSettings(algo="q", seed=0))
+    replay = TabularLearner(LearnerSettings(algo=algo, seed=0))
     for key in sorted(stream, key=lambda k: k[1]):
         replay.apply(stream[key])
+    for actor in {batch.actor_id for batch in stream.values()}:
+        replay.drop_actor_episode(actor)      # it stopped before the learner: its last episode never ends
     assert replay.counters.transitions_applied == sent
-    assert np.array_equal(arrays["codebook"], replay.codebook.acchs)
-    assert np.array_equal(arrays["q"], replay.q)
+    expected, _ = replay.state_dict()
+    compared = [name for name in expected if algo == "q" or name != "q"]
+    assert len(compared) > (2 if algo == "q" else 3), compared
+    assert set(arrays) == set(expected)
+    for name in compared:
+        assert np.array_equal(arrays[name], expected[name], equal_nan=arrays[name].dtype.kind == "f"), name
 
 
 def first_sent(stream):
@@ -380,17 +388,19 @@ def test_an_outbox_folder_it_cannot_take_over_is_one_sentence(tmp_path):
 
 
 @pytest.mark.timeout(600)
-def test_a_learner_killed_three_times_loses_no_transition(tmp_path, endpoint):
+@pytest.mark.parametrize("algo", ["q", "dyna", "hindsight"])
+def test_a_learner_killed_three_times_loses_no_transition(tmp_path, endpoint, algo):
     """kill -9 the learner three times in one run, each at a failpoint (services/failpoints.py):
     mid-batch, mid-checkpoint-write and in a planning round; restarted with --resume each time.
-    At the end every transition the actor generated is applied once (no gaps), and the Q-table
-    is bit for bit a replay of the actor's stream in one learner that never died (q)."""
+    At the end every transition the actor generated is applied once (no gaps), and the
+    checkpoint is a replay of the actor's stream in one learner that never died: bit for bit for
+    q, everything but the planned Q for dyna and hindsight (assert_a_replay)."""
     import os
-    run = "t-exactly-once"
+    run = f"t-exactly-once-{algo}"
     flags = ["-e", endpoint, "--run-id", run]
     out = tmp_path / "l"
     ckpt = out / checkpoint.CHECKPOINT_NAME
-    learner_argv = ["learner", "--out", out, "--algo", "q", "--seed", "0", "--checkpoint-every", "1", *flags]
+    learner_argv = ["learner", "--out", out, "--algo", algo, "--seed", "0", "--checkpoint-every", "1", *flags]
     stream = {}     # (incarnation, first_seq) -> the batch as first sent
 
     def start(failpoint, name):
@@ -435,10 +445,11 @@ def test_a_learner_killed_three_times_loses_no_transition(tmp_path, endpoint):
     counters = meta["counters"]
     assert counters["transitions_applied"] == sent and counters["gaps"] == 0, counters
     assert counters["applied_per_actor"] == {"a": sent}
-    assert_a_replay(arrays, stream, sent)
+    assert_a_replay(arrays, stream, sent, algo)
     again = (tmp_path / "actor.log").read_text().count("again from row")
-    print(f"\nkill -9 the learner 3 times ({', '.join(kills)}): {sent} transitions generated, {sent} applied, "
-          f"0 lost, none twice; the actor sent from its outbox again {again} times; Q bit-equal to a replay")
+    print(f"\nkill -9 the {algo} learner 3 times ({', '.join(kills)}): {sent} transitions generated, {sent} applied, "
+          f"0 lost, none twice; the actor sent from its outbox again {again} times; "
+          f"{'Q' if algo == 'q' else 'the model and counts'} bit-equal to a replay")
 
 
 @pytest.mark.timeout(500)

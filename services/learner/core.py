@@ -348,9 +348,12 @@ class TabularLearner:
             arrays.update(self.model.arrays())
         if self.hindsight is not None:
             arrays.update(self.hindsight.arrays(self.codebook.size))
+        arrays.update(self._open_episode_arrays())
         meta = {"settings": self.settings.model_dump(), "counters": self.counters.model_dump(),
                 "expected_seq": {a: list(v) for a, v in self.expected_seq.items()},
                 "palette": self.palette, "step_cost": self.step_cost,
+                # whole-episode rules: each actor's episode under way, so a resumed learner ends it
+                "open_episodes": [[actor, int(e), len(rows)] for actor, (e, rows) in self._episodes.items()],
                 # where the new states' initialisation stands: a resumed learner draws what this one would
                 "rng": json.dumps(self.rng.bit_generator.state)}
         return arrays, meta
@@ -383,5 +386,26 @@ class TabularLearner:
         self.rng = np.random.default_rng([self.settings.seed, int(meta.get("version", 0))])
         if isinstance(meta.get("rng"), str):
             self.rng.bit_generator.state = json.loads(meta["rng"])
-        self._episodes = {}
+        self._episodes = self._open_episodes(arrays, meta.get("open_episodes") or [])
         self.changed = True
+
+    # the columns of an episode's rows (see learn): state, action, reward, next state, terminated,
+    # step, final view (None: only an episode's last row has one, and an open episode has none yet)
+    _OPEN_COLUMNS = (("states", np.int64), ("actions", np.int64), ("rewards", np.float64),
+                     ("next_states", np.int64), ("terminated", bool), ("steps", np.int64))
+
+    def _open_episode_arrays(self) -> dict[str, np.ndarray]:
+        rows = [row for _, episode in self._episodes.values() for row in episode]
+        return {f"open_{name}": np.array([row[k] for row in rows], dtype).reshape(len(rows))
+                for k, (name, dtype) in enumerate(self._OPEN_COLUMNS)}
+
+    def _open_episodes(self, arrays: dict[str, np.ndarray], open_episodes: list) -> dict[str, tuple[int, list]]:
+        columns = [np.asarray(arrays.get(f"open_{name}", np.zeros(0)), dtype) for name, dtype in self._OPEN_COLUMNS]
+        total = sum(int(n) for _, _, n in open_episodes)
+        if any(c.shape != (total,) for c in columns):
+            raise ValueError(f"the open episodes' rows ({total}) do not match their columns")
+        out, at = {}, 0
+        for actor, episode, n in open_episodes:
+            out[str(actor)] = (int(episode), [(*(c[i] for c in columns), None) for i in range(at, at + int(n))])
+            at += int(n)
+        return out
