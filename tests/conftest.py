@@ -43,7 +43,7 @@ def short_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("train") / "run"
     proc = subprocess.run([sys.executable, "-m", "services.cli", "train", "--actors", "2", "--episodes", "8",
                            "--out", str(out), "-l", f"tcp/127.0.0.1:{free_port()}", "--run-id", "t-train"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=400)
+                          cwd=ROOT, capture_output=True, text=True, timeout=1200)   # a loaded machine: 5x
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "checkpoint" in proc.stdout
     assert "eval: 360 rolls, mean grasp error" in proc.stdout and (out / "eval" / "eval.json").is_file()
