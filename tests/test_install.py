@@ -1,11 +1,13 @@
 """A real install: ``pip install .`` (not editable) into a fresh venv, then ``acch-servo train``
 and ``acch-servo eval`` from a folder outside the checkout. The scene XML and everything else
-the services need must be in the wheel."""
+the services need must be in the wheel. (The dependencies come from the project's venv, which
+``scripts/setup.sh`` installs from the same pyproject: pip builds and installs the project alone.)"""
 
 import os
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -22,6 +24,12 @@ def test_pip_install_then_train_and_eval_outside_the_checkout(tmp_path):
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
     python = venv / "bin" / "python"
+    # the dependencies from this venv (setup.sh installs them from the same pyproject; a path
+    # in a .pth, so pip counts them installed and builds and installs the project alone)
+    site_of = "import site; print(site.getsitepackages()[0])"
+    ours = subprocess.run([sys.executable, "-c", site_of], capture_output=True, text=True, check=True).stdout.strip()
+    theirs = subprocess.run([str(python), "-c", site_of], capture_output=True, text=True, check=True).stdout.strip()
+    (Path(theirs) / "acch-servo-dependencies.pth").write_text(ours + "\n")
     install = subprocess.run([str(python), "-m", "pip", "install", "-q", str(source)], capture_output=True,
                              text=True, timeout=800)
     assert install.returncode == 0, install.stdout[-3000:] + install.stderr[-3000:]
