@@ -80,6 +80,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="extra argument for every actor (repeatable)")
     parser.add_argument("--no-eval", action="store_true",
                         help="skip the evaluation over the 360 object rolls at the end (about 20 s)")
+    parser.add_argument("--eval-rolls", default="0:360:1", metavar="START:STOP:STEP",
+                        help="the object rolls of that evaluation, degrees, STOP excluded (default 0:360:1)")
     parser.add_argument("--open", action="store_true",
                         help="no secrets: a router that admits anyone and messages nobody signs (for "
                              "debugging; by default the run's keys and logins are made in RUN/secrets)")
@@ -214,6 +216,12 @@ class Progress:
 
 
 def run(args: argparse.Namespace) -> int:
+    if not args.no_eval:
+        from services.evaluation.run_eval import parse_rolls
+        try:                                  # a bad spec is one sentence now, not after the training
+            parse_rolls(args.eval_rolls)
+        except UsageError as exc:
+            raise UsageError(str(exc).replace("--rolls", "--eval-rolls", 1)) from None
     if args.actors < 1:
         raise UsageError(f"--actors must be >= 1, got {args.actors}")
     if args.episodes is not None and args.episodes < 1:
@@ -356,8 +364,9 @@ def run(args: argparse.Namespace) -> int:
         return {"SIGINT": 130, "SIGTERM": 143}.get(interrupted, 1)
     if not args.no_eval:
         from services.evaluation.run_eval import evaluate_checkpoint, summary_line
-        print("train: evaluating the greedy controller over object rolls 0..359 (--no-eval to skip)", flush=True)
-        report = evaluate_checkpoint(checkpoint_file, out / "eval", view=view)
+        rolls = "0..359" if args.eval_rolls == "0:360:1" else args.eval_rolls
+        print(f"train: evaluating the greedy controller over object rolls {rolls} (--no-eval to skip)", flush=True)
+        report = evaluate_checkpoint(checkpoint_file, out / "eval", args.eval_rolls, view=view)
         print(summary_line(report, out / "eval"), flush=True)
     return 0
 

@@ -37,14 +37,14 @@ def router(endpoint, tmp_path):
 
 @pytest.fixture(scope="session")
 def short_run(tmp_path_factory):
-    """One short real training run (2 actors, 8 episodes, then the evaluation over the 360 rolls
-    that ends every train), shared by the tests that read it."""
+    """One short real training run (2 actors, 8 episodes, then the evaluation that ends every
+    train, here over every tenth roll), shared by the tests that read it."""
     from services.processes import free_port
     out = tmp_path_factory.mktemp("train") / "run"
-    proc = subprocess.run([sys.executable, "-m", "services.cli", "train", "--actors", "2", "--episodes", "8",
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "train", "--actors", "2", "--episodes", "8", "--eval-rolls", "0:360:10",
                            "--out", str(out), "-l", f"tcp/127.0.0.1:{free_port()}", "--run-id", "t-train"],
                           cwd=ROOT, capture_output=True, text=True, timeout=1200)   # a loaded machine: 5x
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "checkpoint" in proc.stdout
-    assert "eval: 360 rolls, mean grasp error" in proc.stdout and (out / "eval" / "eval.json").is_file()
+    assert "eval: 36 rolls, mean grasp error" in proc.stdout and (out / "eval" / "eval.json").is_file()
     return out

@@ -442,6 +442,7 @@ def test_each_service_runs_as_a_module(module):
     (["learner", "--out", "x", "--alpha", "2"], "alpha"),
     (["train", "--episodes", "0"], "--episodes"),
     (["train", "--minutes", "-5"], "--minutes must be > 0"),
+    (["train", "--eval-rolls", "0:360"], "--eval-rolls '0:360' must be START:STOP:STEP"),
     (["learner", "--out", "x", "--state-budget", "-1"], "--state-budget: Input should be greater than or equal to 1"),
     (["learner", "--out", "x", "--checkpoint-every", "0"], "--checkpoint-every"),
     (["actor", "--episodes", "-1"], "--episodes"),

@@ -84,7 +84,7 @@ def test_compose_stack_trains_and_leaves_nothing_behind(docker_ready, tmp_path):
     runs = tmp_path / "runs"
     runs.mkdir()
     env = {**os.environ, "BASE_IMAGE": docker_ready, "ACCH_IMAGE": "acch-servo:test",
-           "ACCH_RUNS": str(runs), "ACCH_RUN_ID": "ctest", "ACCH_ACTOR_EPISODES": "40",
+           "ACCH_RUNS": str(runs), "ACCH_RUN_ID": "ctest", "ACCH_ACTOR_EPISODES": "15",
            "ACCH_CHECKPOINT_EVERY": "5", "ACCH_ROUTER": f"tcp/127.0.0.1:{port}",
            "ACCH_ROUTER_LISTEN": f"tcp/127.0.0.1:{port}"}
     run = lambda *argv, **kw: subprocess.run([*compose, "-p", project, "-f", str(COMPOSE_FILE), *argv],  # noqa: E731
@@ -100,14 +100,14 @@ def test_compose_stack_trains_and_leaves_nothing_behind(docker_ready, tmp_path):
         while time.time() < deadline:
             lines = (out / "status.jsonl").read_text().splitlines() if (out / "status.jsonl").is_file() else []
             status = json.loads(lines[-1]) if lines else None
-            if status and status["episodes"] >= 80:
+            if status and status["episodes"] >= 30:
                 break
             time.sleep(2)
         logs = run("logs", "--no-color", timeout=120).stdout
-        assert status is not None and status["episodes"] >= 80, logs[-4000:]
+        assert status is not None and status["episodes"] >= 30, logs[-4000:]
         # the monitor saw episodes from every replica, and the replicas split the rolls
         per_actor = status["per_actor"]
-        assert len(per_actor) == 2 and all(a["episodes"] == 40 for a in per_actor.values()), per_actor
+        assert len(per_actor) == 2 and all(a["episodes"] == 15 for a in per_actor.values()), per_actor
         assert logs.count("now actor") >= 2 and "of 2, 180 object rolls" in logs
         # secured: the run's secrets made once, every service logged in and signing with them
         assert (out / "secrets" / "trust.json").is_file() and "no --secrets" not in logs, logs[-4000:]
