@@ -1,6 +1,6 @@
 """TensorBoard event files of a run, written with tensorboardX (numpy and protobuf only: no
 TensorFlow, no torch). ``tensorboard --logdir runs`` (the optional ``tensorboard`` extra) shows a
-run live and afterwards: the monitor writes its scalars as they come, ``eval`` and ``train`` add
+run live and afterwards: the monitor writes its scalars every 5 s, ``eval`` and ``train`` add
 the figures at the end."""
 
 from __future__ import annotations

@@ -42,6 +42,9 @@ from services.session import (Inbox, Item, add_session_arguments, identity, open
                               query_payloads)
 
 
+SCALARS_EVERY_S = 5.0   # TensorBoard points at most this often (one per status: 7 MB an hour)
+
+
 class MonitorConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     window: int = Field(50, ge=1, le=100_000, description="episodes per rolling window")
@@ -227,7 +230,8 @@ def run(args: argparse.Namespace) -> int:
         handlers = {"episode": on_episode, "qtable": lambda item: monitor.on_qtable(item.payload),
                     "learner": lambda item: monitor.on_learner(item.payload),
                     "alive": lambda item: monitor.on_alive(item.key, item.kind)}
-        last = 0.0
+        last = last_scalars = 0.0
+        unplotted = None       # the latest status not yet in TensorBoard
         try:
             while not stop["now"]:
                 inbox.dispatch(handlers, 0.05)
@@ -238,8 +242,13 @@ def run(args: argparse.Namespace) -> int:
                     put(publisher, status, login.signer)
                     if status_file:
                         status_file.write(status.model_dump_json(by_alias=True))
-                        events.scalars(status.episodes, monitor_scalars(status))
+                        unplotted = status
+                        if time.time() - last_scalars >= SCALARS_EVERY_S:
+                            events.scalars(status.episodes, monitor_scalars(status))
+                            last_scalars, unplotted = time.time(), None
                     last = time.time()
+            if unplotted is not None:
+                events.scalars(unplotted.episodes, monitor_scalars(unplotted))   # the run's last figures
         finally:
             inbox.close()
             for entity in entities:
