@@ -17,6 +17,11 @@ from services.processes import ROOT, free_port, port_open, wait_for, zenoh_clien
 os.environ[PARENT_ENV] = str(os.getpid())
 
 
+def pytest_collection_modifyitems(items):
+    """The compose stack's tests last (.ci/run builds their image while the others run)."""
+    items.sort(key=lambda item: "compose" in item.path.parent.name)
+
+
 @pytest.fixture
 def endpoint():
     return f"tcp/127.0.0.1:{free_port()}"
