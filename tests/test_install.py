@@ -41,7 +41,7 @@ def test_pip_install_then_train_and_eval_outside_the_checkout(tmp_path):
     assert str(venv) in where.stdout and str(ROOT) not in where.stdout and str(source) not in where.stdout, \
         where.stdout + where.stderr
     cli = str(venv / "bin" / "acch-servo")
-    train = subprocess.run([cli, "train", "--steps", "200", "--out", "run", "-l", f"tcp/127.0.0.1:{free_port()}",
+    train = subprocess.run([cli, "train", "--steps", "200", "--actors", "1", "--out", "run", "-l", f"tcp/127.0.0.1:{free_port()}",
                             "--no-eval"], cwd=elsewhere, capture_output=True, text=True, timeout=400, env=env)
     assert train.returncode == 0, train.stdout[-3000:] + train.stderr[-3000:]
     assert (elsewhere / "run" / "checkpoint.msgpack").is_file()

@@ -13,7 +13,7 @@ from services.in_process import connected_actor, evaluation_env, train_steps
 from services.learner import Trained
 from services.learner.core import LearnerSettings, TabularLearner
 
-STEPS = 3_500      # a short budget: mean 2.11, max 7.75 deg on the held-out rolls (measured)
+STEPS = 3_000      # a short budget: mean 2.21, max 7.75 deg on the held-out rolls (measured)
 HELD_OUT = [15.0 * k + 0.5 + (k % 5) for k in range(24)]    # never trained on (actors take whole degrees)
 MEAN_BOUND_DEG, MAX_BOUND_DEG = 2.5, 10.0
 
