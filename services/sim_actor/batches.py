@@ -35,7 +35,8 @@ class BatchBuilder:
         exactly, kept (``stored``) so that a restarted learner, which may hold other states under
         that id, can be sent the state itself (outbox.py) and match it to the same state."""
         if state_id >= 0:
-            self.stored.setdefault(state_id, np.array(acch, np.float32))
+            if state_id not in self.stored:        # once a batch: this runs on every step
+                self.stored[state_id] = np.array(acch, np.float32)
             return state_id
         key = id(acch)
         if key not in self._new_ref:
