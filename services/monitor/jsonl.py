@@ -52,9 +52,10 @@ def rotated(path: Path, k: int) -> Path:
 def read_lines(path: Path) -> list[dict]:
     """Every record of a log and of its rotated files, oldest first (unreadable lines skipped)."""
     path = Path(path)
-    files = sorted(path.parent.glob(path.name + ".*"), key=lambda p: -int(p.suffix[1:]) if p.suffix[1:].isdigit() else 0)
+    older = sorted((p for p in path.parent.glob(path.name + ".*") if p.suffix[1:].isdigit()),
+                   key=lambda p: -int(p.suffix[1:]))          # NAME.4, NAME.3, ... NAME.1
     out = []
-    for file in [p for p in files if p.suffix[1:].isdigit()] + ([path] if path.is_file() else []):
+    for file in older + ([path] if path.is_file() else []):
         for line in file.read_text().splitlines():
             if line.strip():
                 try:
