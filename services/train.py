@@ -218,10 +218,7 @@ class Progress:
 def run(args: argparse.Namespace) -> int:
     if not args.no_eval:
         from services.evaluation.run_eval import parse_rolls
-        try:                                  # a bad spec is one sentence now, not after the training
-            parse_rolls(args.eval_rolls)
-        except UsageError as exc:
-            raise UsageError(str(exc).replace("--rolls", "--eval-rolls", 1)) from None
+        parse_rolls(args.eval_rolls, "--eval-rolls")   # a bad spec is one sentence now, not after the training
     if args.actors < 1:
         raise UsageError(f"--actors must be >= 1, got {args.actors}")
     if args.episodes is not None and args.episodes < 1:

@@ -34,20 +34,21 @@ from services.task import DEFAULT_JOINT_NOISE_DEG
 _worker = {}
 
 
-def parse_rolls(spec: str) -> list[float]:
-    """START:STOP:STEP (degrees, STOP excluded; fractions allowed), e.g. 0:360:1 or 0.5:360:1."""
+def parse_rolls(spec: str, flag: str = "--rolls") -> list[float]:
+    """START:STOP:STEP (degrees, STOP excluded; fractions allowed), e.g. 0:360:1 or 0.5:360:1;
+    UsageError naming ``flag`` otherwise."""
     parts = spec.split(":")
     try:
         if len(parts) != 3:
             raise ValueError
         start, stop, step = (float(p) for p in parts)
     except ValueError:
-        raise UsageError(f"--rolls {spec!r} must be START:STOP:STEP in degrees, e.g. 0:360:1") from None
+        raise UsageError(f"{flag} {spec!r} must be START:STOP:STEP in degrees, e.g. 0:360:1") from None
     if not all(math.isfinite(v) for v in (start, stop, step)) or step <= 0 or stop <= start:
-        raise UsageError(f"--rolls {spec!r} needs STEP > 0 and STOP > START")
+        raise UsageError(f"{flag} {spec!r} needs STEP > 0 and STOP > START")
     rolls = np.arange(start, stop - 1e-9, step)
     if len(rolls) > 100_000:
-        raise UsageError(f"--rolls {spec!r} asks for {len(rolls)} episodes; at most 100000")
+        raise UsageError(f"{flag} {spec!r} asks for {len(rolls)} episodes; at most 100000")
     return [round(float(r), 6) for r in rolls]
 
 
