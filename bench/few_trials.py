@@ -45,14 +45,18 @@ def evaluate(env, learner, rolls: list[float], seed: int) -> dict:
 
 
 def run_one(job: tuple) -> dict:
-    algo, seed, total_steps, every, held_out, out = job
+    """One (algo, seed) run; ``job`` may end in the actor's settings (e.g. its object) and the
+    name of its folder."""
+    algo, seed, total_steps, every, held_out, out, *more = job
+    settings = more[0] if more else {}
+    name = more[1] if len(more) > 1 else None
     from services.evaluation.run_eval import parse_rolls
     from services.in_process import connected_actor, evaluation_env
     from services.learner import checkpoint
     from services.learner.core import LearnerSettings, TabularLearner
 
     learner = TabularLearner(LearnerSettings(algo=algo, seed=seed))
-    actor = connected_actor(learner, f"few-{algo}-{seed}", seed)
+    actor = connected_actor(learner, f"few-{algo}-{seed}", seed, **settings)
     env = evaluation_env(actor)
     rolls = parse_rolls(held_out)
     rng = np.random.default_rng(seed)
@@ -72,11 +76,11 @@ def run_one(job: tuple) -> dict:
         figures = evaluate(env, learner, rolls, 1)
         points.append({"env_steps": actor.steps_done, "episodes": episodes, "goals": goals,
                        "states": learner.n_states, **figures})
-        print(f"  {algo} seed {seed}: {actor.steps_done} steps, {episodes} episodes ({goals} goals), held-out "
+        print(f"  {name or algo} seed {seed}: {actor.steps_done} steps, {episodes} episodes ({goals} goals), held-out "
               f"mean {figures['mean_error_deg']:.2f} p95 {figures['p95_error_deg']:.2f} "
               f"max {figures['max_error_deg']:.2f} deg", file=sys.stderr, flush=True)
     train_rolls = evaluate(env, learner, parse_rolls("0:360:1"), 0)
-    folder = Path(out) / f"{algo}-seed{seed}"
+    folder = Path(out) / f"{name or algo}-seed{seed}"
     folder.mkdir(parents=True, exist_ok=True)
     arrays, meta = learner.state_dict()
     checkpoint.save(folder / checkpoint.CHECKPOINT_NAME, arrays,
@@ -84,7 +88,7 @@ def run_one(job: tuple) -> dict:
     env.close()
     actor.env.close()
     labels = learner.hindsight
-    return {"algo": algo, "seed": seed, "points": points, "train_rolls": train_rolls, "first_goal": first_goal,
+    return {"algo": algo, "seed": seed, "name": name, "points": points, "train_rolls": train_rolls, "first_goal": first_goal,
             "goal_views": labels.n_goals if labels else None,
             "labelled_states": int(learner.labelled.sum()), "states": learner.n_states,
             "wall_s": time.perf_counter() - t0}

@@ -185,6 +185,11 @@ class TransitionBatch(Message):
     incarnation: Incarnation = ""   # changes when an actor with this id restarts
     palette: str = Field("", pattern=r"^[0-9a-f]{0,64}$")   # digest of the palette the actor labels with
     step_cost: float = Field(0.0, ge=0, le=1)  # the task's cost per step, already in ``reward``
+    # the object on the turntable (its digest; "" from an actor that does not say) and its grasp's
+    # symmetry: the goal roll is known modulo it (services/sim_actor/objects.py)
+    object_digest: str = Field("", pattern=r"^[0-9a-f]{0,64}$")
+    object_name: str = Field("", max_length=64)
+    symmetry_deg: float = Field(180.0, ge=5, le=180)
     first_seq: int = Field(ge=0, le=MAX_INT - MAX_BATCH)
     episode_id: Array
     step: Array

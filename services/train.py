@@ -36,12 +36,17 @@ from services.sim_actor.camera import add_arguments as camera_flags
 from services.sim_actor.camera import from_args as camera_from_args
 from services.sim_actor.config import VIEW_FLAGS, ActorConfig
 from services.sim_actor.config import add_view_arguments as view_flags
-from services.sim_actor.physics import LightRandomizer
+from services.sim_actor.builtin_objects import BUILT_IN
+from services.sim_actor.objects import DEFAULT_OBJECT
+from services.sim_actor.physics import LightRandomizer, checked_object
 from services.task import default_step_cost
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--actors", type=int, default=2, help="simulation actor processes (default 2)")
+    parser.add_argument("--object", default=DEFAULT_OBJECT, metavar="NAME|FOLDER",
+                        help=f"the object on the turntable: a built-in one ({', '.join(BUILT_IN)}) or a folder "
+                             f"holding object.json (README: bring your own object; default {DEFAULT_OBJECT})")
     add_field_flag(parser, LearnerSettings, "algo")
     parser.add_argument("--step-cost", type=float, default=None,
                         help="the task's cost per step, subtracted from every reward the actors "
@@ -237,6 +242,8 @@ def run(args: argparse.Namespace) -> int:
         ActorConfig(**view)
     except ValidationError as exc:
         raise from_validation(exc) from None
+    task_object = checked_object(args.object)      # ObjectError: one sentence, before anything starts
+    object_flag = args.object if task_object.source == "built-in" else str(Path(args.object).resolve())
     step_cost = default_step_cost(args.algo) if args.step_cost is None else args.step_cost
     if not (math.isfinite(step_cost) and 0 <= step_cost <= 1):
         raise UsageError(f"--step-cost must lie in 0..1, got {step_cost}")
@@ -278,7 +285,8 @@ def run(args: argparse.Namespace) -> int:
     if any(s == 0 for s in step_shares):
         raise UsageError(f"--steps {steps} gives some of the {args.actors} actors no step")
     (out / "train.json").write_text(json.dumps({
-        "run_id": run_id, "actors": args.actors, "algo": args.algo, "step_cost": step_cost, "episodes": episodes,
+        "run_id": run_id, "actors": args.actors, "object": object_flag, "object_digest": task_object.digest,
+        "algo": args.algo, "step_cost": step_cost, "episodes": episodes,
         "steps": steps, "light_randomize": light_randomize, "epsilon_episodes": recipe.epsilon_episodes,
         "from_recipe": _defaults_taken(args), "default_algo": DEFAULT_ALGO,
         "camera_randomize": camera_randomize, "camera": camera.changed(), "placement_offset_mm": list(placement),
@@ -292,7 +300,7 @@ def run(args: argparse.Namespace) -> int:
     if view["smoothing_px"] or view["tone_correction"]:
         cell += (f", images smoothed {view['smoothing_px']:g} px" if view["smoothing_px"] else ", images") + \
             (" and tone-corrected" if view["tone_correction"] else "")
-    print(f"train: run {run_id}, {args.actors} actors, algo {args.algo}{default}, "
+    print(f"train: run {run_id}, {args.actors} actors, object {task_object.describe()}, algo {args.algo}{default}, "
           f"budget {_budget(episodes, steps, args.minutes)}, light {light}, camera {cell}, "
           f"router {endpoint}, out {out}", flush=True)
     if secrets_dir:
@@ -320,6 +328,7 @@ def run(args: argparse.Namespace) -> int:
         actor_names = []
         for k in range(args.actors):
             argv = ["actor", "--actor-index", str(k), "--actors", str(args.actors), "--seed", str(args.seed),
+                    "--object", object_flag,
                     "--step-cost", str(step_cost), "--epsilon-episodes", str(recipe.epsilon_episodes),
                     "--outbox-dir", str(out / "outbox"), *session_flags, *args.actor_arg]
             if shares[k] is not None:
@@ -363,7 +372,8 @@ def run(args: argparse.Namespace) -> int:
         from services.evaluation.run_eval import evaluate_checkpoint, summary_line
         rolls = "0..359" if args.eval_rolls == "0:360:1" else args.eval_rolls
         print(f"train: evaluating the greedy controller over object rolls {rolls} (--no-eval to skip)", flush=True)
-        report = evaluate_checkpoint(checkpoint_file, out / "eval", args.eval_rolls, view=view)
+        report = evaluate_checkpoint(checkpoint_file, out / "eval", args.eval_rolls, view=view,
+                                     task_object=task_object)
         print(summary_line(report, out / "eval"), flush=True)
     return 0
 

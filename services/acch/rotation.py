@@ -58,6 +58,17 @@ def rotation_deg(a: np.ndarray, b: np.ndarray, n_colors: int, n_angle_bins: int)
     return float((best + 90.0) % 180.0 - 90.0)
 
 
+def turn_bins(hist: np.ndarray, turn_deg: float, n_angle_bins: int) -> np.ndarray:
+    """An ACCH as the view turned by ``turn_deg`` (a whole number of angle bins) would give it:
+    every pair's angular histogram shifted circularly (``rotation_deg`` reads the turn back)."""
+    width = 180.0 / n_angle_bins
+    shift = int(round(turn_deg / width))
+    if abs(shift * width - turn_deg) > 1e-6:
+        raise ValueError(f"a turn of {turn_deg:g} deg is no whole number of {width:g}-deg angle bins")
+    hist = np.asarray(hist)
+    return np.roll(hist.reshape(-1, n_angle_bins), shift, axis=1).reshape(hist.shape)
+
+
 def coherence(a: np.ndarray, b: np.ndarray, n_colors: int, n_angle_bins: int) -> float:
     """How alike two views are up to an in-plane rotation, in [0, 1]: the magnitude of the
     pooled first harmonics' correlation (``rotation_deg`` reads its phase), normalised. 1 for

@@ -32,12 +32,12 @@ def roll_errors(results: list[dict], mean_error: float, path: Path) -> Path:
 
 
 def q_grid(policy, object_roll_deg: float = 50.0, step_deg: float = 5.0,
-           action: int = 2) -> tuple[np.ndarray, np.ndarray]:
+           action: int = 2, task_object=None) -> tuple[np.ndarray, np.ndarray]:
     """(Q of ``action``, the matched state) at every (elevation, gripper roll) of 0..90 x 0..90,
     noise-free renders; rows are elevations, columns gripper rolls."""
     from services.sim_actor.env import AcchServoEnv
 
-    env = AcchServoEnv(joint_noise_deg=0.0)
+    env = AcchServoEnv(object=task_object, joint_noise_deg=0.0)
     physics = env.physics
     physics.set_object_roll(object_roll_deg)
     angles = np.arange(0.0, 90.0 + 1e-9, step_deg)
@@ -52,11 +52,11 @@ def q_grid(policy, object_roll_deg: float = 50.0, step_deg: float = 5.0,
     return grid, states
 
 
-def q_values_action3(policy, path: Path, object_roll_deg: float = 50.0) -> Path:
+def q_values_action3(policy, path: Path, object_roll_deg: float = 50.0, task_object=None) -> Path:
     import cv2
 
     plt = _pyplot()
-    grid, _ = q_grid(policy, object_roll_deg)
+    grid, _ = q_grid(policy, object_roll_deg, task_object=task_object)
     smooth = cv2.GaussianBlur(grid.astype(np.float32), (0, 0), sigmaX=1.0, borderType=cv2.BORDER_REPLICATE)
     angles = np.arange(0, 91, 5)
     fig, ax = plt.subplots(figsize=(5.6, 4.6), dpi=100)

@@ -46,4 +46,5 @@ def rollout(env, policy: GreedyPolicy, roll: float, seed: int) -> dict:
             break
     return {"object_roll_deg": roll, "final_roll_deg": info["gripper_roll_deg"],
             "final_elevation_deg": info["gripper_elevation_deg"], "error_deg": info["roll_error_deg"],
-            "error_360_deg": info["roll_error_360_deg"], "outcome": info["outcome"], "steps": steps}
+            "error_360_deg": info["roll_error_360_deg"], "outcome": info["outcome"], "steps": steps,
+            "turning_deg": env.roll_error(0.0, roll)[0]}   # how far the goal is from the start's roll

@@ -67,18 +67,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"how the camera corrects the light's colour (default {DEFAULT_METHOD}; "
                              "services/acch/constancy.py)")
     parser.add_argument("--no-figures", action="store_true", help="write eval.json only")
+    parser.add_argument("--object", default=None, metavar="NAME|FOLDER",
+                        help="the object on the turntable, which must be the checkpoint's (default: the one "
+                             "the checkpoint records)")
     view_flags(parser, defaults="the checkpoint's own, found from its run's train.json or the recipes")
     camera_flags(parser)
 
 
 def _init(checkpoint_path: str, noise_deg: float, light, color_constancy: str, camera: dict, placement,
-          view: dict) -> None:
+          view: dict, task_object) -> None:
     from services.sim_actor.env import AcchServoEnv
 
     from .policy import GreedyPolicy
 
     _worker["policy"] = GreedyPolicy.load(Path(checkpoint_path))
-    _worker["env"] = AcchServoEnv(joint_noise_deg=noise_deg, light=light, color_constancy=color_constancy,
+    _worker["env"] = AcchServoEnv(object=task_object, joint_noise_deg=noise_deg, light=light,
+                                  color_constancy=color_constancy,
                                   camera=camera, placement_offset_mm=placement, **view)
 
 
@@ -96,13 +100,14 @@ def episode_seeds(seed: int, n: int) -> list[int]:
 
 def evaluate(checkpoint_path: Path, rolls: list[float], workers: int, noise_deg: float, seed: int,
              progress=None, light=DEFAULT_LIGHT, color_constancy: str = DEFAULT_METHOD,
-             camera: CameraSettings = IDEAL_CAMERA, placement=(0.0, 0.0), view: dict | None = None) -> list[dict]:
+             camera: CameraSettings = IDEAL_CAMERA, placement=(0.0, 0.0), view: dict | None = None,
+             task_object=None) -> list[dict]:
     jobs = [(i, r, s) for i, (r, s) in enumerate(zip(rolls, episode_seeds(seed, len(rolls))))]
     results = []
     ctx = mp.get_context("spawn")   # GL contexts do not survive fork
     with ctx.Pool(workers, initializer=_init,
                   initargs=(str(checkpoint_path), noise_deg, tuple(light), color_constancy,
-                            camera.model_dump(), tuple(placement), view or {})) as pool:
+                            camera.model_dump(), tuple(placement), view or {}, task_object)) as pool:
         for result in pool.imap_unordered(_episode, jobs, chunksize=4):
             results.append(result)
             if progress:
@@ -116,9 +121,7 @@ TURNING_GROUPS = ((0.0, 45.0), (45.0, 90.0))
 def by_turning(results: list[dict]) -> dict:
     """Mean error of the rolls grouped by how far the goal roll is from the start's roll 0
     (mod 180: 0-45 and 45-90 deg of turning), with each group's count."""
-    from services.task import roll_error_deg
-
-    turning = [roll_error_deg(0.0, r["object_roll_deg"]) for r in results]   # in [0, 90]
+    turning = [r["turning_deg"] for r in results]   # in [0, 90]
     groups = {}
     for low, high in TURNING_GROUPS:
         errors = [r["error_deg"] for r, t in zip(results, turning) if low <= t < high or t == high == 90.0]
@@ -168,6 +171,51 @@ def checkpoint_view(policy, palette_digest: str, checkpoint_path: Path, given: d
     return {**RAW_VIEW, **given}   # check_palette says why it does not fit
 
 
+def checkpoint_object(policy, checkpoint_path: Path, given=None):
+    """The object to evaluate on: ``given`` (``--object``), which must be the one the checkpoint
+    records, or by default the one it records (a built-in by its name, a user's by the folder its
+    run's train.json names); UsageError in one sentence otherwise."""
+    from services.sim_actor.builtin_objects import BUILT_IN, builtin
+    from services.sim_actor.physics import checked_object
+
+    recorded = policy.trained.object
+    if given is not None:
+        obj = checked_object(given)
+        if recorded is not None and obj.digest != recorded["digest"]:
+            raise UsageError(f"the checkpoint was trained on object {recorded['name'] or '(unnamed)'} "
+                             f"({recorded['digest']}), not {obj.name} ({obj.digest}): its states are another "
+                             f"object's views; evaluate it with --object {_where(recorded, checkpoint_path)}")
+        if recorded is None and obj.digest != builtin("milk-pack").digest:
+            raise UsageError(f"the checkpoint records no object, so it was trained on the milk pack, not "
+                             f"{obj.name}; evaluate it without --object")
+        return obj
+    if recorded is None:
+        return builtin("milk-pack")
+    if recorded["name"] in BUILT_IN and builtin(recorded["name"]).digest == recorded["digest"]:
+        return builtin(recorded["name"])
+    folder = _where(recorded, checkpoint_path)
+    if folder != "FOLDER":
+        obj = checked_object(folder)
+        if obj.digest == recorded["digest"]:
+            return obj
+    raise UsageError(f"the checkpoint was trained on object {recorded['name']} ({recorded['digest']}), which is "
+                     f"no built-in one; give its folder with --object FOLDER")
+
+
+def _where(recorded: dict, checkpoint_path: Path) -> str:
+    """What to pass as --object for a recorded object: its built-in name, or the folder its run's
+    train.json names (FOLDER when neither is known)."""
+    from services.sim_actor.builtin_objects import BUILT_IN
+
+    if recorded["name"] in BUILT_IN:
+        return recorded["name"]
+    try:
+        trained = json.loads((checkpoint_path.parent / "train.json").read_text())
+        return str(trained["object"]) if trained.get("object_digest") == recorded["digest"] else "FOLDER"
+    except (OSError, ValueError, TypeError, KeyError):
+        return "FOLDER"
+
+
 def check_palette(policy, env) -> None:
     """Refuse a controller whose states were labelled with another palette (or other image
     smoothing and tone correction) than ``env``'s."""
@@ -183,11 +231,12 @@ def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:3
                         noise_deg: float = DEFAULT_JOINT_NOISE_DEG, seed: int = 0, figures: bool = True,
                         light=DEFAULT_LIGHT, color_constancy: str = DEFAULT_METHOD,
                         camera: CameraSettings = IDEAL_CAMERA, placement=(0.0, 0.0),
-                        view: dict | None = None) -> dict:
+                        view: dict | None = None, task_object=None) -> dict:
     """The whole evaluation (``acch-servo eval``, and the end of ``acch-servo train``): the greedy
     controller over the rolls, ``OUT/eval.json`` and the figures; returns the report. ``view``:
     the image smoothing and tone correction (None, or a None in it: the checkpoint's own,
-    ``checkpoint_view``)."""
+    ``checkpoint_view``). ``task_object``: the object (``--object``; None: the checkpoint's own,
+    ``checkpoint_object``)."""
     from services.learner import CheckpointError
     from services.sim_actor.env import AcchServoEnv
 
@@ -210,7 +259,8 @@ def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:3
         ActorConfig(**{k: v for k, v in (view or {}).items() if v is not None})   # the flags given: as train checks them
     except ValidationError as exc:
         raise from_validation(exc) from None
-    env = AcchServoEnv(joint_noise_deg=noise_deg)
+    task_object = checkpoint_object(policy, checkpoint_path, task_object)
+    env = AcchServoEnv(object=task_object, joint_noise_deg=noise_deg)
     view = checkpoint_view(policy, env.palette.digest, checkpoint_path, view)
     env.set_view(**view)
     check_palette(policy, env)
@@ -230,12 +280,14 @@ def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:3
             print(f"\reval [{bar:<{width}}] {done}/{total} rolls, {rate:.1f}/s", end="" if tty else "\n",
                   file=sys.stderr, flush=True)
     results = evaluate(checkpoint_path, rolls, workers, noise_deg, seed, progress, light, color_constancy,
-                       camera, placement, view)
+                       camera, placement, view, task_object)
     if tty:
         print(file=sys.stderr)
     report = {**summarise(results),
               "config": {"rolls": rolls_spec, "workers": workers, "noise_deg": noise_deg,
                          "seed": seed, "max_steps": env.max_steps, "palette": env.palette.digest,
+                         "object": {"name": task_object.name, "digest": task_object.digest,
+                                    "symmetry_deg": task_object.symmetry_deg, "source": task_object.source},
                          "light": list(light), "color_constancy": color_constancy,
                          "camera": camera.changed(), "placement_offset_mm": list(placement), **view},
               "checkpoint": {"path": str(checkpoint_path), "version": policy.meta.get("version"),
@@ -253,7 +305,8 @@ def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:3
     if figures:
         from . import plots
         report["figures"] = [plots.roll_errors(results, report["mean_error_deg"], out / "roll_errors.png"),
-                             plots.q_values_action3(policy, out / "q_values_action3.png")]
+                             plots.q_values_action3(policy, out / "q_values_action3.png",
+                                                       task_object=task_object)]
         for figure in report["figures"]:
             events.image(f"eval/{figure.stem}", figure)
     events.close()
@@ -281,6 +334,7 @@ def run(args: argparse.Namespace) -> int:
     camera, placement = camera_from_args(args)
     view = {name: getattr(args, name) for name in VIEW_FLAGS}
     report = evaluate_checkpoint(args.checkpoint, args.out, args.rolls, args.workers, args.noise_deg, args.seed,
-                                 not args.no_figures, args.light, args.color_constancy, camera, placement, view)
+                                 not args.no_figures, args.light, args.color_constancy, camera, placement, view,
+                                 args.object)
     print(summary_line(report, args.out))
     return 0

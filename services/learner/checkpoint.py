@@ -101,6 +101,13 @@ class Trained:
         palette = self.meta.get("palette")
         return palette if isinstance(palette, str) and palette else None
 
+    @property
+    def object(self) -> dict | None:
+        """The object its transitions were of: digest, name, symmetry_deg (None: not recorded,
+        which only a checkpoint from before objects could be chosen is: the milk pack)."""
+        found = self.meta.get("object")
+        return found if isinstance(found, dict) and found.get("digest") else None
+
 
 def load_trained(path: Path) -> Trained:
     """A checkpoint's codebook and Q-table; CheckpointError (one sentence) when it cannot be used."""

@@ -114,6 +114,7 @@ class TabularLearner:
         self.expected_seq: dict[str, tuple[str, int]] = {}  # actor -> (incarnation, next seq)
         self.palette: str | None = None      # what the first batch named (None: no batch yet)
         self.step_cost: float | None = None
+        self.task_object: dict | None = None  # the object the first batch named: digest, name, symmetry_deg
         self._episodes: dict[str, tuple[int, list]] = {}     # actor -> (episode id, rows) of whole-episode rules
         self.changed = False
 
@@ -166,6 +167,9 @@ class TabularLearner:
         if known is not None and known[0] != batch.incarnation:
             self.drop_actor_episode(actor)   # the actor restarted: its old episode never ends
         self.palette, self.step_cost = batch.palette, batch.step_cost
+        if self.task_object is None:
+            self._take_object({"digest": batch.object_digest, "name": batch.object_name,
+                               "symmetry_deg": batch.symmetry_deg})
         new_ids: dict[int, int] = {}
         states = self._resolve(batch, batch.state[skip:], new_ids)
         next_states = self._resolve(batch, batch.next_state[skip:], new_ids)
@@ -196,6 +200,11 @@ class TabularLearner:
         if self.step_cost is not None and batch.step_cost != self.step_cost:
             raise ProtocolError("task_mismatch", f"rewards with step cost {batch.step_cost}, "
                                 f"this learner's have {self.step_cost}")
+        theirs = (batch.object_digest, batch.symmetry_deg)
+        if self.task_object is not None and theirs != (self.task_object["digest"], self.task_object["symmetry_deg"]):
+            raise ProtocolError("task_mismatch", f"transitions of object {batch.object_name or '(unnamed)'} "
+                                f"({batch.object_digest or 'not said'}), this learner's are of "
+                                f"{self.task_object['name'] or '(unnamed)'} ({self.task_object['digest'] or 'not said'})")
         if self.hindsight is not None and batch.final_views.shape[0]:
             problem = self.hindsight.unfit_width(batch.final_views.shape[1])
             if problem:
@@ -339,6 +348,14 @@ class TabularLearner:
         if current is not None and current[1]:
             self.counters.episodes_dropped += 1
 
+    def _take_object(self, task_object: dict) -> None:
+        """The object this learner's transitions are of; its grasp's symmetry is what the goal
+        roll is known modulo (hindsight.py)."""
+        self.task_object = {"digest": str(task_object.get("digest", "")), "name": str(task_object.get("name", "")),
+                            "symmetry_deg": float(task_object.get("symmetry_deg", 180.0))}
+        if self.hindsight is not None:
+            self.hindsight.period = self.task_object["symmetry_deg"]
+
     # -- state: what a checkpoint holds ---------------------------------------------------
     def state_dict(self) -> tuple[dict[str, np.ndarray], dict]:
         """(arrays, meta): everything needed to continue, for ``load_state_dict``."""
@@ -351,7 +368,7 @@ class TabularLearner:
         arrays.update(self._open_episode_arrays())
         meta = {"settings": self.settings.model_dump(), "counters": self.counters.model_dump(),
                 "expected_seq": {a: list(v) for a, v in self.expected_seq.items()},
-                "palette": self.palette, "step_cost": self.step_cost,
+                "palette": self.palette, "step_cost": self.step_cost, "object": self.task_object,
                 # whole-episode rules: each actor's episode under way, so a resumed learner ends it
                 "open_episodes": [[actor, int(e), len(rows)] for actor, (e, rows) in self._episodes.items()],
                 # where the new states' initialisation stands: a resumed learner draws what this one would
@@ -383,6 +400,9 @@ class TabularLearner:
         palette = meta.get("palette")   # a string since the actors report it (older checkpoints: a map)
         self.palette = palette if isinstance(palette, str) else None
         self.step_cost = meta.get("step_cost")
+        self.task_object = None
+        if isinstance(meta.get("object"), dict):
+            self._take_object(meta["object"])
         self.rng = np.random.default_rng([self.settings.seed, int(meta.get("version", 0))])
         if isinstance(meta.get("rng"), str):
             self.rng.bit_generator.state = json.loads(meta["rng"])

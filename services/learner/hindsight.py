@@ -4,7 +4,8 @@ The arm knows its own pose: it starts every episode at elevation 0, roll 0, and 
 moves the commanded pose by the steps of the action table (``services/task/actions.py``), so the pose at
 every step is the sum of the actions before it. The pack does not move during an episode. So
 an episode that ends in the goal at gripper roll ``g_f`` tells, in hindsight, where the goal
-was for each of its views: the goal roll is ``g_f`` modulo a half turn. From a view's pose
+was for each of its views: the goal roll is ``g_f`` modulo a half turn (modulo the grasp's
+symmetry, for an object with more than one grasp in a half turn: ``services/sim_actor/objects.py``). From a view's pose
 (e, g) the value of *every* action, tried or not, then follows from the action table alone:
 
     after action a the pose is (e', g');  n = (90 - e') / 5 rises are left and
@@ -34,7 +35,7 @@ import math
 
 import numpy as np
 
-from services.acch.rotation import rotation_deg
+from services.acch.rotation import rotation_deg, turn_bins
 from services.task.actions import ACTIONS_DEG, MAX_TURNS_IN_PLACE, RISE_DEG
 from services.task import GOAL_ELEVATION_DEG
 
@@ -59,16 +60,17 @@ def final_roll(actions: np.ndarray) -> float:
     return float(sum(ACTIONS_DEG[a][1] for a in np.asarray(actions).tolist()) % 360.0)
 
 
-def _turns(goal_roll: float, roll: float) -> int:
-    """Roll steps between two rolls, the shorter way modulo a half turn."""
-    d = (goal_roll - roll) % HALF_TURN
-    return int(round(min(d, HALF_TURN - d) / ROLL_STEP_DEG))
+def _turns(goal_roll: float, roll: float, period: float = HALF_TURN) -> int:
+    """Roll steps between two rolls, the shorter way modulo the grasp's symmetry ``period``."""
+    d = (goal_roll - roll) % period
+    return int(round(min(d, period - d) / ROLL_STEP_DEG))
 
 
-def _value(elevation: float, roll: float, goal_roll: float, step_cost: float, gamma: float) -> float:
+def _value(elevation: float, roll: float, goal_roll: float, step_cost: float, gamma: float,
+           period: float = HALF_TURN) -> float:
     """V* of a pose below the top, for a goal at ``goal_roll``."""
     n = int(round((GOAL_ELEVATION_DEG - elevation) / RISE_DEG))
-    k = _turns(goal_roll, roll)
+    k = _turns(goal_roll, roll, period)
     geometric = (lambda m: m) if gamma == 1.0 else (lambda m: (1.0 - gamma ** m) / (1.0 - gamma))
     if k <= n * (1 + MAX_TURNS_IN_PLACE):
         m = max(n, k)
@@ -76,24 +78,26 @@ def _value(elevation: float, roll: float, goal_roll: float, step_cost: float, ga
     return -step_cost * geometric(n) - gamma ** (n - 1)
 
 
-def action_values(elevation: float, roll: float, goal_roll: float, step_cost: float, gamma: float) -> np.ndarray:
+def action_values(elevation: float, roll: float, goal_roll: float, step_cost: float, gamma: float,
+                  period: float = HALF_TURN) -> np.ndarray:
     """Q* of all actions at a pose, for a goal at ``goal_roll`` (the module docstring)."""
     q = np.empty(len(ACTIONS_DEG))
     for a, (d_e, d_g) in enumerate(ACTIONS_DEG):
         e2, g2 = min(GOAL_ELEVATION_DEG, elevation + d_e), (roll + d_g) % 360.0
         if e2 >= GOAL_ELEVATION_DEG:
-            q[a] = (1.0 if _turns(goal_roll, g2) == 0 else -1.0) - step_cost
+            q[a] = (1.0 if _turns(goal_roll, g2, period) == 0 else -1.0) - step_cost
         else:
-            q[a] = -step_cost + gamma * _value(e2, g2, goal_roll, step_cost, gamma)
+            q[a] = -step_cost + gamma * _value(e2, g2, goal_roll, step_cost, gamma, period)
     return q
 
 
 def episode_labels(actions: np.ndarray, step_cost: float, gamma: float,
-                   goal_roll: float | None) -> np.ndarray:
+                   goal_roll: float | None, period: float = HALF_TURN) -> np.ndarray:
     """Q* of every action at every view of an episode (rows: steps) whose goal was at
-    ``goal_roll``; by default the roll it ended at (an episode that reached the goal)."""
+    ``goal_roll`` (modulo ``period``, the grasp's symmetry); by default the roll it ended at (an
+    episode that reached the goal)."""
     goal_roll = final_roll(actions) if goal_roll is None else goal_roll
-    return np.stack([action_values(e, g, goal_roll, step_cost, gamma) for e, g in poses(actions)])
+    return np.stack([action_values(e, g, goal_roll, step_cost, gamma, period) for e, g in poses(actions)])
 
 
 GOAL_VIEW_BINS = 36          # the goal check's angle bins: what an actor's final views hold
@@ -122,7 +126,8 @@ class HindsightLabels:
     ``FREEZE_AFTER_GOALS`` goal views); after that they are labelled once and dropped.
     """
 
-    def __init__(self, capacity: int = 64):
+    def __init__(self, capacity: int = 64, period: float = HALF_TURN):
+        self.period = float(period)     # the grasp's symmetry: the goal roll is known modulo it
         self.label_sum = np.zeros((capacity, len(ACTIONS_DEG)))
         self.label_n = np.zeros(capacity, np.int64)
         self.reference: np.ndarray | None = None    # sum of the goal episodes' final views
@@ -150,9 +155,19 @@ class HindsightLabels:
         return self.n_goals >= FREEZE_AFTER_GOALS
 
     def _add(self, states, actions, goal_roll: float, sign: int, step_cost: float, gamma: float) -> None:
-        labels = episode_labels(actions, step_cost, gamma, goal_roll)
+        labels = episode_labels(actions, step_cost, gamma, goal_roll, self.period)
         np.add.at(self.label_sum, states, sign * labels)
         np.add.at(self.label_n, states, sign)
+
+    def _aligned(self, view: np.ndarray) -> np.ndarray:
+        """A goal view turned into line with the reference: an object with more than one grasp in
+        a half turn ends its goals at views turned by whole symmetry periods from each other."""
+        if self.reference is None or self.period >= HALF_TURN:
+            return view
+        n = _n_colors(view.shape[0])
+        turned = rotation_deg(view, self.reference / self.n_goals, n, GOAL_VIEW_BINS)
+        periods = int(round(turned / self.period))
+        return turn_bins(view, -periods * self.period, GOAL_VIEW_BINS) if periods else view
 
     def goal_roll_of_crash(self, actions, view: np.ndarray) -> float | None:
         """Where the goal was for a crash ending in ``view`` (None before any goal view)."""
@@ -160,6 +175,7 @@ class HindsightLabels:
             return None
         mean = self.reference / self.n_goals
         turned = rotation_deg(view, mean, _n_colors(view.shape[0]), GOAL_VIEW_BINS)   # ~ final - goal
+        turned = (turned + self.period / 2) % self.period - self.period / 2   # to the nearest grasp
         k = int(round(turned / ROLL_STEP_DEG)) or (1 if turned >= 0 else -1)   # a crash: not this roll
         return (final_roll(actions) - ROLL_STEP_DEG * k) % 360.0
 
@@ -169,6 +185,7 @@ class HindsightLabels:
         if goal:
             self._add(states, actions, None, 1, step_cost, gamma)   # the roll it ended at
             if view is not None and not self.frozen:
+                view = self._aligned(view)
                 self.reference = view.astype(np.float64) if self.reference is None else self.reference + view
                 self.n_goals += 1
                 self._relabel(step_cost, gamma)

@@ -51,7 +51,7 @@ class Actor:
 
         self.config = config
         self.run_id = run_id
-        self.env = env or AcchServoEnv(joint_noise_deg=config.joint_noise_deg,
+        self.env = env or AcchServoEnv(object=config.object, joint_noise_deg=config.joint_noise_deg,
                                        rewards=Rewards(step_cost=config.step_cost), camera=config.camera,
                                        placement_offset_mm=config.placement_offset_mm,
                                        smoothing_px=config.smoothing_px, tone_correction=config.tone_correction)
@@ -60,8 +60,11 @@ class Actor:
         self.rng = np.random.default_rng([config.seed, stream])
         self.replica = Replica(run_id, self.env.observation_space.shape[0])
         self.signer, self.verifier = signer, verifier   # --secrets: sign what it sends, check what it takes
+        obj = self.env.object
         self.batches = BatchBuilder(run_id, config.actor_id, new_incarnation(),
-                                    self.env.view_digest, self.env.rewards.step_cost)
+                                    self.env.view_digest, self.env.rewards.step_cost,
+                                    task_object={"object_digest": obj.digest, "object_name": obj.name[:64],
+                                                 "symmetry_deg": obj.symmetry_deg})
         self.transitions_sent = 0
         self.episodes_done = 0
         self.steps_done = 0       # env steps taken (the --steps budget counts them)

@@ -13,12 +13,13 @@ FLUSH_SECONDS = 0.05   # a service's actor publishes within this of a batch's fi
 
 class BatchBuilder:
     def __init__(self, run_id: str, actor_id: str, incarnation: str, palette: str, step_cost: float,
-                 flush_seconds: float | None = FLUSH_SECONDS):
+                 flush_seconds: float | None = FLUSH_SECONDS, task_object: dict | None = None):
         """``flush_seconds`` None: batches end on counts alone (in process, so that a seed gives the
         same batches, the same planning points and so the same Q-table every time)."""
         self.flush_seconds = flush_seconds
         self.run_id, self.actor_id, self.incarnation = run_id, actor_id, incarnation
         self.palette, self.step_cost = palette, step_cost
+        self.task_object = task_object or {}   # object_digest, object_name, symmetry_deg of the batches
         self.next_seq = 0
         self.rows: list[tuple] = []
         self.new_acchs: list[np.ndarray] = []
@@ -70,7 +71,7 @@ class BatchBuilder:
         views = self.final_views if len(self.final_views) == n_terminated else []   # all or none
         batch = TransitionBatch(
             run_id=self.run_id, actor_id=self.actor_id, incarnation=self.incarnation,
-            palette=self.palette, step_cost=self.step_cost, first_seq=self.next_seq,
+            palette=self.palette, step_cost=self.step_cost, **self.task_object, first_seq=self.next_seq,
             episode_id=np.array(cols[0], np.int64), step=np.array(cols[1], np.int32),
             state=np.array(cols[2], np.int32), action=np.array(cols[3], np.int8),
             reward=np.array(cols[4], np.float32), next_state=np.array(cols[5], np.int32),

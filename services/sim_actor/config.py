@@ -17,13 +17,15 @@ from .camera import IDEAL as IDEAL_CAMERA
 from .camera import CameraRandomizer, CameraSettings
 from .camera import add_arguments as camera_flags
 from .camera import from_args as camera_from_args
-from .physics import LightRandomizer
+from .builtin_objects import BUILT_IN
+from .objects import DEFAULT_OBJECT
+from .physics import LightRandomizer, checked_object
 from services.task import DEFAULT_JOINT_NOISE_DEG, DEFAULT_STEP_COST
 
 # Exploration by learning rule (services/recipes.py): the one-step rules need more of it than
 # the planning ones. train passes it to every actor; an actor alone takes the default rule's.
 
-FLAGS = ("episodes", "steps", "light_randomize", "camera_randomize", "smoothing_px", "tone_correction", "seed", "epsilon_start", "epsilon_end", "epsilon_episodes", "batch_size", "outbox_mb", "outbox_dir",
+FLAGS = ("object", "episodes", "steps", "light_randomize", "camera_randomize", "smoothing_px", "tone_correction", "seed", "epsilon_start", "epsilon_end", "epsilon_episodes", "batch_size", "outbox_mb", "outbox_dir",
          "joint_noise_deg", "step_cost")
 
 
@@ -32,6 +34,8 @@ class ActorConfig(BaseModel):
     actor_index: int | None = Field(0, ge=0)   # None: auto (see shard.py)
     n_actors: int = Field(1, ge=1)
     actor_id: str = "0"
+    object: str = Field(DEFAULT_OBJECT, description="the object on the turntable: a built-in one "
+                        f"({', '.join(BUILT_IN)}) or a folder holding object.json (README: bring your own object)")
     episodes: int | None = Field(None, ge=1, description="stop after this many episodes (default: run until stopped)")
     steps: int | None = Field(None, ge=1, le=10**12, description="stop after this many env steps, within an "
                               "episode if need be (default: no limit)")
@@ -72,6 +76,12 @@ class ActorConfig(BaseModel):
             raise ValueError(f"actor index {self.actor_index} must be below the actor count {self.n_actors}")
         keys.check_chunk("actor id", self.actor_id)
         return self
+
+    @field_validator("object")
+    @classmethod
+    def _object(cls, value: str) -> str:
+        checked_object(value)      # ObjectError: one sentence, before anything starts
+        return value
 
     @field_validator("light_randomize", "camera_randomize")
     @classmethod

@@ -60,7 +60,7 @@ from .camera import IDEAL as IDEAL_CAMERA
 from .camera import CameraSettings
 from .camera import apply as camera_image
 from .palette_cache import install_constancy_table, scene_palette
-from .physics import DEFAULT_CAMERA_DISTANCE_M, DEFAULT_LIGHT, KatanaPhysics
+from .physics import DEFAULT_LIGHT, KatanaPhysics
 from services.task import (DEFAULT_GOAL_TOLERANCE_DEG, DEFAULT_JOINT_NOISE_DEG, DEFAULT_MAX_STEPS,  # noqa: F401
                    GOAL_ELEVATION_DEG, GoalCheck, Rewards, roll_error_deg)
 
@@ -87,7 +87,7 @@ class AcchServoEnv(gym.Env):
                  max_steps: int = DEFAULT_MAX_STEPS,
                  goal_tolerance_deg: float = DEFAULT_GOAL_TOLERANCE_DEG,
                  rewards: Rewards | None = None,
-                 camera_distance_m: float = DEFAULT_CAMERA_DISTANCE_M,
+                 camera_distance_m: float | None = None, object=None,
                  n_colors: int = 20, n_angle_bins: int = 10, radius: float = DEFAULT_RADIUS,
                  light=DEFAULT_LIGHT, color_constancy: str = DEFAULT_CONSTANCY,
                  camera: CameraSettings | dict | None = None, placement_offset_mm=(0.0, 0.0),
@@ -107,7 +107,8 @@ class AcchServoEnv(gym.Env):
         self.goal_check = GoalCheck(tolerance_deg=float(goal_tolerance_deg))
         self.rewards = rewards or Rewards()
         self.n_colors, self.n_angle_bins, self.radius = n_colors, n_angle_bins, radius
-        self.physics = KatanaPhysics(camera_distance_m=camera_distance_m)
+        self.physics = KatanaPhysics(camera_distance_m=camera_distance_m, object=object)
+        self.object = self.physics.object
         self.palette, self.palette_path = scene_palette(self.physics, n_colors)
         self.mask = disk_mask(self.physics.image_size)
         self.constancy = PaletteConstancy(self.palette, self.mask, color_constancy, self.physics.light_headroom())
@@ -175,18 +176,33 @@ class AcchServoEnv(gym.Env):
         check = self.goal_check
         return acch(self.labels(rgb, gains), self.n_colors, check.n_angle_bins, check.radius, self.mask)
 
+    def goal_rolls(self, object_roll_deg: float) -> list[float]:
+        """The gripper rolls that grasp the object at ``object_roll_deg``, within a half turn (the
+        ACCH's own symmetry): the grasp axis's, and every turn by the object's symmetry after it."""
+        first = object_roll_deg + self.object.grasp_offset_deg
+        return [(first + k * self.object.symmetry_deg) % 360.0 for k in range(int(round(180.0 / self.object.symmetry_deg)))]
+
     def goal_comparison(self, rgb: np.ndarray, object_roll_deg: float) -> tuple[float, float, float]:
         """(rotation in deg, cross-colour L1 distance, coherence) of an image against the goal
-        image; the goal check reads the rotation and the coherence (``GoalCheck``)."""
+        image, or, for an object with more than one grasp in a half turn, against the goal image
+        of the grasp it is nearest; the goal check reads the rotation and the coherence
+        (``GoalCheck``)."""
         n, bins = self.n_colors, self.goal_check.n_angle_bins
         # the episode's own image keeps the episode's correction (estimated once, in _move)
         mine = self.goal_features(rgb, self._gains if rgb is self._image else None)
         if rgb is self._image:
             self.final_view = mine     # what an actor sends with the episode's last transition
-        goal = self._goal_of(object_roll_deg)
-        return (rotation_deg(mine, goal, n, bins),
-                distance(cross_color_part(mine, n, bins), cross_color_part(goal, n, bins), "l1"),
-                coherence(mine, goal, n, bins))
+        best = None
+        for goal_roll in self.goal_rolls(object_roll_deg):
+            goal = self._goal_of(object_roll_deg, goal_roll)
+            found = (rotation_deg(mine, goal, n, bins),
+                     distance(cross_color_part(mine, n, bins), cross_color_part(goal, n, bins), "l1"),
+                     coherence(mine, goal, n, bins))
+            if best is None or self.goal_check.is_goal(found[0], found[2]) > self.goal_check.is_goal(best[0], best[2]) \
+                    or (self.goal_check.is_goal(found[0], found[2]) == self.goal_check.is_goal(best[0], best[2])
+                        and abs(found[0]) < abs(best[0])):
+                best = found
+        return best
 
     def _move(self) -> np.ndarray:
         self.physics.move_to(self.elevation_deg, self.roll_deg, self.joint_noise_deg, self.np_random)
@@ -246,31 +262,41 @@ class AcchServoEnv(gym.Env):
             self._tone_lut = (None if tone == 1.0 else np.clip(
                 np.rint(255.0 * (np.arange(256) / 255.0) ** tone), 0, 255).astype(np.uint8))
 
-    def goal_image(self, object_roll_deg: float) -> np.ndarray:
+    def goal_image(self, object_roll_deg: float, gripper_roll_deg: float | None = None) -> np.ndarray:
         """The goal view: the reference a cell records once, with the ideal camera on its
-        mount and the pack at its nominal place; noise-free, elevation 90, gripper roll =
-        object roll.
+        mount and the object at its nominal place; noise-free, elevation 90, the gripper roll
+        lined up with the grasp axis (``gripper_roll_deg``: one of ``goal_rolls``; default the
+        first).
 
         Leaves the arm, the mount and the placement as they were."""
         physics = self.physics
+        if gripper_roll_deg is None:
+            gripper_roll_deg = self.goal_rolls(object_roll_deg)[0]
         joints, mount, placement = physics.joints(), physics.mount, physics.placement_offset_mm
         physics.set_mount(0.0, 0.0)
         physics.set_placement((0.0, 0.0))
         physics.set_object_roll(object_roll_deg)
-        physics.set_joints(physics.inverse_kinematics(GOAL_ELEVATION_DEG, object_roll_deg))
+        physics.set_joints(physics.inverse_kinematics(GOAL_ELEVATION_DEG, gripper_roll_deg))
         image = physics.render()
         physics.set_mount(*mount)
         physics.set_placement(placement)
         physics.set_joints(joints)
         return image
 
-    def _goal_of(self, object_roll_deg: float) -> np.ndarray:
-        key = round(object_roll_deg % 360.0, 6)
+    def _goal_of(self, object_roll_deg: float, gripper_roll_deg: float) -> np.ndarray:
+        key = (round(object_roll_deg % 360.0, 6), round(gripper_roll_deg % 360.0, 6))
         if key not in self._goal_features:
             if len(self._goal_features) >= 720:
                 self._goal_features.clear()
-            self._goal_features[key] = self.goal_features(self.goal_image(key))
+            self._goal_features[key] = self.goal_features(self.goal_image(*key))
         return self._goal_features[key]
+
+    def roll_error(self, gripper_roll_deg: float, object_roll_deg: float) -> tuple[float, float]:
+        """(grasp error in [0, symmetry / 2], the paper's literal error in [0, 180]): the gripper
+        roll against the nearest grasp, and against the object's roll turned by the grasp axis."""
+        goal = object_roll_deg + self.object.grasp_offset_deg
+        return (roll_error_deg(gripper_roll_deg, goal, self.object.symmetry_deg),
+                roll_error_deg(gripper_roll_deg, goal, 360.0))
 
     # -- Gymnasium API ------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -332,14 +358,15 @@ class AcchServoEnv(gym.Env):
 
     def _info(self, outcome: str | None, comparison: tuple[float, float, float] | None) -> dict:
         achieved = self.physics.achieved_pose()
+        errors = self.roll_error(achieved.gripper_roll_deg, self.object_roll_deg)
         return {
             "gripper_elevation_deg": achieved.gripper_elevation_deg,
             "gripper_roll_deg": achieved.gripper_roll_deg,
             "commanded_elevation_deg": self.elevation_deg,
             "commanded_roll_deg": self.roll_deg,
             "object_roll_deg": self.object_roll_deg,
-            "roll_error_deg": roll_error_deg(achieved.gripper_roll_deg, self.object_roll_deg),
-            "roll_error_360_deg": roll_error_deg(achieved.gripper_roll_deg, self.object_roll_deg, 360.0),
+            "roll_error_deg": errors[0],
+            "roll_error_360_deg": errors[1],
             "off_axis_m": achieved.off_axis_m,
             "goal_rotation_deg": None if comparison is None else comparison[0],
             "goal_distance": None if comparison is None else comparison[1],

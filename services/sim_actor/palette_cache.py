@@ -1,7 +1,7 @@
 """The scene's palette: fitted once from renders spread over the pose space, cached on disk.
 
 Every process (actors, learner, evaluation) must label pixels alike, so the palette is keyed by
-the scene's content (``scene_digest``: XML, mesh, texture) and the fit parameters, and written
+the scene's content (``scene_digest``: XML, the object's mesh and texture, where it stands) and the fit parameters, and written
 atomically to the cache folder: ``$ACCH_SERVO_CACHE``, else ``$XDG_CACHE_HOME/acch-servo``,
 else ``~/.cache/acch-servo``. Two processes that fit at once write the same file.
 """
@@ -37,7 +37,7 @@ def cache_dir() -> Path:
 
 
 def palette_key(n_colors: int, physics: KatanaPhysics) -> str:
-    spec = (f"{scene_digest()}|{n_colors}|{physics.image_size}|{physics.camera_distance_m}|"
+    spec = (f"{scene_digest(physics.object, physics.layout)}|{n_colors}|{physics.image_size}|{physics.camera_distance_m}|"
             f"{FIT_ELEVATIONS_DEG}|{FIT_GRIPPER_ROLLS_DEG}|{FIT_OBJECT_ROLLS_DEG}|{FIT_SEED}")
     return hashlib.sha256(spec.encode()).hexdigest()[:16]
 

@@ -12,8 +12,11 @@ from .camera import add_arguments as camera_flags
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--object", default=None, metavar="NAME|FOLDER",
+                        help="the object on the turntable: a built-in one or a folder holding object.json "
+                             "(default milk-pack)")
     parser.add_argument("--object-roll", type=float, default=0.0, metavar="DEG",
-                        help="the pack's roll on the turntable (deg, default 0)")
+                        help="the object's roll on the turntable (deg, default 0)")
     parser.add_argument("--elevation", type=float, default=0.0, metavar="DEG",
                         help="gripper elevation, 0 (level) .. 90 (above), default 0")
     parser.add_argument("--roll", type=float, default=0.0, metavar="DEG", help="gripper roll (deg)")
@@ -30,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from .camera import apply, describe, from_args
-    from .physics import KatanaPhysics, parse_light
+    from .physics import KatanaPhysics, checked_object, parse_light
 
     for name in ("object_roll", "elevation", "roll"):
         if not math.isfinite(getattr(args, name)):
@@ -41,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"folder {args.out.parent} does not exist")
     light = parse_light(args.light)
     camera, placement = from_args(args)
-    physics = KatanaPhysics()
+    physics = KatanaPhysics(object=checked_object(args.object))
     try:
         physics.set_light(light)
         physics.set_mount(camera.mount_tilt_deg, camera.mount_offset_mm)
@@ -53,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
         physics.close()
     if not cv2.imwrite(str(args.out), rgb[..., ::-1]):
         raise UsageError(f"could not write {args.out}")
-    print(f"wrote {args.out} ({rgb.shape[1]}x{rgb.shape[0]}): object roll {args.object_roll:g}, "
+    print(f"wrote {args.out} ({rgb.shape[1]}x{rgb.shape[0]}): {physics.object.name}, object roll {args.object_roll:g}, "
           f"elevation {args.elevation:g}, roll {args.roll:g} deg, light {','.join(f'{v:g}' for v in light)}, "
           f"camera {describe(camera, placement)}")
     return 0

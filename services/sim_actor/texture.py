@@ -14,26 +14,32 @@ import functools
 import cv2
 import numpy as np
 
-ATLAS_SIZE = 510
-CELL = ATLAS_SIZE // 3        # a 3 x 2 grid of cells, 170 px each way (255 px tall)
+ATLAS_SIZE = 510              # a 3 x 2 grid of cells, 170 x 255 px
 GUTTER = 12                   # px of replicated border around each face: texture filtering
                               # near a face's edge must not pull in a neighbouring face
 
 _GRID = {"front": (0, 0), "back": (1, 0), "left": (2, 0),     # +x, -x, +y faces
          "right": (0, 1), "top": (1, 1), "bottom": (2, 1)}    # -y, +z, -z faces
-_CELL_H = ATLAS_SIZE // 2
 
 
-def _face_rect_px(face: str) -> tuple[int, int, int, int]:
+BOX_FACE_NAMES = tuple(_GRID)
+
+
+def _face_rect_px(face: str, atlas_px: int = ATLAS_SIZE) -> tuple[int, int, int, int]:
     col, row = _GRID[face]
-    x0, y0 = col * CELL, row * _CELL_H
-    return x0 + GUTTER, y0 + GUTTER, x0 + CELL - GUTTER, y0 + _CELL_H - GUTTER
+    cell_w, cell_h, gutter = atlas_px // 3, atlas_px // 2, GUTTER * atlas_px // ATLAS_SIZE
+    x0, y0 = col * cell_w, row * cell_h
+    return x0 + gutter, y0 + gutter, x0 + cell_w - gutter, y0 + cell_h - gutter
 
 
-# face -> (u0, v0, u1, v1): the face's picture inside its cell, as fractions of the atlas
-# (v growing downward in the image)
-PACK_FACES = {face: (x0 / ATLAS_SIZE, y0 / ATLAS_SIZE, x1 / ATLAS_SIZE, y1 / ATLAS_SIZE)
-              for face, (x0, y0, x1, y1) in ((f, _face_rect_px(f)) for f in _GRID)}
+def box_faces_uv(atlas_px: int = ATLAS_SIZE) -> dict[str, tuple[float, float, float, float]]:
+    """face -> (u0, v0, u1, v1): the face's picture inside its cell, as fractions of the atlas
+    (v growing downward in the image)."""
+    return {face: (x0 / atlas_px, y0 / atlas_px, x1 / atlas_px, y1 / atlas_px)
+            for face, (x0, y0, x1, y1) in ((f, _face_rect_px(f, atlas_px)) for f in _GRID)}
+
+
+PACK_FACES = box_faces_uv()
 
 # RGB colours, chosen far apart in chromaticity so the palette separates them
 _COLOURS = {
@@ -84,11 +90,21 @@ def pack_atlas() -> np.ndarray:
                   _COLOURS["black"], -1)
     bottom = _cell(faces, "bottom")
     _fill(bottom, "brown")
-    atlas = np.zeros((ATLAS_SIZE, ATLAS_SIZE, 3), np.uint8)
-    for face, picture in faces.items():
-        x0, y0, x1, y1 = _face_rect_px(face)
-        atlas[y0 - GUTTER:y1 + GUTTER, x0 - GUTTER:x1 + GUTTER] = cv2.copyMakeBorder(
-            picture, GUTTER, GUTTER, GUTTER, GUTTER, cv2.BORDER_REPLICATE)
+    return box_atlas(faces)
+
+
+def box_atlas(pictures: dict[str, np.ndarray], atlas_px: int = ATLAS_SIZE) -> np.ndarray:
+    """(atlas_px, atlas_px, 3) uint8 RGB atlas of a box's six faces (``pictures``: face -> RGB
+    image, resized to its cell), each face's border replicated into its gutter."""
+    atlas = np.zeros((atlas_px, atlas_px, 3), np.uint8)
+    gutter = GUTTER * atlas_px // ATLAS_SIZE
+    for face in BOX_FACE_NAMES:
+        x0, y0, x1, y1 = _face_rect_px(face, atlas_px)
+        picture = pictures[face]
+        if picture.shape[:2] != (y1 - y0, x1 - x0):
+            picture = cv2.resize(picture, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+        atlas[y0 - gutter:y1 + gutter, x0 - gutter:x1 + gutter] = cv2.copyMakeBorder(
+            picture, gutter, gutter, gutter, gutter, cv2.BORDER_REPLICATE)
     return atlas
 
 

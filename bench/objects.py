@@ -1,0 +1,190 @@
+"""Any textured object: the default training on every built-in object, held to every target.
+
+    python bench/objects.py [--objects all|NAME,...] [--seeds 3] [--steps 20000] [--every 5000]
+                            [--workers 2] [--out runs/objects] [--replot]
+
+Each (object, seed) run is the default recipe (``acch-servo train``'s: hindsight, 20,000 env
+steps under a random light and camera, its image smoothing and tone correction) with the actor's
+episode loop and the learner in-process (``services/in_process.py``, as ``bench/few_trials.py``,
+whose run it is). At the first episode end past every ``--every`` steps and at the end the greedy
+controller is evaluated on the held-out rolls (0.5:360:1, noise seed 1), at the end also on the
+360 training rolls (0:360:1, seed 0). Targets: mean <= 2 deg, p95 <= 5, max <= 10, every
+episode at the top.
+
+Besides, per object, what limits the ACCH, measured on its goal views (noise-free, 18 object
+rolls): the largest share of the camera's disk in one palette colour, and the goal check's
+rotation read against a true turn of 5 deg (its error).
+
+Prints one line per object (steps to every target per seed, first/for good; mean / p95 / max
+at the end on both roll sets; training time; states; the two limits) and a summary line;
+writes DIR/objects.json, DIR/objects.md (the docs' table) and DIR/views.png (each object's start
+and goal views side by side; ``--views-only`` draws just that, e.g. for the README's picture).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from few_trials import run_one, steps_to_targets  # noqa: E402
+
+from services.evaluation.targets import meets  # noqa: E402
+
+HELD_OUT = "0.5:360:1"
+
+
+def limits(name: str) -> dict:
+    """What limits the ACCH on an object's goal views (the module docstring)."""
+    from services.acch import rotation_deg
+    from services.sim_actor.env import AcchServoEnv
+
+    env = AcchServoEnv(object=name)
+    n, bins = env.n_colors, env.goal_check.n_angle_bins
+    shares, misses = [], []
+    for roll in range(0, 180, 10):
+        goal_roll = env.goal_rolls(roll)[0]
+        image = env.goal_image(roll, goal_roll)
+        labels = env.labels(image)[env.mask]
+        shares.append(np.bincount(labels.ravel(), minlength=n).max() / labels.size)
+        turned = env.goal_features(env.goal_image(roll, goal_roll + 5.0))
+        misses.append(abs(abs(rotation_deg(turned, env.goal_features(image), n, bins)) - 5.0))
+    env.close()
+    return {"one_colour_share": float(np.max(shares)), "rotation_read_error_5deg": float(np.median(misses))}
+
+
+def views(names: list[str], path: Path) -> Path:
+    """Each object's start view (elevation 0, gripper roll 0) and goal view (elevation 90), the
+    object at roll 30, side by side: one row per object, named."""
+    import cv2
+
+    from services.sim_actor.env import AcchServoEnv
+
+    tiles = []
+    for name in names:
+        env = AcchServoEnv(object=name)
+        physics = env.physics
+        physics.set_object_roll(30.0)
+        physics.set_joints(physics.inverse_kinematics(0.0, 0.0))
+        start = physics.render()
+        goal = env.goal_image(30.0)
+        label = np.full((200, 150, 3), 255, np.uint8)
+        obj = env.object
+        lines = [name, "x".join(f"{v * 100:.3g}" for v in obj.size_m) + " cm", f"grasp mod {obj.symmetry_deg:g} deg"]
+        for k, text in enumerate(lines):
+            cv2.putText(label, text, (6, 80 + 24 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        tiles.append(np.hstack([label, start, np.full((200, 4, 3), 255, np.uint8), goal]))
+        env.close()
+    pairs = [np.hstack([tiles[i], np.full((200, 12, 3), 255, np.uint8),
+                        tiles[i + 1] if i + 1 < len(tiles) else np.full_like(tiles[i], 255)])
+             for i in range(0, len(tiles), 2)]
+    picture = np.vstack([np.vstack([p, np.full((6, p.shape[1], 3), 255, np.uint8)]) for p in pairs])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), picture[..., ::-1])
+    return path
+
+
+def line(name: str, runs: list[dict], limit: dict) -> str:
+    needed = [steps_to_targets(r) for r in runs]
+    held = [r["points"][-1] for r in runs]
+    train = [r["train_rolls"] for r in runs]
+
+    def figs(rows):
+        return ", ".join(f"{r['mean_error_deg']:.2f}/{r['p95_error_deg']:.2f}/{r['max_error_deg']:.2f}"
+                         + ("" if r["reached_top_rate"] == 1 else f" top {r['reached_top_rate']:.0%}") for r in rows)
+    met = sum(n[1] is not None and meets(t) for n, t in zip(needed, train))
+    shown = ", ".join("/".join("-" if v is None else str(v) for v in n) for n in needed)
+    return (f"{name}: {met}/{len(runs)} seeds meet every target; steps to targets (first/for good) [{shown}]; "
+            f"at the end held-out {figs(held)}, 0:360:1 {figs(train)} (mean/p95/max deg); "
+            f"train {statistics.median(r['wall_s'] for r in runs):.0f} s, states "
+            f"{'/'.join(str(r['states']) for r in runs)}; one colour {limit['one_colour_share']:.0%} of the top view, "
+            f"rotation read off by {limit['rotation_read_error_5deg']:.2f} deg at 5")
+
+
+def table(by_object: dict, limit: dict) -> str:
+    rows = ["| object | seeds meeting every target | steps to targets (per seed) | held-out mean / p95 / max "
+            "(per seed) | 0:360:1 mean / p95 / max (per seed) | states | train s | one colour | rotation read off at 5 deg |",
+            "| --- | ---: | --- | --- | --- | --- | ---: | ---: | ---: |"]
+    for name, runs in by_object.items():
+        needed = [steps_to_targets(r) for r in runs]
+        train = [r["train_rolls"] for r in runs]
+        met = sum(n[1] is not None and meets(t) for n, t in zip(needed, train))
+
+        def figs(rows):
+            return "; ".join(f"{r['mean_error_deg']:.2f} / {r['p95_error_deg']:.2f} / {r['max_error_deg']:.2f}"
+                             for r in rows)
+        rows.append(f"| {name} | {met}/{len(runs)} | {', '.join('-' if n[1] is None else str(n[1]) for n in needed)} | "
+                    f"{figs([r['points'][-1] for r in runs])} | {figs(train)} | "
+                    f"{'/'.join(str(r['states']) for r in runs)} | {statistics.median(r['wall_s'] for r in runs):.0f} | "
+                    f"{limit[name]['one_colour_share']:.0%} | {limit[name]['rotation_read_error_5deg']:.2f} |")
+    return "\n".join(rows) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    from services.sim_actor.builtin_objects import BUILT_IN
+    from services.recipes import DEFAULT_ALGO, RECIPES
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--objects", default="all", help=f"all, or some of {','.join(BUILT_IN)} (comma-separated)")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds per object (default 3)")
+    parser.add_argument("--steps", type=int, default=RECIPES[DEFAULT_ALGO].steps,
+                        help=f"env steps per run (default {RECIPES[DEFAULT_ALGO].steps}, the default recipe's)")
+    parser.add_argument("--every", type=int, default=5000, help="evaluate every this many env steps (default 5000)")
+    parser.add_argument("--workers", type=int, default=2, help="runs at once (default 2)")
+    parser.add_argument("--out", type=Path, default=Path("runs/objects"))
+    parser.add_argument("--replot", action="store_true", help="only print the lines and redraw from the JSON")
+    parser.add_argument("--views-only", type=Path, default=None, metavar="PNG",
+                        help="only draw every object's start and goal views into PNG")
+    args = parser.parse_args(argv)
+    names = list(BUILT_IN) if args.objects == "all" else [n.strip() for n in args.objects.split(",") if n.strip()]
+    unknown = [n for n in names if n not in BUILT_IN]
+    if unknown or not names:
+        parser.error(f"--objects: {', '.join(unknown) or 'none given'}; give all or some of {', '.join(BUILT_IN)}")
+    if args.views_only:
+        print(f"objects: views of {len(names)} objects in {views(names, args.views_only)}")
+        return 0
+    if not (1 <= args.seeds <= 20 and args.steps >= 1 and args.every >= 1 and args.workers >= 1):
+        parser.error("--seeds must lie in 1..20, and --steps, --every and --workers must be >= 1")
+    args.out.mkdir(parents=True, exist_ok=True)
+    store = args.out / "objects.json"
+    started = time.time()
+    if args.replot:
+        if not store.is_file():
+            parser.error(f"--replot: {store} does not exist; run without --replot first")
+        saved = json.loads(store.read_text())
+        results, limit = saved["runs"], saved["limits"]
+    else:
+        limit = {name: limits(name) for name in names}
+        # seed by seed: with the time to run only some, every object has its first seeds
+        jobs = [(DEFAULT_ALGO, seed, args.steps, args.every, HELD_OUT, str(args.out), {"object": name}, name)
+                for seed in range(args.seeds) for name in names]
+        results = []
+        with mp.get_context("spawn").Pool(args.workers) as pool:
+            for result in pool.imap_unordered(run_one, jobs):
+                results.append(result)
+                store.write_text(json.dumps({"runs": results, "limits": limit}, indent=1))
+    by_object = {name: sorted((r for r in results if r["name"] == name), key=lambda r: r["seed"]) for name in names}
+    by_object = {name: runs for name, runs in by_object.items() if runs}
+    for name, runs in by_object.items():
+        print(line(name, runs, limit[name]), flush=True)
+    (args.out / "objects.md").write_text(table(by_object, limit))
+    views(list(by_object), args.out / "views.png")
+    all_met = [name for name, runs in by_object.items()
+               if all(steps_to_targets(r)[1] is not None and meets(r["train_rolls"]) for r in runs)]
+    print(f"objects ({len(by_object)} objects x {args.seeds} seeds, {args.steps} env steps, default recipe): "
+          f"every target on every seed for {len(all_met)}/{len(by_object)} ({', '.join(all_met) or 'none'}); "
+          f"{time.time() - started:.0f} s; table {args.out / 'objects.md'}, views {args.out / 'views.png'}", flush=True)
+    return 0 if len(all_met) == len(by_object) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
