@@ -17,6 +17,7 @@ x-settings: &settings
   ACCH_ROUTER_LISTEN: ${ACCH_ROUTER_LISTEN:-tcp/127.0.0.1:7447}   # where the router listens
   ACCH_ALGO: ${ACCH_ALGO:-hindsight}                # hindsight | dyna | q | mc (services/recipes.py)
   ACCH_SEED: ${ACCH_SEED:-0}
+  ACCH_OBJECT: ${ACCH_OBJECT:-milk-pack}            # a built-in object, or your own folder put in ${ACCH_RUNS}: /runs/FOLDER
   ACCH_NOISE_DEG: ${ACCH_NOISE_DEG:-0.5}            # joint noise sigma of the actors
   ACCH_STEP_COST: ${ACCH_STEP_COST:-0.03}           # the task's cost per step; 0 (the paper's rewards) for q and mc
   ACCH_LIGHT_RANDOMIZE: ${ACCH_LIGHT_RANDOMIZE:-0.35:1.6:1.8}   # a random light each episode, LOW:HIGH:RATIO, or off
@@ -76,7 +77,7 @@ services:
     depends_on: [router, learner]
     command:
       - >-
-        exec acch-servo actor --actor-index auto --seed "$$ACCH_SEED" --noise-deg "$$ACCH_NOISE_DEG"
+        exec acch-servo actor --actor-index auto --object "$$ACCH_OBJECT" --seed "$$ACCH_SEED" --noise-deg "$$ACCH_NOISE_DEG"
         --step-cost "$$ACCH_STEP_COST" --light-randomize "$$ACCH_LIGHT_RANDOMIZE"
         --epsilon-episodes "$$ACCH_EPSILON_EPISODES" --camera-randomize "$$ACCH_CAMERA_RANDOMIZE"
         --smoothing-px "$$ACCH_SMOOTHING_PX" --tone-correction "$$ACCH_TONE_CORRECTION"

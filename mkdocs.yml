@@ -53,6 +53,7 @@ nav:
       - Few trials: few-trials.md
       - Illumination: illumination.md
       - A real camera and a real placement: real-camera.md
+      - Any textured object: objects.md
   - Reference:
       - Python API: api.md
       - Dependencies: dependencies.md

@@ -109,6 +109,7 @@ def shrunk(argv: list[str], tmp_path, endpoint: str, checkpoint) -> list[str]:
     """An ``acch-servo`` command as the docs write it, with a test's budget and places."""
     command = argv[0]
     argv = [a.replace("runs/<run>/", f"{tmp_path}/").replace("runs/seed-1/", f"{tmp_path}/") for a in argv]
+    argv = [str(ROOT / a) if a.startswith("examples/") else a for a in argv]     # the repository's examples
     for i, a in enumerate(argv):
         if a.endswith("checkpoint.msgpack"):
             argv[i] = str(checkpoint)

@@ -243,6 +243,9 @@ def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:3
     from .policy import GreedyPolicy
 
     rolls = parse_rolls(rolls_spec)
+    if task_object is not None:
+        from services.sim_actor.physics import checked_object
+        task_object = checked_object(task_object)    # a bad folder: one sentence, before anything else
     if workers < 1:
         raise UsageError(f"--workers must be >= 1, got {workers}")
     if not (math.isfinite(noise_deg) and noise_deg >= 0):

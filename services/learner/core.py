@@ -194,17 +194,17 @@ class TabularLearner:
         number expected next from this actor)."""
         if batch.new_acchs.shape[0] and batch.new_acchs.shape[1] != self.codebook.n_bins:
             raise ProtocolError("bins", f"ACCHs of {batch.new_acchs.shape[1]} bins, expected {self.codebook.n_bins}")
+        theirs = (batch.object_digest, batch.symmetry_deg)
+        if self.task_object is not None and theirs != (self.task_object["digest"], self.task_object["symmetry_deg"]):
+            raise ProtocolError("task_mismatch", f"transitions of object {batch.object_name or '(unnamed)'} "
+                                f"({batch.object_digest or 'not said'}), this learner's are of "
+                                f"{self.task_object['name'] or '(unnamed)'} ({self.task_object['digest'] or 'not said'})")
         if self.palette is not None and batch.palette != self.palette:
             raise ProtocolError("palette_mismatch", f"ACCHs labelled with palette {batch.palette!r}, "
                                 f"this learner's are {self.palette!r}")
         if self.step_cost is not None and batch.step_cost != self.step_cost:
             raise ProtocolError("task_mismatch", f"rewards with step cost {batch.step_cost}, "
                                 f"this learner's have {self.step_cost}")
-        theirs = (batch.object_digest, batch.symmetry_deg)
-        if self.task_object is not None and theirs != (self.task_object["digest"], self.task_object["symmetry_deg"]):
-            raise ProtocolError("task_mismatch", f"transitions of object {batch.object_name or '(unnamed)'} "
-                                f"({batch.object_digest or 'not said'}), this learner's are of "
-                                f"{self.task_object['name'] or '(unnamed)'} ({self.task_object['digest'] or 'not said'})")
         if self.hindsight is not None and batch.final_views.shape[0]:
             problem = self.hindsight.unfit_width(batch.final_views.shape[1])
             if problem:

@@ -17,11 +17,11 @@ to every joint (``joint_noise_deg``, 0.5 by default), and the camera renders fro
 by default; ``task.PAPER_REWARDS`` has none). Judged from the images alone.
 
 ## Episode End
-It starts at elevation 0, roll 0 (as in the paper's tests) with the pack at
+It starts at elevation 0, roll 0 (as in the paper's tests) with the object at
 ``options["object_roll_deg"]`` (uniform in [0, 360) when not given). It terminates when the
 elevation reaches 90: **goal** when the final image is turned by at most ``goal_tolerance_deg``
 against the goal image (rendered noise-free at elevation 90, gripper roll = object roll), as
-read from the two images' ACCHs, else **crash**. Truncation after ``max_steps`` (100).
+read from the two images' ACCHs (against the nearest grasp's goal image), else **crash**. Truncation after ``max_steps`` (100).
 
 ## Camera and placement
 ``camera`` (``camera.CameraSettings`` or a dict of its fields; default the ideal camera) puts
@@ -40,6 +40,15 @@ The half-turn symmetry: seen from above, gripper roll r and r + 180 give the sam
 by half a turn, whose ACCHs are identical, and a parallel gripper grasps the box equally well at
 both. So the goal is gripper roll = object roll modulo 180 deg, and ``roll_error_deg`` is the
 grasp error in [0, 90]; ``roll_error_360_deg`` is the paper's literal error in [0, 180].
+
+## The object
+``object``: a built-in object's name (``builtin_objects.py``; default the milk pack), a folder
+holding ``object.json`` (``objects.py``), or a ``SceneObject``. The goal gripper roll lines the
+gripper's fingers up with the object's grasp axis, modulo the grasp's symmetry (180 for a box,
+90 for a square footprint, 60 for a hexagonal tin): ``goal_rolls`` lists them within a half
+turn, the goal check takes the nearest, and ``roll_error_deg`` is the distance to it (in [0,
+symmetry / 2]). ``camera_distance_m`` (default: the object's framing, ``cell.py``) is how far the
+camera looks from.
 """
 
 from __future__ import annotations

@@ -1,0 +1,209 @@
+"""Any textured object: the built-ins, a user's own folder, the goal modulo each grasp's
+symmetry, the checkpoint's record of its object, and every bad folder as one sentence."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = ROOT / "examples" / "objects"
+
+
+def cli(*argv, timeout=120):
+    return subprocess.run([sys.executable, "-m", "services.cli", *argv], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_the_milk_pack_scene_is_the_one_every_earlier_checkpoint_was_trained_in():
+    """Objects are chosen now, but the default scene's files are byte for byte what they were
+    (so its palette, and every checkpoint labelled with it, still match)."""
+    from services.sim_actor.physics import KatanaPhysics, scene_digest
+    assert scene_digest() == "1489af6aa5d5effe"
+    physics = KatanaPhysics()
+    assert physics.camera_distance_m == 0.20 and tuple(physics.pack_centre) == pytest.approx((0.31, 0.0, -0.11))
+    physics.close()
+
+
+def test_every_built_in_object_stands_in_view_and_within_reach():
+    """Seven objects that differ in size, top, texture and footprint: each laid out so the arm
+    reaches every elevation, filling a fair part of the view from the side and from above, its
+    goal rolls spaced by its grasp's symmetry."""
+    from services.sim_actor.builtin_objects import BUILT_IN, builtin
+    from services.sim_actor.physics import ARM_GEOM_GROUP, KatanaPhysics
+    assert len(BUILT_IN) >= 6
+    symmetries = {builtin(name).symmetry_deg for name in BUILT_IN}
+    assert {180.0, 90.0, 60.0} <= symmetries
+    sizes = [builtin(name).size_m for name in BUILT_IN]
+    assert max(s[2] for s in sizes) / min(s[2] for s in sizes) > 2.5          # small to large
+    for name in BUILT_IN:
+        physics = KatanaPhysics(object=name)
+        for elevation in (0.0, 45.0, 90.0):
+            physics.set_object_roll(30.0)
+            physics.set_joints(physics.inverse_kinematics(elevation, 0.0))
+            pose = physics.achieved_pose()
+            assert pose.gripper_elevation_deg == pytest.approx(elevation, abs=1e-6)
+            assert pose.camera_distance_m == pytest.approx(physics.camera_distance_m, abs=1e-6)
+            assert pose.off_axis_m < 1e-6
+            rgb = physics.render().astype(int)
+            geom = physics.model.geom("pack").id          # the object's pixels: those it hides
+            physics.model.geom_group[geom] = ARM_GEOM_GROUP
+            unlike = np.abs(rgb - physics.render()).sum(axis=-1) > 30
+            physics.model.geom_group[geom] = 0
+            assert unlike.mean() > 0.12, (name, elevation, unlike.mean())
+        physics.close()
+
+
+def test_the_goal_and_the_error_follow_the_grasp_symmetry():
+    """A hexagonal tin grasps across any pair of flats: three gripper rolls in a half turn are
+    the goal, and the error is the distance to the nearest; the view at each is judged goal."""
+    from services.sim_actor.env import AcchServoEnv
+    env = AcchServoEnv(object="hex-tin", joint_noise_deg=0.0)
+    assert env.goal_rolls(40.0) == [40.0, 100.0, 160.0]
+    assert env.roll_error(100.0, 40.0) == (0.0, 60.0)
+    assert env.roll_error(75.0, 40.0)[0] == pytest.approx(25.0)
+    physics = env.physics
+    for gripper_roll, goal in ((100.0, True), (160.0, True), (220.0, True), (130.0, False)):
+        physics.set_object_roll(40.0)
+        physics.set_joints(physics.inverse_kinematics(90.0, gripper_roll))
+        rotation, _, coherence = env.goal_comparison(physics.render(), 40.0)
+        assert env.goal_check.is_goal(rotation, coherence) == goal, (gripper_roll, rotation, coherence)
+    env.close()
+
+
+def test_hindsight_knows_the_goal_modulo_the_grasp_symmetry():
+    """The relabelling counts turns to the nearest grasp, and goal views of different grasps are
+    turned into line before they are averaged into the reference."""
+    from services.learner.hindsight import HindsightLabels, _turns
+    from services.sim_actor.env import AcchServoEnv
+    assert _turns(65.0, 0.0) == 13 and _turns(65.0, 0.0, 60.0) == 1
+    env = AcchServoEnv(object="hex-tin", joint_noise_deg=0.0)
+    first = env.goal_features(env.goal_image(40.0, 40.0))
+    other = env.goal_features(env.goal_image(40.0, 100.0))      # the next grasp's goal view
+    labels = HindsightLabels(period=60.0)
+    labels.reference, labels.n_goals = first.astype(np.float64), 1
+    from services.acch import rotation_deg
+    assert abs(rotation_deg(labels._aligned(other), first, 20, 36)) < 20
+    env.close()
+
+
+@pytest.mark.parametrize("folder", ["biscuit-box", "flask"])
+def test_a_users_own_object_renders_and_steps(folder, tmp_path):
+    """The README's two examples: a box by its size and six face images, and a textured OBJ in mm
+    with a flat label side; render draws them, and the Gymnasium env steps on them."""
+    import gymnasium as gym
+    import services.sim_actor  # noqa: F401 - registers AcchServo-v0
+    proc = cli("render", "--object", str(EXAMPLES / folder), "--elevation", "90", "--out", str(tmp_path / "v.png"))
+    assert proc.returncode == 0 and folder in proc.stdout, proc.stderr
+    env = gym.make("AcchServo-v0", object=str(EXAMPLES / folder))
+    obs, info = env.reset(seed=0, options={"object_roll_deg": 20.0})
+    assert obs.shape == (2100,) and abs(obs.sum() - 1) < 1e-4
+    obs, reward, *_ = env.step(2)
+    assert env.unwrapped.object.name == folder and env.unwrapped.object.source == str(EXAMPLES / folder)
+    env.close()
+
+
+def _folder(tmp_path: Path, spec: dict | str, copy: str = "flask") -> Path:
+    folder = tmp_path / "obj"
+    shutil.copytree(EXAMPLES / copy, folder)
+    (folder / "object.json").write_text(spec if isinstance(spec, str) else json.dumps(spec))
+    return folder
+
+
+FLASK = {"name": "flask", "mesh": "flask.obj", "texture": "flask.png", "size_m": [0.09, 0.04, 0.14],
+         "grasp_axis": [0, 1, 0]}
+
+
+@pytest.mark.parametrize("change,message", [
+    ("missing", "no such file"),
+    ("{not json", "cannot be read as JSON"),
+    ({**FLASK, "grasp_axis": [1, 1, 0]}, "is not a unit vector (its length is 1.414)"),
+    ({**FLASK, "grasp_axis": [0, 0, 1]}, "must be horizontal"),
+    ({**FLASK, "grasp_axis": "y"}, "grasp_axis must be a list of 3 numbers"),
+    ({**FLASK, "symmetry_deg": 50}, "symmetry_deg must be one of"),
+    ({**FLASK, "size_m": [90, 40, 140]}, "a size in mm? divide by 1000"),
+    ({**FLASK, "size_m": [0.27, 0.12, 0.42]}, "is too large for the arm"),
+    ({**FLASK, "size_m": [0.09, 0.09, 0.14]}, "its proportions x:y:z are"),
+    ({**FLASK, "texture": "none.png"}, "none.png: no such file"),
+    ({**FLASK, "texture": "object.json"}, "cannot be read as an image"),
+    ({**FLASK, "mesh": "flat.obj"}, "a face without texture coordinates"),
+    ({**FLASK, "mesh": "flask.stl"}, "must name a Wavefront OBJ file"),
+    ({**FLASK, "colour": "red"}, "unknown field(s) colour"),
+    ({"name": "b", "box_m": [0.1, 0.05, 0.1], "faces": {"front": "f.png"}, "grasp_axis": [0, 1, 0]},
+     "faces must map each of front, back, left, right, top, bottom"),
+])
+def test_a_bad_object_folder_is_one_sentence_naming_the_file(change, message, tmp_path):
+    """Each problem with an object folder: ObjectError (a UsageError: one sentence, exit 2 on
+    the command line), naming the file."""
+    from services.sim_actor.objects import ObjectError
+    from services.sim_actor.physics import checked_object
+    folder = _bad_folder(tmp_path, change)
+    with pytest.raises(ObjectError) as caught:
+        checked_object(str(folder))
+    assert message in str(caught.value) and str(folder) in str(caught.value)
+    assert len(str(caught.value).splitlines()) == 1
+
+
+def _bad_folder(tmp_path: Path, change) -> Path:
+    if change == "missing":
+        return tmp_path / "nowhere"
+    folder = _folder(tmp_path, change)
+    (folder / "flat.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 1\nf 1 2 3\n")
+    return folder
+
+
+@pytest.mark.parametrize("command", ["train", "render", "actor", "eval"])
+def test_every_command_refuses_a_bad_object_before_it_starts(command, tmp_path):
+    """train, render, actor and eval: exit 2, one line naming the file, no traceback, and train
+    makes no run folder (nothing started)."""
+    folder = _bad_folder(tmp_path, {**FLASK, "grasp_axis": [1, 1, 0]})
+    extra = {"train": ["--out", str(tmp_path / "run")], "render": ["--out", str(tmp_path / "v.png")],
+             "actor": ["--run-id", "x"],
+             "eval": ["--checkpoint", str(tmp_path / "none.msgpack"), "--out", str(tmp_path / "e")]}[command]
+    proc = cli(command, *extra, "--object", str(folder))
+    assert proc.returncode == 2 and "is not a unit vector" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_checkpoint_records_its_object_and_eval_refuses_another(short_run, tmp_path):
+    """The learner records the object its transitions were of (from the actors' batches); eval
+    takes it by default and refuses another in one sentence, as it refuses another palette; a
+    learner refuses a batch of another object."""
+    from protocol.messages import ProtocolError, decode
+    from services.in_process import connected_actor, train_steps
+    from services.learner import checkpoint, load_trained
+    from services.learner.core import LearnerSettings, TabularLearner
+    from services.sim_actor.builtin_objects import builtin
+    trained = load_trained(short_run / "checkpoint.msgpack")
+    assert trained.object["name"] == "milk-pack" and trained.object["digest"] == builtin("milk-pack").digest
+    refused = cli("eval", "--checkpoint", str(short_run / "checkpoint.msgpack"), "--out", str(tmp_path / "e"),
+                  "--object", "tea-box")
+    assert refused.returncode == 2 and "trained on object milk-pack" in refused.stderr, refused.stderr
+    assert "--object milk-pack" in refused.stderr and len(refused.stderr.strip().splitlines()) == 1
+
+    learner = TabularLearner(LearnerSettings(algo="hindsight", seed=0))
+    actor = connected_actor(learner, "obj", 0, object="spice-box")
+    train_steps(actor, 60, 0)
+    assert learner.task_object["name"] == "spice-box" and learner.task_object["symmetry_deg"] == 180.0
+    arrays, meta = learner.state_dict()
+    run = tmp_path / "spice"
+    run.mkdir()
+    checkpoint.save(run / checkpoint.CHECKPOINT_NAME, arrays, {**meta, "version": 1})
+    proc = cli("eval", "--checkpoint", str(run / checkpoint.CHECKPOINT_NAME), "--out", str(run / "eval"),
+               "--rolls", "0:360:180", "--workers", "1", "--no-figures", timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads((run / "eval" / "eval.json").read_text())["config"]["object"]["name"] == "spice-box"
+
+    other = connected_actor(TabularLearner(LearnerSettings(algo="hindsight", seed=0)), "obj", 1, object="milk-pack")
+    sent = []
+    other.publish = sent.append
+    train_steps(other, 30, 0)
+    with pytest.raises(ProtocolError, match="transitions of object milk-pack"):
+        learner.apply(decode(sent[0]))
