@@ -1,7 +1,7 @@
 """Any textured object: the default training on every built-in object, held to every target.
 
     python bench/objects.py [--objects all|NAME,...] [--seeds 3] [--steps 20000] [--every 5000]
-                            [--workers 2] [--out runs/objects] [--replot]
+                            [--workers 2] [--out runs/objects] [--resume] [--replot]
 
 Each (object, seed) run is the default recipe (``acch-servo train``'s: hindsight, 20,000 env
 steps under a random light and camera, its image smoothing and tone correction) with the actor's
@@ -142,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2, help="runs at once (default 2)")
     parser.add_argument("--out", type=Path, default=Path("runs/objects"))
     parser.add_argument("--replot", action="store_true", help="only print the lines and redraw from the JSON")
+    parser.add_argument("--resume", action="store_true", help="keep the runs DIR/objects.json holds and run "
+                        "only the others")
     parser.add_argument("--views-only", type=Path, default=None, metavar="PNG",
                         help="only draw every object's start and goal views into PNG")
     args = parser.parse_args(argv)
@@ -163,11 +165,13 @@ def main(argv: list[str] | None = None) -> int:
         saved = json.loads(store.read_text())
         results, limit = saved["runs"], saved["limits"]
     else:
-        limit = {name: limits(name) for name in names}
+        kept = json.loads(store.read_text()) if args.resume and store.is_file() else {"runs": [], "limits": {}}
+        results = [r for r in kept["runs"] if r["name"] in names and r["seed"] < args.seeds]
+        done = {(r["name"], r["seed"]) for r in results}
+        limit = {name: kept["limits"].get(name) or limits(name) for name in names}
         # seed by seed: with the time to run only some, every object has its first seeds
         jobs = [(DEFAULT_ALGO, seed, args.steps, args.every, HELD_OUT, str(args.out), {"object": name}, name)
-                for seed in range(args.seeds) for name in names]
-        results = []
+                for seed in range(args.seeds) for name in names if (name, seed) not in done]
         with mp.get_context("spawn").Pool(args.workers) as pool:
             for result in pool.imap_unordered(run_one, jobs):
                 results.append(result)

@@ -78,18 +78,22 @@ def test_the_goal_and_the_error_follow_the_grasp_symmetry():
 
 
 def test_hindsight_knows_the_goal_modulo_the_grasp_symmetry():
-    """The relabelling counts turns to the nearest grasp, and goal views of different grasps are
-    turned into line before they are averaged into the reference."""
+    """The relabelling counts turns to the nearest grasp; goal views of different grasps are
+    turned into line before they are averaged into the reference, and a crash's final view is
+    read against it modulo the symmetry."""
     from services.learner.hindsight import HindsightLabels, _turns
     from services.sim_actor.env import AcchServoEnv
     assert _turns(65.0, 0.0) == 13 and _turns(65.0, 0.0, 60.0) == 1
     env = AcchServoEnv(object="hex-tin", joint_noise_deg=0.0)
-    first = env.goal_features(env.goal_image(40.0, 40.0))
-    other = env.goal_features(env.goal_image(40.0, 100.0))      # the next grasp's goal view
     labels = HindsightLabels(period=60.0)
-    labels.reference, labels.n_goals = first.astype(np.float64), 1
-    from services.acch import rotation_deg
-    assert abs(rotation_deg(labels._aligned(other), first, 20, 36)) < 20
+    for gripper_roll in (40.0, 100.0, 160.0):        # goals at each of the three grasps
+        labels.episode(np.zeros(18, np.int64), np.full(18, 2), True,
+                       env.goal_features(env.goal_image(40.0, gripper_roll)), 0.03, 0.98)
+    assert labels.n_goals == 3
+    for gripper_roll, turned in ((50.0, 10.0), (95.0, -5.0), (170.0, 10.0), (105.0, 5.0), (135.0, -25.0)):
+        view = env.goal_features(env.goal_image(40.0, gripper_roll))
+        found = labels.goal_roll_of_crash(np.full(18, 2), view)     # a crash that rose straight to roll 0
+        assert found == pytest.approx(-turned % 360.0, abs=1e-6), (gripper_roll, found)
     env.close()
 
 

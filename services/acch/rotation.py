@@ -69,13 +69,24 @@ def turn_bins(hist: np.ndarray, turn_deg: float, n_angle_bins: int) -> np.ndarra
     return np.roll(hist.reshape(-1, n_angle_bins), shift, axis=1).reshape(hist.shape)
 
 
-def coherence(a: np.ndarray, b: np.ndarray, n_colors: int, n_angle_bins: int) -> float:
+def _harmonic(period: float) -> int:
+    m = int(round(180.0 / period))
+    if m < 1 or abs(m * period - 180.0) > 1e-6:
+        raise ValueError(f"a rotation period must divide 180 deg, got {period:g}")
+    return m
+
+
+def coherence(a: np.ndarray, b: np.ndarray, n_colors: int, n_angle_bins: int, period: float = 180.0) -> float:
     """How alike two views are up to an in-plane rotation, in [0, 1]: the magnitude of the
     pooled first harmonics' correlation (``rotation_deg`` reads its phase), normalised. 1 for
     a view and any turn of it; measured at elevation 90: 0.99 noise-free, median 0.97 through a
     real camera's noise, JPEG and tone (``CameraRandomizer``), 0.01-0.15 against the views from
-    elevation 30-60 (another face, not this one turned into line)."""
-    h_a = part_harmonics(cross_color_part(a, n_colors, n_angle_bins), n_angle_bins, 1)
-    h_b = part_harmonics(cross_color_part(b, n_colors, n_angle_bins), n_angle_bins, 1)
+    elevation 30-60 (another face, not this one turned into line). With a ``period`` dividing
+    180 (an object whose grasp repeats every ``period`` deg), of the harmonic m = 180/period,
+    which turns ``period`` into a whole turn: a square top's outline counts after a quarter turn
+    as the same view."""
+    m = _harmonic(period)
+    h_a = part_harmonics(cross_color_part(a, n_colors, n_angle_bins), n_angle_bins, m)
+    h_b = part_harmonics(cross_color_part(b, n_colors, n_angle_bins), n_angle_bins, m)
     norm = float(np.linalg.norm(h_a) * np.linalg.norm(h_b))
     return float(abs(np.vdot(h_b, h_a)) / norm) if norm > 0 else 0.0

@@ -164,8 +164,7 @@ class HindsightLabels:
         a half turn ends its goals at views turned by whole symmetry periods from each other."""
         if self.reference is None or self.period >= HALF_TURN:
             return view
-        n = _n_colors(view.shape[0])
-        turned = rotation_deg(view, self.reference / self.n_goals, n, GOAL_VIEW_BINS)
+        turned = rotation_deg(view, self.reference / self.n_goals, _n_colors(view.shape[0]), GOAL_VIEW_BINS)
         periods = int(round(turned / self.period))
         return turn_bins(view, -periods * self.period, GOAL_VIEW_BINS) if periods else view
 

@@ -73,6 +73,7 @@ from .physics import DEFAULT_LIGHT, KatanaPhysics
 from services.task import (DEFAULT_GOAL_TOLERANCE_DEG, DEFAULT_JOINT_NOISE_DEG, DEFAULT_MAX_STEPS,  # noqa: F401
                    GOAL_ELEVATION_DEG, GoalCheck, Rewards, roll_error_deg)
 
+_TOLERANCES: dict[tuple[str, str], float] = {}   # (object digest, view digest) -> derived goal tolerance
 TONE_REREAD_FRAMES = 4   # an unsettled tone curve is read again every 4th frame (the arm has risen
 TONE_READS = 4           # or turned since), from at most 4 images in all
 
@@ -94,7 +95,7 @@ class AcchServoEnv(gym.Env):
     def __init__(self, render_mode: str | None = None,
                  joint_noise_deg: float = DEFAULT_JOINT_NOISE_DEG,
                  max_steps: int = DEFAULT_MAX_STEPS,
-                 goal_tolerance_deg: float = DEFAULT_GOAL_TOLERANCE_DEG,
+                 goal_tolerance_deg: float | None = None,
                  rewards: Rewards | None = None,
                  camera_distance_m: float | None = None, object=None,
                  n_colors: int = 20, n_angle_bins: int = 10, radius: float = DEFAULT_RADIUS,
@@ -107,13 +108,13 @@ class AcchServoEnv(gym.Env):
             raise ValueError(f"joint_noise_deg must be a finite number >= 0, got {joint_noise_deg!r}")
         if not (isinstance(max_steps, (int, np.integer)) and max_steps >= 1):
             raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
-        if not (math.isfinite(goal_tolerance_deg) and 0 < goal_tolerance_deg <= 90):
+        if goal_tolerance_deg is not None and not (math.isfinite(goal_tolerance_deg) and 0 < goal_tolerance_deg <= 90):
             raise ValueError(f"goal_tolerance_deg must be a number of degrees in (0, 90], got {goal_tolerance_deg!r}")
         self.set_view(smoothing_px, tone_correction)
         self.render_mode = render_mode
         self.joint_noise_deg = float(joint_noise_deg)
         self.max_steps = int(max_steps)
-        self.goal_check = GoalCheck(tolerance_deg=float(goal_tolerance_deg))
+        self.goal_check = GoalCheck(tolerance_deg=DEFAULT_GOAL_TOLERANCE_DEG)
         self.rewards = rewards or Rewards()
         self.n_colors, self.n_angle_bins, self.radius = n_colors, n_angle_bins, radius
         self.physics = KatanaPhysics(camera_distance_m=camera_distance_m, object=object)
@@ -122,10 +123,13 @@ class AcchServoEnv(gym.Env):
         self.mask = disk_mask(self.physics.image_size)
         self.constancy = PaletteConstancy(self.palette, self.mask, color_constancy, self.physics.light_headroom())
         install_constancy_table(self.constancy, self.palette_path)
-        self._goal_features: dict[float, np.ndarray] = {}
+        self._goal_features: dict[tuple, np.ndarray] = {}
         self.set_light(light)
         self.set_camera(camera)
         self.set_placement(placement_offset_mm)
+        if goal_tolerance_deg is None:
+            goal_tolerance_deg = self.derived_tolerance()
+        self.goal_check = GoalCheck(tolerance_deg=float(goal_tolerance_deg))
         n_bins = acch_length(n_colors, n_angle_bins)
         self.observation_space = gym.spaces.Box(0.0, 1.0, shape=(n_bins,), dtype=np.float32)
         self.action_space = gym.spaces.Discrete(N_ACTIONS)
@@ -193,25 +197,20 @@ class AcchServoEnv(gym.Env):
 
     def goal_comparison(self, rgb: np.ndarray, object_roll_deg: float) -> tuple[float, float, float]:
         """(rotation in deg, cross-colour L1 distance, coherence) of an image against the goal
-        image, or, for an object with more than one grasp in a half turn, against the goal image
-        of the grasp it is nearest; the goal check reads the rotation and the coherence
-        (``GoalCheck``)."""
-        n, bins = self.n_colors, self.goal_check.n_angle_bins
+        image; the goal check reads the rotation and the coherence (``GoalCheck``). For an
+        object with more than one grasp in a half turn: against the goal image of the grasp it
+        is nearest to, with the coherence of the harmonic its symmetry repeats in
+        (``coherence``'s ``period``: a square top's outline is the same after a quarter turn)."""
+        n, bins, period = self.n_colors, self.goal_check.n_angle_bins, self.object.symmetry_deg
         # the episode's own image keeps the episode's correction (estimated once, in _move)
         mine = self.goal_features(rgb, self._gains if rgb is self._image else None)
         if rgb is self._image:
             self.final_view = mine     # what an actor sends with the episode's last transition
-        best = None
-        for goal_roll in self.goal_rolls(object_roll_deg):
-            goal = self._goal_of(object_roll_deg, goal_roll)
-            found = (rotation_deg(mine, goal, n, bins),
-                     distance(cross_color_part(mine, n, bins), cross_color_part(goal, n, bins), "l1"),
-                     coherence(mine, goal, n, bins))
-            if best is None or self.goal_check.is_goal(found[0], found[2]) > self.goal_check.is_goal(best[0], best[2]) \
-                    or (self.goal_check.is_goal(found[0], found[2]) == self.goal_check.is_goal(best[0], best[2])
-                        and abs(found[0]) < abs(best[0])):
-                best = found
-        return best
+        turned, goal = min(((rotation_deg(mine, goal, n, bins), goal) for goal in
+                            (self._goal_of(object_roll_deg, g) for g in self.goal_rolls(object_roll_deg))),
+                           key=lambda found: abs(found[0]))
+        return (turned, distance(cross_color_part(mine, n, bins), cross_color_part(goal, n, bins), "l1"),
+                coherence(mine, goal, n, bins, period))
 
     def _move(self) -> np.ndarray:
         self.physics.move_to(self.elevation_deg, self.roll_deg, self.joint_noise_deg, self.np_random)
@@ -299,6 +298,29 @@ class AcchServoEnv(gym.Env):
                 self._goal_features.clear()
             self._goal_features[key] = self.goal_features(self.goal_image(*key))
         return self._goal_features[key]
+
+    def derived_tolerance(self) -> float:
+        """The goal check's tolerance for this object: 2.5 deg (half a roll step), unless the
+        rotation read from its top views is off by more than a tenth (an oval lid's smooth rim
+        reads 3.8 deg for a true 5): then 2.5 deg as this object reads it (docs/objects.md).
+        Read noise-free at object rolls 0, 60 and 120 under the scene's own light; once a process
+        per object and view."""
+        key = (self.object.digest, self.view_digest)
+        if key not in _TOLERANCES:
+            n, bins = self.n_colors, self.goal_check.n_angle_bins
+            light = self.physics.light
+            self.physics.set_light(DEFAULT_LIGHT)
+            reads = []
+            for roll in (0.0, 60.0, 120.0):
+                goal_roll = self.goal_rolls(roll)[0]
+                turned = self.goal_features(self.goal_image(roll, goal_roll + 5.0))
+                goal = self.goal_features(self.goal_image(roll, goal_roll))
+                reads.append(abs(rotation_deg(turned, goal, n, bins)) / 5.0)
+            self.physics.set_light(light)
+            scale = float(np.median(reads))
+            _TOLERANCES[key] = (DEFAULT_GOAL_TOLERANCE_DEG if abs(scale - 1.0) <= 0.1
+                                else round(DEFAULT_GOAL_TOLERANCE_DEG * scale, 2))
+        return _TOLERANCES[key]
 
     def roll_error(self, gripper_roll_deg: float, object_roll_deg: float) -> tuple[float, float]:
         """(grasp error in [0, symmetry / 2], the paper's literal error in [0, 180]): the gripper
