@@ -44,8 +44,14 @@ HELD_OUT = "0.5:360:1"
 
 
 def limits(name: str) -> dict:
-    """What limits the ACCH on an object's goal views (the module docstring)."""
+    """What limits the ACCH on an object (the module docstring): on its goal views the largest
+    share of the disk in one colour and the rotation read's error at a true 5 deg; on its start
+    views (elevation 0, where each episode reads the light and the camera's tone curve), what
+    the default view reads there through the ideal camera under the scene's own light, which
+    should be no correction: the largest gain's distance from 1 (median) and the share of
+    views given a tone curve."""
     from services.acch import rotation_deg
+    from services.recipes import DEFAULT_ALGO, RECIPES
     from services.sim_actor.env import AcchServoEnv
 
     env = AcchServoEnv(object=name)
@@ -58,8 +64,19 @@ def limits(name: str) -> dict:
         shares.append(np.bincount(labels.ravel(), minlength=n).max() / labels.size)
         turned = env.goal_features(env.goal_image(roll, goal_roll + 5.0))
         misses.append(abs(abs(rotation_deg(turned, env.goal_features(image), n, bins)) - 5.0))
+    env.set_view(**RECIPES[DEFAULT_ALGO].view())
+    gains, toned = [], []
+    for roll in range(0, 360, 20):
+        env.physics.set_object_roll(roll)
+        env.physics.set_joints(env.physics.inverse_kinematics(0.0, 0.0))
+        env.new_view()
+        env.perceive(env.physics.render())
+        gains.append(float(np.abs(np.asarray(env._gains)[:3] - 1.0).max()))
+        toned.append(env._tone not in (None, 1.0))
     env.close()
-    return {"one_colour_share": float(np.max(shares)), "rotation_read_error_5deg": float(np.median(misses))}
+    return {"one_colour_share": float(np.max(shares)), "rotation_read_error_5deg": float(np.median(misses)),
+            "light_misread": float(np.median(gains)), "tone_misread_share": float(np.mean(toned)),
+            "goal_tolerance_deg": env.goal_check.tolerance_deg}
 
 
 def views(names: list[str], path: Path) -> Path:
@@ -107,13 +124,17 @@ def line(name: str, runs: list[dict], limit: dict) -> str:
             f"at the end held-out {figs(held)}, 0:360:1 {figs(train)} (mean/p95/max deg); "
             f"train {statistics.median(r['wall_s'] for r in runs):.0f} s, states "
             f"{'/'.join(str(r['states']) for r in runs)}; one colour {limit['one_colour_share']:.0%} of the top view, "
-            f"rotation read off by {limit['rotation_read_error_5deg']:.2f} deg at 5")
+            f"rotation read off by {limit['rotation_read_error_5deg']:.2f} deg at 5 (tolerance "
+            f"{limit.get('goal_tolerance_deg', 2.5):g}); on the ideal camera the light read off by "
+            f"{limit.get('light_misread', float('nan')):.2f}, a tone curve read on {limit.get('tone_misread_share', float('nan')):.0%} "
+            f"of the start views")
 
 
 def table(by_object: dict, limit: dict) -> str:
     rows = ["| object | seeds meeting every target | steps to targets (per seed) | held-out mean / p95 / max "
-            "(per seed) | 0:360:1 mean / p95 / max (per seed) | states | train s | one colour | rotation read off at 5 deg |",
-            "| --- | ---: | --- | --- | --- | --- | ---: | ---: | ---: |"]
+            "(per seed) | 0:360:1 mean / p95 / max (per seed) | states | train s | one colour | rotation read off at 5 deg "
+            "| light read off (ideal camera) | tone read (ideal camera) |",
+            "| --- | ---: | --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: |"]
     for name, runs in by_object.items():
         needed = [steps_to_targets(r) for r in runs]
         train = [r["train_rolls"] for r in runs]
@@ -125,7 +146,9 @@ def table(by_object: dict, limit: dict) -> str:
         rows.append(f"| {name} | {met}/{len(runs)} | {', '.join('-' if n[1] is None else str(n[1]) for n in needed)} | "
                     f"{figs([r['points'][-1] for r in runs])} | {figs(train)} | "
                     f"{'/'.join(str(r['states']) for r in runs)} | {statistics.median(r['wall_s'] for r in runs):.0f} | "
-                    f"{limit[name]['one_colour_share']:.0%} | {limit[name]['rotation_read_error_5deg']:.2f} |")
+                    f"{limit[name]['one_colour_share']:.0%} | {limit[name]['rotation_read_error_5deg']:.2f} | "
+                    f"{limit[name].get('light_misread', float('nan')):.2f} | "
+                    f"{limit[name].get('tone_misread_share', float('nan')):.0%} of start views |")
     return "\n".join(rows) + "\n"
 
 
@@ -163,7 +186,8 @@ def main(argv: list[str] | None = None) -> int:
         if not store.is_file():
             parser.error(f"--replot: {store} does not exist; run without --replot first")
         saved = json.loads(store.read_text())
-        results, limit = saved["runs"], saved["limits"]
+        results = saved["runs"]
+        limit = {name: limits(name) for name in names}      # measured again: quick, and what the code is now
     else:
         kept = json.loads(store.read_text()) if args.resume and store.is_file() else {"runs": [], "limits": {}}
         results = [r for r in kept["runs"] if r["name"] in names and r["seed"] < args.seeds]

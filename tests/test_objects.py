@@ -97,6 +97,17 @@ def test_hindsight_knows_the_goal_modulo_the_grasp_symmetry():
     env.close()
 
 
+@pytest.mark.parametrize("name", ["milk-pack", "tea-box", "oval-tin"])
+def test_a_built_in_objects_calibration_is_what_the_env_derives(name):
+    """A built-in object carries its goal tolerance and whether the tone read is trusted on it,
+    as the env derives them for a user's object (under the default view)."""
+    from services.sim_actor.builtin_objects import CALIBRATION, builtin
+    from services.sim_actor.env import AcchServoEnv
+    env = AcchServoEnv(object=builtin(name, calibrated=False), smoothing_px=1.5, tone_correction=True)
+    assert (env.goal_check.tolerance_deg, env.tone_trusted()) == CALIBRATION[name]
+    env.close()
+
+
 @pytest.mark.parametrize("folder", ["biscuit-box", "flask"])
 def test_a_users_own_object_renders_and_steps(folder, tmp_path):
     """The README's two examples: a box by its size and six face images, and a textured OBJ in mm

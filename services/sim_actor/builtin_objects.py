@@ -19,6 +19,7 @@ oval-tin        12 x 7 x 5         180       an oval footprint, low and wide
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -199,6 +200,16 @@ BUILT_IN = {"milk-pack": milk_pack, "spice-box": spice_box, "cereal-box": cereal
             "twin-box": twin_box, "hex-tin": hex_tin, "oval-tin": oval_tin}
 
 
+# (goal tolerance, tone read trusted) of each, as AcchServoEnv derives them under the default
+# view (smoothing 1.5 px, tone correction on; tests/test_objects.py checks some): the oval lid's
+# rotation reads 0.89 of a true turn, and on the tea box and the two tins the tone read finds a
+# curve on the ideal camera's own views (docs/objects.md)
+CALIBRATION = {"milk-pack": (2.5, True), "spice-box": (2.5, True), "cereal-box": (2.5, True),
+               "tea-box": (2.5, False), "twin-box": (2.5, True), "hex-tin": (2.5, False), "oval-tin": (2.23, False)}
+
+
 @functools.lru_cache(maxsize=None)
-def builtin(name: str) -> SceneObject:
-    return BUILT_IN[name]()
+def builtin(name: str, calibrated: bool = True) -> SceneObject:
+    """A built-in object, with its calibration (``calibrated=False``: without, to derive it)."""
+    obj = BUILT_IN[name]()
+    return dataclasses.replace(obj, calibration=CALIBRATION[name]) if calibrated else obj

@@ -74,6 +74,7 @@ from services.task import (DEFAULT_GOAL_TOLERANCE_DEG, DEFAULT_JOINT_NOISE_DEG, 
                    GOAL_ELEVATION_DEG, GoalCheck, Rewards, roll_error_deg)
 
 _TOLERANCES: dict[tuple[str, str], float] = {}   # (object digest, view digest) -> derived goal tolerance
+_TONE_TRUSTED: dict[tuple, bool] = {}             # (object, palette, smoothing) -> the tone read can be trusted
 TONE_REREAD_FRAMES = 4   # an unsettled tone curve is read again every 4th frame (the arm has risen
 TONE_READS = 4           # or turned since), from at most 4 images in all
 
@@ -255,7 +256,7 @@ class AcchServoEnv(gym.Env):
         labels will see it); when a curve bending the other way fits that image nearly as well,
         from it and the images every ``TONE_REREAD_FRAMES`` frames after, at most
         ``TONE_READS`` in all. The curve stays through the episode once settled."""
-        evidence = self.constancy.tone_evidence(self._smoothed(image))
+        evidence = self.constancy.tone_evidence(self._smoothed(image)) if self.tone_trusted() else None
         if evidence is not None:
             for t, e in evidence.items():
                 self._tone_evidence[t] = self._tone_evidence.get(t, 0.0) + e
@@ -269,6 +270,39 @@ class AcchServoEnv(gym.Env):
             self._tone = tone
             self._tone_lut = (None if tone == 1.0 else np.clip(
                 np.rint(255.0 * (np.arange(256) / 255.0) ** tone), 0, 255).astype(np.uint8))
+
+    def tone_trusted(self) -> bool:
+        """Whether the tone read can be trusted on this object: it reads no curve on the ideal
+        camera's own start views (elevation 0, object rolls 0, 20, .., 340, the scene's light).
+        On an object whose colours lie along one line of brightness (mostly white, or shades of
+        one colour) a darker light and a tone curve fit alike, and it would read a curve where
+        there is none: there the tone correction stays off (docs/objects.md). Once a process per
+        object and view (a built-in object carries it, measured under the default view)."""
+        if self.object.calibration is not None:
+            return self.object.calibration[1]
+        key = (self.object.digest, self.palette.digest, self.smoothing_px)
+        if key not in _TONE_TRUSTED:
+            physics = self.physics
+            joints, roll, light = physics.joints(), physics.data.qpos[physics._roll_qpos], physics.light
+            mount, placement = physics.mount, physics.placement_offset_mm
+            physics.set_light(DEFAULT_LIGHT)
+            physics.set_mount(0.0, 0.0)
+            physics.set_placement((0.0, 0.0))
+            trusted = True
+            for object_roll in range(0, 360, 20):
+                physics.set_object_roll(object_roll)
+                physics.set_joints(physics.inverse_kinematics(0.0, 0.0))
+                evidence = self.constancy.tone_evidence(self._smoothed(physics.render()))
+                if evidence is not None and self.constancy.decide_tone(evidence, 1)[0] != 1.0:
+                    trusted = False
+                    break
+            physics.set_light(light)
+            physics.set_mount(*mount)
+            physics.set_placement(placement)
+            physics.data.qpos[physics._roll_qpos] = roll
+            physics.set_joints(joints)
+            _TONE_TRUSTED[key] = trusted
+        return _TONE_TRUSTED[key]
 
     def goal_image(self, object_roll_deg: float, gripper_roll_deg: float | None = None) -> np.ndarray:
         """The goal view: the reference a cell records once, with the ideal camera on its
@@ -304,7 +338,9 @@ class AcchServoEnv(gym.Env):
         rotation read from its top views is off by more than a tenth (an oval lid's smooth rim
         reads 3.8 deg for a true 5): then 2.5 deg as this object reads it (docs/objects.md).
         Read noise-free at object rolls 0, 60 and 120 under the scene's own light; once a process
-        per object and view."""
+        per object and view (a built-in object carries it, measured under the default view)."""
+        if self.object.calibration is not None:
+            return self.object.calibration[0]
         key = (self.object.digest, self.view_digest)
         if key not in _TOLERANCES:
             n, bins = self.n_colors, self.goal_check.n_angle_bins
