@@ -13,7 +13,9 @@ episode at the top.
 
 Besides, per object, what limits the ACCH, measured on its goal views (noise-free, 18 object
 rolls): the largest share of the camera's disk in one palette colour, and the goal check's
-rotation read against a true turn of 5 deg (its error).
+rotation read against a true turn of 5 deg (its error); on its start views through the ideal
+camera, how far the light and tone read stray from none; and the share of right top views the
+goal check judges goal through a random real camera (``--camera-randomize real``).
 
 Prints one line per object (steps to every target per seed, first/for good; mean / p95 / max
 at the end on both roll sets; training time; states; the two limits) and a summary line;
@@ -73,8 +75,25 @@ def limits(name: str) -> dict:
         env.perceive(env.physics.render())
         gains.append(float(np.abs(np.asarray(env._gains)[:3] - 1.0).max()))
         toned.append(env._tone not in (None, 1.0))
+    # the right view through a real camera, as a training episode meets it: the start view read
+    # first (light and tone), then the top view at the goal roll, with the default joint noise
+    from services.sim_actor.camera import CameraRandomizer, apply
+    cameras, rng, seen = CameraRandomizer.parse("real"), np.random.default_rng(0), []
+    for roll in range(0, 360, 20):
+        camera, placement = cameras.sample(rng)
+        env.set_camera(camera)
+        env.set_placement(placement)
+        env.physics.set_object_roll(roll)
+        env.physics.move_to(0.0, 0.0, 0.5, rng)
+        env.new_view()
+        env.perceive(apply(env.physics.render(), env.camera, rng))
+        env.physics.move_to(90.0, env.goal_rolls(roll)[0], 0.5, rng)
+        env.perceive(apply(env.physics.render(), env.camera, rng))
+        turned, _, coherent = env.goal_comparison(env._image, roll)
+        seen.append(env.goal_check.is_goal(turned, coherent))
     env.close()
     return {"one_colour_share": float(np.max(shares)), "rotation_read_error_5deg": float(np.median(misses)),
+            "goal_seen_real_camera": float(np.mean(seen)),
             "light_misread": float(np.median(gains)), "tone_misread_share": float(np.mean(toned)),
             "goal_tolerance_deg": env.goal_check.tolerance_deg}
 
@@ -127,14 +146,15 @@ def line(name: str, runs: list[dict], limit: dict) -> str:
             f"rotation read off by {limit['rotation_read_error_5deg']:.2f} deg at 5 (tolerance "
             f"{limit.get('goal_tolerance_deg', 2.5):g}); on the ideal camera the light read off by "
             f"{limit.get('light_misread', float('nan')):.2f}, a tone curve read on {limit.get('tone_misread_share', float('nan')):.0%} "
-            f"of the start views")
+            f"of the start views; the right top view judged goal through a real camera "
+            f"{limit.get('goal_seen_real_camera', float('nan')):.0%}")
 
 
 def table(by_object: dict, limit: dict) -> str:
     rows = ["| object | seeds meeting every target | steps to targets (per seed) | held-out mean / p95 / max "
             "(per seed) | 0:360:1 mean / p95 / max (per seed) | states | train s | one colour | rotation read off at 5 deg "
-            "| light read off (ideal camera) | tone read (ideal camera) |",
-            "| --- | ---: | --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: |"]
+            "| light read off (ideal camera) | tone read (ideal camera) | goal seen (real camera) |",
+            "| --- | ---: | --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for name, runs in by_object.items():
         needed = [steps_to_targets(r) for r in runs]
         train = [r["train_rolls"] for r in runs]
@@ -148,7 +168,8 @@ def table(by_object: dict, limit: dict) -> str:
                     f"{'/'.join(str(r['states']) for r in runs)} | {statistics.median(r['wall_s'] for r in runs):.0f} | "
                     f"{limit[name]['one_colour_share']:.0%} | {limit[name]['rotation_read_error_5deg']:.2f} | "
                     f"{limit[name].get('light_misread', float('nan')):.2f} | "
-                    f"{limit[name].get('tone_misread_share', float('nan')):.0%} of start views |")
+                    f"{limit[name].get('tone_misread_share', float('nan')):.0%} of start views | "
+                    f"{limit[name].get('goal_seen_real_camera', float('nan')):.0%} |")
     return "\n".join(rows) + "\n"
 
 

@@ -104,7 +104,8 @@ def layout(obj: SceneObject, arm: Arm, camera_distance_m: float | None = None) -
     what = ("to see its top whole" if camera_distance_m is None else "as asked")
     raise ObjectError(f"{obj.describe()} is too large for the arm: the camera must look from {distance:g} m "
                       f"{what}, and the arm reaches every elevation from at most {reach:.2f} m; scale the object "
-                      f"down (size_m) to at most about {reach / distance:.2f} of its size")
+                      f"down (size_m, or box_m for a box) to at most about {math.floor(reach / distance * 100) / 100:.2f} "
+                      f"of its size")
 
 
 @functools.lru_cache(maxsize=4)
