@@ -97,10 +97,11 @@ def test_hindsight_knows_the_goal_modulo_the_grasp_symmetry():
     env.close()
 
 
-@pytest.mark.parametrize("name", ["milk-pack", "tea-box", "oval-tin"])
+@pytest.mark.parametrize("name", ["tea-box"])
 def test_a_built_in_objects_calibration_is_what_the_env_derives(name):
     """A built-in object carries its goal tolerance and whether the tone read is trusted on it,
-    as the env derives them for a user's object (under the default view)."""
+    as the env derives them for a user's object (under the default view; the one here is the
+    one where the tone read is turned off; bench/objects.py measures every object's)."""
     from services.sim_actor.builtin_objects import CALIBRATION, builtin
     from services.sim_actor.env import AcchServoEnv
     env = AcchServoEnv(object=builtin(name, calibrated=False), smoothing_px=1.5, tone_correction=True)
@@ -108,10 +109,10 @@ def test_a_built_in_objects_calibration_is_what_the_env_derives(name):
     env.close()
 
 
-@pytest.mark.parametrize("folder", ["biscuit-box", "flask"])
+@pytest.mark.parametrize("folder", ["flask"])
 def test_a_users_own_object_renders_and_steps(folder, tmp_path):
-    """The README's two examples: a box by its size and six face images, and a textured OBJ in mm
-    with a flat label side; render draws them, and the Gymnasium env steps on them."""
+    """The README's textured OBJ in mm with a flat label side: render draws it, and the Gymnasium
+    env steps on it (the box by six face images is the README's commands', run by test_docs)."""
     import gymnasium as gym
     import services.sim_actor  # noqa: F401 - registers AcchServo-v0
     proc = cli("render", "--object", str(EXAMPLES / folder), "--elevation", "90", "--out", str(tmp_path / "v.png"))
