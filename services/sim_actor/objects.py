@@ -157,10 +157,10 @@ def prism_mesh(outline: np.ndarray, half_height: float, comment: str) -> str:
     lo, hi = outline.min(axis=0), outline.max(axis=0)
     lines, faces = [f"# {comment}"], []
 
-    def vertex(x, y, z, u, v):
+    def vertex(x, y, z, u, v):      # its OBJ index (1-based; each vertex has its own vt)
         lines.append(f"v {x:.6f} {y:.6f} {z:.6f}")
         lines.append(f"vt {u:.6f} {1 - v:.6f}")
-        return sum(1 for line in lines if line.startswith("v "))
+        return (len(lines) - 1) // 2
 
     for cap, z in (("top", half_height), ("bottom", -half_height)):
         u0, v0, u1, v1 = PRISM_REGIONS[cap]
