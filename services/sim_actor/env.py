@@ -77,6 +77,7 @@ _TOLERANCES: dict[tuple[str, str], float] = {}   # (object digest, view digest) 
 _TONE_TRUSTED: dict[tuple, bool] = {}             # (object, palette, smoothing) -> the tone read can be trusted
 TONE_REREAD_FRAMES = 4   # an unsettled tone curve is read again every 4th frame (the arm has risen
 TONE_READS = 4           # or turned since), from at most 4 images in all
+GOAL_IMAGES_KEPT = 32    # goal images kept rendered (to be read with each episode's correction)
 
 
 def view_digest(palette_digest: str, smoothing_px: float = 0.0, tone_correction: bool = False) -> str:
@@ -125,6 +126,7 @@ class AcchServoEnv(gym.Env):
         self.constancy = PaletteConstancy(self.palette, self.mask, color_constancy, self.physics.light_headroom())
         install_constancy_table(self.constancy, self.palette_path)
         self._goal_features: dict[tuple, np.ndarray] = {}
+        self._goal_images: dict[tuple, np.ndarray] = {}   # the latest GOAL_IMAGES_KEPT rendered
         self.set_light(light)
         self.set_camera(camera)
         self.set_placement(placement_offset_mm)
@@ -155,6 +157,7 @@ class AcchServoEnv(gym.Env):
         self.physics.set_light(light)
         self.light = self.physics.light
         self._goal_features.clear()
+        self._goal_images.clear()
 
     def set_camera(self, camera: CameraSettings | dict | None = None) -> None:
         """The camera's image effects and mount (``camera.py``; None: the ideal camera);
@@ -203,12 +206,15 @@ class AcchServoEnv(gym.Env):
         is nearest to, with the coherence of the harmonic its symmetry repeats in
         (``coherence``'s ``period``: a square top's outline is the same after a quarter turn)."""
         n, bins, period = self.n_colors, self.goal_check.n_angle_bins, self.object.symmetry_deg
-        # the episode's own image keeps the episode's correction (estimated once, in _move)
-        mine = self.goal_features(rgb, self._gains if rgb is self._image else None)
+        # the episode's own image keeps the episode's correction (estimated once, in _move), and
+        # the goal image is read with it too: as this episode's light correction sees it (a goal
+        # image's own read differs where the top's colours are not the side's: a white top)
+        gains = self._gains if rgb is self._image else None
+        mine = self.goal_features(rgb, gains)
         if rgb is self._image:
             self.final_view = mine     # what an actor sends with the episode's last transition
         turned, goal = min(((rotation_deg(mine, goal, n, bins), goal) for goal in
-                            (self._goal_of(object_roll_deg, g) for g in self.goal_rolls(object_roll_deg))),
+                            (self._goal_of(object_roll_deg, g, gains) for g in self.goal_rolls(object_roll_deg))),
                            key=lambda found: abs(found[0]))
         return (turned, distance(cross_color_part(mine, n, bins), cross_color_part(goal, n, bins), "l1"),
                 coherence(mine, goal, n, bins, period))
@@ -325,13 +331,24 @@ class AcchServoEnv(gym.Env):
         physics.set_joints(joints)
         return image
 
-    def _goal_of(self, object_roll_deg: float, gripper_roll_deg: float) -> np.ndarray:
+    def _goal_of(self, object_roll_deg: float, gripper_roll_deg: float,
+                 gains: np.ndarray | None = None) -> np.ndarray:
+        """The goal image's features, labelled with ``gains`` (the episode's colour correction:
+        the goal image read as the episode reads its own images) or, None, with a correction
+        read from the goal image alone."""
         key = (round(object_roll_deg % 360.0, 6), round(gripper_roll_deg % 360.0, 6))
-        if key not in self._goal_features:
+        if gains is None and key in self._goal_features:
+            return self._goal_features[key]
+        if key not in self._goal_images:
+            if len(self._goal_images) >= GOAL_IMAGES_KEPT:
+                self._goal_images.pop(next(iter(self._goal_images)))
+            self._goal_images[key] = self.goal_image(*key)
+        features = self.goal_features(self._goal_images[key], gains)
+        if gains is None:
             if len(self._goal_features) >= 720:
                 self._goal_features.clear()
-            self._goal_features[key] = self.goal_features(self.goal_image(*key))
-        return self._goal_features[key]
+            self._goal_features[key] = features
+        return features
 
     def derived_tolerance(self) -> float:
         """The goal check's tolerance for this object: 2.5 deg (half a roll step), unless the
