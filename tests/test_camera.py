@@ -240,3 +240,30 @@ def test_the_goal_check_sees_the_right_view_through_a_real_camera(camera):
         judged[(offset, elevation)] = (env.goal_check.is_goal(rotation, coherence), round(coherence, 3))
     env.close()
     assert [v[0] for v in judged.values()] == [True, False, False, False], judged
+
+
+@pytest.mark.parametrize("camera", [dict(gamma=0.76, exposure=0.87, motion_blur_px=1.2),
+                                    dict(white_balance=(1.07, 1.03), exposure=1.1, vignetting=0.22, shot_noise_e=9000.0),
+                                    dict(gamma=1.22, read_noise=9.3, white_balance=(0.975, 1.13), vignetting=0.19,
+                                         defocus_px=0.65)])
+def test_the_goal_image_is_seen_through_the_episodes_camera(camera):
+    """The tea box's mostly white top, through a camera that tones, tints or blurs: the goal
+    check compares with the reference this camera records (its lens, response and stream, no
+    noise), read with the episode's own correction, so the right roll is judged a goal (against
+    the render read on its own it was not, in each of these cameras), one roll step off is not,
+    nor half its symmetry (45 deg) off."""
+    from services.sim_actor.env import AcchServoEnv
+    env = AcchServoEnv(object="tea-box", camera=CameraSettings(**camera), smoothing_px=1.5, tone_correction=True,
+                       joint_noise_deg=0.0)
+    judged = {}
+    for roll in (10.0, 120.0):
+        for offset in (0.0, 5.0, 45.0):
+            env.reset(seed=1, options={"object_roll_deg": roll})
+            env.elevation_deg, env.roll_deg = 90.0, env.goal_rolls(roll)[0] + offset
+            env._move()
+            rotation, _, coherence = env.goal_comparison(env._image, roll)
+            judged[(roll, offset)] = (env.goal_check.is_goal(rotation, coherence), round(rotation, 2), round(coherence, 3))
+    assert np.array_equal(env.reference_of(env.goal_image(10.0)),
+                          env.reference_of(env.goal_image(10.0))), "a reference draws no noise"
+    env.close()
+    assert [v[0] for v in judged.values()] == [True, False, False] * 2, judged

@@ -77,7 +77,8 @@ _TOLERANCES: dict[tuple[str, str], float] = {}   # (object digest, view digest) 
 _TONE_TRUSTED: dict[tuple, bool] = {}             # (object, palette, smoothing) -> the tone read can be trusted
 TONE_REREAD_FRAMES = 4   # an unsettled tone curve is read again every 4th frame (the arm has risen
 TONE_READS = 4           # or turned since), from at most 4 images in all
-GOAL_IMAGES_KEPT = 32    # goal images kept rendered (to be read with each episode's correction)
+GOAL_IMAGES_KEPT = 32    # goal images kept rendered (to be read through each episode's camera)
+_STILL_RNG = np.random.default_rng(0)   # a still reference draws nothing (no noise, no motion blur)
 
 
 def view_digest(palette_digest: str, smoothing_px: float = 0.0, tone_correction: bool = False) -> str:
@@ -206,15 +207,15 @@ class AcchServoEnv(gym.Env):
         is nearest to, with the coherence of the harmonic its symmetry repeats in
         (``coherence``'s ``period``: a square top's outline is the same after a quarter turn)."""
         n, bins, period = self.n_colors, self.goal_check.n_angle_bins, self.object.symmetry_deg
-        # the episode's own image keeps the episode's correction (estimated once, in _move), and
-        # the goal image is read with it too: as this episode's light correction sees it (a goal
-        # image's own read differs where the top's colours are not the side's: a white top)
-        gains = self._gains if rgb is self._image else None
-        mine = self.goal_features(rgb, gains)
-        if rgb is self._image:
+        # the episode's own image keeps the episode's correction (estimated once, in _move); the
+        # goal image is then the reference this episode's camera records and is read as its own
+        # images are (``reference_of``)
+        episode = rgb is self._image
+        mine = self.goal_features(rgb, self._gains if episode else None)
+        if episode:
             self.final_view = mine     # what an actor sends with the episode's last transition
         turned, goal = min(((rotation_deg(mine, goal, n, bins), goal) for goal in
-                            (self._goal_of(object_roll_deg, g, gains) for g in self.goal_rolls(object_roll_deg))),
+                            (self._goal_of(object_roll_deg, g, episode) for g in self.goal_rolls(object_roll_deg))),
                            key=lambda found: abs(found[0]))
         return (turned, distance(cross_color_part(mine, n, bins), cross_color_part(goal, n, bins), "l1"),
                 coherence(mine, goal, n, bins, period))
@@ -311,10 +312,11 @@ class AcchServoEnv(gym.Env):
         return _TONE_TRUSTED[key]
 
     def goal_image(self, object_roll_deg: float, gripper_roll_deg: float | None = None) -> np.ndarray:
-        """The goal view: the reference a cell records once, with the ideal camera on its
-        mount and the object at its nominal place; noise-free, elevation 90, the gripper roll
-        lined up with the grasp axis (``gripper_roll_deg``: one of ``goal_rolls``; default the
-        first).
+        """The goal view as rendered: the ideal camera on its mount and the object at its
+        nominal place, under the scene's light as it is now; noise-free, elevation 90, the
+        gripper roll lined up with the grasp axis (``gripper_roll_deg``: one of ``goal_rolls``;
+        default the first). An episode's goal check sees it through the episode's camera
+        (``reference_of``).
 
         Leaves the arm, the mount and the placement as they were."""
         physics = self.physics
@@ -331,24 +333,33 @@ class AcchServoEnv(gym.Env):
         physics.set_joints(joints)
         return image
 
-    def _goal_of(self, object_roll_deg: float, gripper_roll_deg: float,
-                 gains: np.ndarray | None = None) -> np.ndarray:
-        """The goal image's features, labelled with ``gains`` (the episode's colour correction:
-        the goal image read as the episode reads its own images) or, None, with a correction
-        read from the goal image alone."""
+    def reference_of(self, goal_rgb: np.ndarray) -> np.ndarray:
+        """The goal image as this episode's camera records it and as the episode reads its own
+        images: through the camera's lens, response and stream (vignetting, defocus, exposure,
+        white balance, gamma, JPEG; no noise and no motion blur: a reference is averaged over
+        still frames), then the episode's tone correction. The ideal camera's is the render."""
+        still = self.camera.model_copy(update={"read_noise": 0.0, "shot_noise_e": 0.0, "motion_blur_px": 0.0})
+        image = camera_image(goal_rgb, still, _STILL_RNG)
+        return image if self._tone_lut is None else self._tone_lut[image]
+
+    def _goal_of(self, object_roll_deg: float, gripper_roll_deg: float, episode: bool = False) -> np.ndarray:
+        """The goal image's features: ``episode``, the reference this episode's camera records,
+        labelled with the episode's colour correction (``reference_of``; a reference read with a
+        correction of its own strays where the top's colours are not the side's: a white top);
+        else the render, labelled with a correction read from it alone."""
         key = (round(object_roll_deg % 360.0, 6), round(gripper_roll_deg % 360.0, 6))
-        if gains is None and key in self._goal_features:
+        if not episode and key in self._goal_features:
             return self._goal_features[key]
         if key not in self._goal_images:
             if len(self._goal_images) >= GOAL_IMAGES_KEPT:
                 self._goal_images.pop(next(iter(self._goal_images)))
             self._goal_images[key] = self.goal_image(*key)
-        features = self.goal_features(self._goal_images[key], gains)
-        if gains is None:
-            if len(self._goal_features) >= 720:
-                self._goal_features.clear()
-            self._goal_features[key] = features
-        return features
+        if episode:
+            return self.goal_features(self.reference_of(self._goal_images[key]), self._gains)
+        if len(self._goal_features) >= 720:
+            self._goal_features.clear()
+        self._goal_features[key] = self.goal_features(self._goal_images[key])
+        return self._goal_features[key]
 
     def derived_tolerance(self) -> float:
         """The goal check's tolerance for this object: 2.5 deg (half a roll step), unless the
