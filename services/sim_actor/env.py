@@ -289,25 +289,15 @@ class AcchServoEnv(gym.Env):
             return self.object.calibration[1]
         key = (self.object.digest, self.palette.digest, self.smoothing_px)
         if key not in _TONE_TRUSTED:
-            physics = self.physics
-            joints, roll, light = physics.joints(), physics.data.qpos[physics._roll_qpos], physics.light
-            mount, placement = physics.mount, physics.placement_offset_mm
-            physics.set_light(DEFAULT_LIGHT)
-            physics.set_mount(0.0, 0.0)
-            physics.set_placement((0.0, 0.0))
             trusted = True
-            for object_roll in range(0, 360, 20):
-                physics.set_object_roll(object_roll)
-                physics.set_joints(physics.inverse_kinematics(0.0, 0.0))
-                evidence = self.constancy.tone_evidence(self._smoothed(physics.render()))
-                if evidence is not None and self.constancy.decide_tone(evidence, 1)[0] != 1.0:
-                    trusted = False
-                    break
-            physics.set_light(light)
-            physics.set_mount(*mount)
-            physics.set_placement(placement)
-            physics.data.qpos[physics._roll_qpos] = roll
-            physics.set_joints(joints)
+            with self.physics.nominal_cell(scene_light=True) as physics:
+                for object_roll in range(0, 360, 20):
+                    physics.set_object_roll(object_roll)
+                    physics.set_joints(physics.inverse_kinematics(0.0, 0.0))
+                    evidence = self.constancy.tone_evidence(self._smoothed(physics.render()))
+                    if evidence is not None and self.constancy.decide_tone(evidence, 1)[0] != 1.0:
+                        trusted = False
+                        break
             _TONE_TRUSTED[key] = trusted
         return _TONE_TRUSTED[key]
 
@@ -318,20 +308,13 @@ class AcchServoEnv(gym.Env):
         default the first). An episode's goal check sees it through the episode's camera
         (``reference_of``).
 
-        Leaves the arm, the mount and the placement as they were."""
-        physics = self.physics
+        Leaves the arm, the object, the mount and the placement as they were."""
         if gripper_roll_deg is None:
             gripper_roll_deg = self.goal_rolls(object_roll_deg)[0]
-        joints, mount, placement = physics.joints(), physics.mount, physics.placement_offset_mm
-        physics.set_mount(0.0, 0.0)
-        physics.set_placement((0.0, 0.0))
-        physics.set_object_roll(object_roll_deg)
-        physics.set_joints(physics.inverse_kinematics(GOAL_ELEVATION_DEG, gripper_roll_deg))
-        image = physics.render()
-        physics.set_mount(*mount)
-        physics.set_placement(placement)
-        physics.set_joints(joints)
-        return image
+        with self.physics.nominal_cell() as physics:
+            physics.set_object_roll(object_roll_deg)
+            physics.set_joints(physics.inverse_kinematics(GOAL_ELEVATION_DEG, gripper_roll_deg))
+            return physics.render()
 
     def reference_of(self, goal_rgb: np.ndarray) -> np.ndarray:
         """The goal image as this episode's camera records it and as the episode reads its own
@@ -372,15 +355,13 @@ class AcchServoEnv(gym.Env):
         key = (self.object.digest, self.view_digest)
         if key not in _TOLERANCES:
             n, bins = self.n_colors, self.goal_check.n_angle_bins
-            light = self.physics.light
-            self.physics.set_light(DEFAULT_LIGHT)
             reads = []
-            for roll in (0.0, 60.0, 120.0):
-                goal_roll = self.goal_rolls(roll)[0]
-                turned = self.goal_features(self.goal_image(roll, goal_roll + 5.0))
-                goal = self.goal_features(self.goal_image(roll, goal_roll))
-                reads.append(abs(rotation_deg(turned, goal, n, bins)) / 5.0)
-            self.physics.set_light(light)
+            with self.physics.nominal_cell(scene_light=True):
+                for roll in (0.0, 60.0, 120.0):
+                    goal_roll = self.goal_rolls(roll)[0]
+                    turned = self.goal_features(self.goal_image(roll, goal_roll + 5.0))
+                    goal = self.goal_features(self.goal_image(roll, goal_roll))
+                    reads.append(abs(rotation_deg(turned, goal, n, bins)) / 5.0)
             scale = float(np.median(reads))
             _TOLERANCES[key] = (DEFAULT_GOAL_TOLERANCE_DEG if abs(scale - 1.0) <= 0.1
                                 else round(DEFAULT_GOAL_TOLERANCE_DEG * scale, 2))

@@ -13,6 +13,7 @@ Achieved angles are read back from MuJoCo's forward kinematics of the (noisy) jo
 
 from __future__ import annotations
 
+import contextlib
 import ctypes.util
 import functools
 import hashlib
@@ -288,6 +289,26 @@ class KatanaPhysics:
     def _forward(self) -> None:
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)  # camera poses are not part of mj_kinematics
+
+    @contextlib.contextmanager
+    def nominal_cell(self, scene_light: bool = False):
+        """The cell as designed for a moment: the camera on its mount, the object at its place
+        (``scene_light``: under the scene's own light too); afterwards the arm, the object's
+        roll, the mount, the placement and the light are back as they were."""
+        joints, roll = self.joints(), float(self.data.qpos[self._roll_qpos])
+        light, mount, placement = self.light, self.mount, self.placement_offset_mm
+        self.set_mount(0.0, 0.0)
+        self.set_placement((0.0, 0.0))
+        if scene_light:
+            self.set_light(DEFAULT_LIGHT)
+        try:
+            yield self
+        finally:
+            self.set_light(light)
+            self.set_mount(*mount)
+            self.set_placement(placement)
+            self.data.qpos[self._roll_qpos] = roll
+            self.set_joints(joints)
 
     # -- the cell as it really stands --------------------------------------------------
     def set_placement(self, offset_mm=(0.0, 0.0)) -> None:
