@@ -15,7 +15,9 @@ Besides, per object, what limits the ACCH, measured on its goal views (noise-fre
 rolls): the largest share of the camera's disk in one palette colour, and the goal check's
 rotation read against a true turn of 5 deg (its error); on its start views through the ideal
 camera, how far the light and tone read stray from none; and the share of right top views the
-goal check judges goal through a random real camera (``--camera-randomize real``).
+goal check judges goal through a random real camera (``--camera-randomize real``); through a
+sensor's read noise alone (6/255), how far the light read strays; and how far a random real
+camera moves the top view's state (L1 of the default view's ACCH), against a 5-degree turn.
 
 Prints one line per object (steps to every target per seed, first/for good; mean / p95 / max
 at the end on both roll sets; training time; states; the two limits) and a summary line;
@@ -91,9 +93,37 @@ def limits(name: str) -> dict:
         env.perceive(apply(env.physics.render(), env.camera, rng))
         turned, _, coherent = env.goal_comparison(env._image, roll)
         seen.append(env.goal_check.is_goal(turned, coherent))
+    # the light read through a noisy sensor alone (read noise 6/255): it should still read none
+    from services.acch import distance
+    from services.sim_actor.camera import CameraSettings
+    env.set_placement((0.0, 0.0))
+    noisy = []
+    env.set_camera(CameraSettings(read_noise=6.0))
+    for roll in range(0, 360, 30):
+        env.physics.set_object_roll(roll)
+        env.physics.move_to(0.0, 0.0)
+        env.new_view()
+        env.perceive(apply(env.physics.render(), env.camera, rng))
+        noisy.append(float(np.abs(np.asarray(env._gains)[:3] - 1.0).max()))
+    # how far a real camera moves the top view's state, against how far a 5-degree turn does
+    def top_state(roll, gripper_roll, camera):
+        env.set_camera(camera)
+        env.physics.set_object_roll(roll)
+        env.physics.move_to(0.0, 0.0)
+        env.new_view()
+        env.perceive(apply(env.physics.render(), env.camera, rng))
+        env.physics.move_to(90.0, gripper_roll)
+        return env.perceive(apply(env.physics.render(), env.camera, rng))
+    turn_moves, camera_moves = [], []
+    for roll in range(0, 180, 20):
+        goal_roll = env.goal_rolls(roll)[0]
+        ideal = top_state(roll, goal_roll, None)
+        turn_moves.append(distance(ideal, top_state(roll, goal_roll + 5.0, None), "l1"))
+        camera_moves.append(distance(ideal, top_state(roll, goal_roll, cameras.sample(rng)[0]), "l1"))
     env.close()
     return {"one_colour_share": float(np.max(shares)), "rotation_read_error_5deg": float(np.median(misses)),
-            "goal_seen_real_camera": float(np.mean(seen)),
+            "goal_seen_real_camera": float(np.mean(seen)), "light_misread_noise": float(np.median(noisy)),
+            "state_turn_5deg": float(np.median(turn_moves)), "state_real_camera": float(np.median(camera_moves)),
             "light_misread": float(np.median(gains)), "tone_misread_share": float(np.mean(toned)),
             "goal_tolerance_deg": env.goal_check.tolerance_deg}
 
@@ -146,15 +176,19 @@ def line(name: str, runs: list[dict], limit: dict) -> str:
             f"rotation read off by {limit['rotation_read_error_5deg']:.2f} deg at 5 (tolerance "
             f"{limit.get('goal_tolerance_deg', 2.5):g}); on the ideal camera the light read off by "
             f"{limit.get('light_misread', float('nan')):.2f}, a tone curve read on {limit.get('tone_misread_share', float('nan')):.0%} "
-            f"of the start views; the right top view judged goal through a real camera "
+            f"of the start views, through read noise 6/255 the light read off by "
+            f"{limit.get('light_misread_noise', float('nan')):.2f}; a real camera moves the top view's state "
+            f"{limit.get('state_real_camera', float('nan')) / limit.get('state_turn_5deg', float('nan')):.1f}x as far as "
+            f"a 5-deg turn does; the right top view judged goal through a real camera "
             f"{limit.get('goal_seen_real_camera', float('nan')):.0%}")
 
 
 def table(by_object: dict, limit: dict) -> str:
     rows = ["| object | seeds meeting every target | steps to targets (per seed) | held-out mean / p95 / max "
             "(per seed) | 0:360:1 mean / p95 / max (per seed) | states | train s | one colour | rotation read off at 5 deg "
-            "| light read off (ideal camera) | tone read (ideal camera) | goal seen (real camera) |",
-            "| --- | ---: | --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+            "| light read off (ideal camera) | tone read (ideal camera) | light read off (read noise 6/255) "
+            "| top state moved by a real camera / by a 5-deg turn | goal seen (real camera) |",
+            "| --- | ---: | --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for name, runs in by_object.items():
         needed = [steps_to_targets(r) for r in runs]
         train = [r["train_rolls"] for r in runs]
@@ -169,6 +203,9 @@ def table(by_object: dict, limit: dict) -> str:
                     f"{limit[name]['one_colour_share']:.0%} | {limit[name]['rotation_read_error_5deg']:.2f} | "
                     f"{limit[name].get('light_misread', float('nan')):.2f} | "
                     f"{limit[name].get('tone_misread_share', float('nan')):.0%} of start views | "
+                    f"{limit[name].get('light_misread_noise', float('nan')):.2f} | "
+                    f"{limit[name].get('state_real_camera', float('nan')):.3f} / "
+                    f"{limit[name].get('state_turn_5deg', float('nan')):.3f} | "
                     f"{limit[name].get('goal_seen_real_camera', float('nan')):.0%} |")
     return "\n".join(rows) + "\n"
 
