@@ -244,8 +244,8 @@ def test_the_goal_check_sees_the_right_view_through_a_real_camera(camera):
 
 @pytest.mark.parametrize("camera", [dict(gamma=0.76, exposure=0.87, motion_blur_px=1.2),
                                     dict(white_balance=(1.07, 1.03), exposure=1.1, vignetting=0.22, shot_noise_e=9000.0),
-                                    dict(gamma=1.22, read_noise=9.3, white_balance=(0.975, 1.13), vignetting=0.19,
-                                         defocus_px=0.65)])
+                                    dict(exposure=0.85, gamma=1.11, white_balance=(1.05, 0.89), defocus_px=0.2,
+                                         shot_noise_e=2000.0)])
 def test_the_goal_image_is_seen_through_the_episodes_camera(camera):
     """The tea box's mostly white top, through a camera that tones, tints or blurs: the goal
     check compares with the reference this camera records (its lens, response and stream, no
@@ -267,3 +267,15 @@ def test_the_goal_image_is_seen_through_the_episodes_camera(camera):
                           env.reference_of(env.goal_image(10.0))), "a reference draws no noise"
     env.close()
     assert [v[0] for v in judged.values()] == [True, False, False] * 2, judged
+
+
+def test_the_light_is_read_from_the_image_as_the_labels_see_it():
+    """A sensor's read noise on the tea box's mostly white start views: read from the raw image
+    the light came out about 2.8x too dark (median of 12 rolls, bench/objects.py); read from the
+    smoothed image, as the labels see it, there is no light to correct."""
+    from services.sim_actor.env import AcchServoEnv
+    env = AcchServoEnv(object="tea-box", camera=CameraSettings(read_noise=6.0), smoothing_px=1.5, tone_correction=True)
+    for roll in (0.0, 100.0, 230.0):
+        env.reset(seed=int(roll), options={"object_roll_deg": roll})
+        assert np.abs(np.asarray(env._gains)[:3] - 1.0).max() < 0.1, (roll, env._gains)
+    env.close()

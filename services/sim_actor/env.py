@@ -175,10 +175,11 @@ class AcchServoEnv(gym.Env):
 
     def labels(self, rgb: np.ndarray, gains: np.ndarray | None = None) -> np.ndarray:
         """Palette labels of an image after colour constancy (``gains``: a correction already
-        estimated; otherwise estimated from this image alone)."""
+        estimated; otherwise estimated from this image alone, as the labels see it: smoothed)."""
+        smoothed = self._smoothed(rgb)
         if gains is None:
-            gains = self.constancy.estimate(rgb)
-        return self.palette.labels(self.constancy.correct(self._smoothed(rgb), gains))
+            gains = self.constancy.estimate(smoothed)
+        return self.palette.labels(self.constancy.correct(smoothed, gains))
 
     def _smoothed(self, rgb: np.ndarray) -> np.ndarray:
         if not self.smoothing_px:
@@ -254,8 +255,10 @@ class AcchServoEnv(gym.Env):
         self._frames += 1
         self._image = image
         # the light stays through an episode: its first image gets the full search, later ones
-        # refine the correction from there
-        self._gains = self.constancy.estimate(self._image, self._gains)
+        # refine the correction from there. Read from the image as the labels see it (smoothed):
+        # a sensor's noise on a mostly white object otherwise fits a light 3x too dark
+        # (docs/objects.md)
+        self._gains = self.constancy.estimate(self._smoothed(self._image), self._gains)
         return self.observe(self._image, self._gains)
 
     def _read_tone(self, image: np.ndarray) -> None:
