@@ -14,7 +14,8 @@ episode at the top.
 Besides, per object, what limits the ACCH, measured on its goal views (noise-free, 18 object
 rolls): the largest share of the camera's disk in one palette colour, and the goal check's
 rotation read against a true turn of 5 deg (its error); on its start views through the ideal
-camera, how far the light and tone read stray from none; and the share of right top views the
+camera, how far the light and tone read stray from none, and how often one start view reads a
+known tone curve (gamma 0.75, 1.33) the right way; and the share of right top views the
 goal check judges goal through a random real camera (``--camera-randomize real``); through a
 sensor's read noise alone (6/255), how far the light read strays; and how far a random real
 camera moves the top view's state (L1 of the default view's ACCH), against a 5-degree turn.
@@ -96,6 +97,17 @@ def limits(name: str) -> dict:
     # the light read through a noisy sensor alone (read noise 6/255): it should still read none
     from services.acch import distance
     from services.sim_actor.camera import CameraSettings
+    # the tone read of one start view through a known curve: the share read the right way
+    # (an exponent on the curve's side of 1), for gamma 0.75 and 1.33
+    right = []
+    for gamma in (0.75, 1.33):
+        for roll in range(0, 360, 20):
+            env.physics.set_object_roll(roll)
+            env.physics.set_joints(env.physics.inverse_kinematics(0.0, 0.0))
+            image = apply(env.physics.render(), CameraSettings(gamma=gamma), rng)
+            evidence = env.constancy.tone_evidence(env._smoothed(image))
+            read = 1.0 if evidence is None else env.constancy.decide_tone(evidence, 1)[0]
+            right.append((read - 1.0) * (gamma - 1.0) > 0)
     env.set_placement((0.0, 0.0))
     noisy = []
     env.set_camera(CameraSettings(read_noise=6.0))
@@ -123,6 +135,7 @@ def limits(name: str) -> dict:
     env.close()
     return {"one_colour_share": float(np.max(shares)), "rotation_read_error_5deg": float(np.median(misses)),
             "goal_seen_real_camera": float(np.mean(seen)), "light_misread_noise": float(np.median(noisy)),
+            "tone_read_right": float(np.mean(right)),
             "state_turn_5deg": float(np.median(turn_moves)), "state_real_camera": float(np.median(camera_moves)),
             "light_misread": float(np.median(gains)), "tone_misread_share": float(np.mean(toned)),
             "goal_tolerance_deg": env.goal_check.tolerance_deg}
@@ -176,7 +189,8 @@ def line(name: str, runs: list[dict], limit: dict) -> str:
             f"rotation read off by {limit['rotation_read_error_5deg']:.2f} deg at 5 (tolerance "
             f"{limit.get('goal_tolerance_deg', 2.5):g}); on the ideal camera the light read off by "
             f"{limit.get('light_misread', float('nan')):.2f}, a tone curve read on {limit.get('tone_misread_share', float('nan')):.0%} "
-            f"of the start views, through read noise 6/255 the light read off by "
+            f"of the start views, a known curve (gamma 0.75, 1.33) read the right way on "
+            f"{limit.get('tone_read_right', float('nan')):.0%}; through read noise 6/255 the light read off by "
             f"{limit.get('light_misread_noise', float('nan')):.2f}; a real camera moves the top view's state "
             f"{limit.get('state_real_camera', float('nan')) / limit.get('state_turn_5deg', float('nan')):.1f}x as far as "
             f"a 5-deg turn does; the right top view judged goal through a real camera "
@@ -186,9 +200,10 @@ def line(name: str, runs: list[dict], limit: dict) -> str:
 def table(by_object: dict, limit: dict) -> str:
     rows = ["| object | seeds meeting every target | steps to targets (per seed) | held-out mean / p95 / max "
             "(per seed) | 0:360:1 mean / p95 / max (per seed) | states | train s | one colour | rotation read off at 5 deg "
-            "| light read off (ideal camera) | tone read (ideal camera) | light read off (read noise 6/255) "
+            "| light read off (ideal camera) | tone read (ideal camera) | known curve read the right way "
+            "| light read off (read noise 6/255) "
             "| top state moved by a real camera / by a 5-deg turn | goal seen (real camera) |",
-            "| --- | ---: | --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+            "| --- | ---: | --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for name, runs in by_object.items():
         needed = [steps_to_targets(r) for r in runs]
         train = [r["train_rolls"] for r in runs]
@@ -203,6 +218,7 @@ def table(by_object: dict, limit: dict) -> str:
                     f"{limit[name]['one_colour_share']:.0%} | {limit[name]['rotation_read_error_5deg']:.2f} | "
                     f"{limit[name].get('light_misread', float('nan')):.2f} | "
                     f"{limit[name].get('tone_misread_share', float('nan')):.0%} of start views | "
+                    f"{limit[name].get('tone_read_right', float('nan')):.0%} | "
                     f"{limit[name].get('light_misread_noise', float('nan')):.2f} | "
                     f"{limit[name].get('state_real_camera', float('nan')):.3f} / "
                     f"{limit[name].get('state_turn_5deg', float('nan')):.3f} | "
