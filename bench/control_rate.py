@@ -7,7 +7,8 @@ Everything the controller does with a frame is timed, as ``AcchServoEnv.perceive
 ``GreedyPolicy.action`` do it: the tone correction and colour constancy (the full search on an
 episode's first frame, a refinement after), the smoothing, the palette labels, the ACCH, the
 nearest stored state and the argmax. The frames are the camera images of greedy episodes over
-random object rolls (recorded first, then replayed through the timing), with the image
+random object rolls of the object the checkpoint records (recorded first, then replayed
+through the timing), with the image
 smoothing and tone correction the checkpoint's states were labelled with
 (``run_eval.checkpoint_view``). The codebook is filled up to ``--states`` (the learner's
 budget, 8,192) with the ACCHs of more real views
@@ -97,7 +98,7 @@ def main() -> int:
         parser.error(str(exc))
 
     from services.evaluation.policy import GreedyPolicy
-    from services.evaluation.run_eval import check_palette, checkpoint_view
+    from services.evaluation.run_eval import check_palette, checkpoint_object, checkpoint_view
     from services.learner import CheckpointError
     from services.task.actions import InPlace
     from services.sim_actor.env import AcchServoEnv
@@ -105,9 +106,10 @@ def main() -> int:
     pin_one_core()
     try:
         policy = GreedyPolicy.load(args.checkpoint)
-    except CheckpointError as exc:
+        task_object = checkpoint_object(policy, args.checkpoint)    # the object it was trained on
+    except (CheckpointError, UsageError) as exc:
         parser.error(str(exc))
-    env = AcchServoEnv()
+    env = AcchServoEnv(object=task_object)
     env.set_view(**checkpoint_view(policy, env.palette.digest, args.checkpoint))
     try:
         check_palette(policy, env)
@@ -117,7 +119,8 @@ def main() -> int:
     trained_states = policy.codebook.size
     if args.states > policy.codebook.budget:
         policy.codebook.set_rule(policy.codebook.metric, policy.codebook.threshold, args.states)
-    print(f"control rate: filling the codebook from {trained_states} to {args.states} states with real views...",
+    print(f"control rate: filling the codebook from {trained_states} to {args.states} states with real views..."
+          if args.states > trained_states else f"control rate: the codebook holds {trained_states} states already",
           file=sys.stderr, flush=True)
     fill_codebook(env, policy.codebook, args.states, rng)
     policy.q = np.concatenate([policy.q, np.zeros((policy.codebook.size - policy.q.shape[0], policy.q.shape[1]),
