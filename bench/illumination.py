@@ -46,13 +46,14 @@ def meets(report: dict) -> bool:
     return targets.meets(report, targets.UNDER_LIGHT)
 
 
-def picture(path: Path) -> None:
-    """One view (object roll 30, elevation 60, gripper roll 20) under each light."""
+def picture(path: Path, task_object=None) -> None:
+    """One view of ``task_object`` (object roll 30, elevation 60, gripper roll 20) under each
+    light."""
     from services.plotting import pyplot
     from services.sim_actor.physics import KatanaPhysics
 
     plt = pyplot()
-    physics = KatanaPhysics()
+    physics = KatanaPhysics(object=task_object)
     physics.set_object_roll(30.0)
     physics.set_joints(physics.inverse_kinematics(60.0, 20.0))
     fig, axes = plt.subplots(2, (len(LIGHTS) + 1) // 2, figsize=(2.0 * ((len(LIGHTS) + 1) // 2), 4.4), dpi=90)
@@ -95,7 +96,9 @@ def main() -> int:
             f" top {row[m]['reached_top_rate']:.0%}" for m in methods), flush=True)
     (args.out / "illumination.json").write_text(json.dumps({"checkpoint": str(args.checkpoint), "rolls": args.rolls,
                                                             "rows": rows}, indent=1))
-    picture(args.out / "lights.png")
+    from services.evaluation.policy import GreedyPolicy
+    from services.evaluation.run_eval import checkpoint_object
+    picture(args.out / "lights.png", checkpoint_object(GreedyPolicy.load(args.checkpoint), args.checkpoint))
     parts = []
     for m in methods:
         worst = max(rows, key=lambda r: r[m]["max_error_deg"])

@@ -56,8 +56,9 @@ def split(condition: dict):
     return CameraSettings(**fields), placement
 
 
-def picture(path: Path) -> Path:
-    """One view (object roll 30, elevation 60, gripper roll 20) under each condition."""
+def picture(path: Path, task_object=None) -> Path:
+    """One view of ``task_object`` (object roll 30, elevation 60, gripper roll 20) under each
+    condition."""
     import numpy as np
 
     from services.plotting import pyplot, save
@@ -65,7 +66,7 @@ def picture(path: Path) -> Path:
     from services.sim_actor.physics import KatanaPhysics
 
     plt = pyplot()
-    physics = KatanaPhysics()
+    physics = KatanaPhysics(object=task_object)
     cols = 7
     rows = (len(CONDITIONS) + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(2.0 * cols, 2.2 * rows), dpi=90)
@@ -125,7 +126,10 @@ def main(argv: list[str] | None = None) -> int:
             f"{row[label]['max_error_deg']:5.2f} top {row[label]['reached_top_rate']:.0%}" for label in labels),
             flush=True)
         (args.out / "reality.json").write_text(json.dumps({"rolls": args.rolls, "rows": rows}, indent=1))
-    figure = picture(args.out / "conditions.png")
+    from services.evaluation.policy import GreedyPolicy
+    from services.evaluation.run_eval import checkpoint_object
+    figure = picture(args.out / "conditions.png", checkpoint_object(GreedyPolicy.load(args.checkpoint[0]),
+                                                                      args.checkpoint[0]))
     parts = [f"{label}: {sum(targets.meets(r[label], TARGETS) for r in rows)}/{len(rows)} conditions meet the "
              f"targets, worst max {max(r[label]['max_error_deg'] for r in rows):.2f} deg "
              f"({max(rows, key=lambda r: r[label]['max_error_deg'])['condition']})" for label in labels]
