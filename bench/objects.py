@@ -18,7 +18,9 @@ camera, how far the light and tone read stray from none, and how often one start
 known tone curve (gamma 0.75, 1.33) the right way; and the share of right top views the
 goal check judges goal through a random real camera (``--camera-randomize real``); through a
 sensor's read noise alone (6/255), how far the light read strays; and how far a random real
-camera moves the top view's state (L1 of the default view's ACCH), against a 5-degree turn.
+camera moves the top view's state (L1 of the default view's ACCH), against a 5-degree turn;
+and how far apart the codebook's metric puts two views of one top pose (joint noise 0.5 deg),
+in units of its threshold (past 1: each is a new state).
 
 Prints one line per object (steps to every target per seed, first/for good; mean / p95 / max
 at the end on both roll sets; training time; states; the two limits) and a summary line;
@@ -126,16 +128,24 @@ def limits(name: str) -> dict:
         env.perceive(apply(env.physics.render(), env.camera, rng))
         env.physics.move_to(90.0, gripper_roll)
         return env.perceive(apply(env.physics.render(), env.camera, rng))
-    turn_moves, camera_moves = [], []
+    # and how far apart the codebook (its metric, services/acch/codebook.py) puts two views of one
+    # top pose, noise-free and with the default joint noise: past its threshold, a new state
+    from services.acch.codebook import Codebook
+    turn_moves, camera_moves, pose_spread = [], [], []
     for roll in range(0, 180, 20):
         goal_roll = env.goal_rolls(roll)[0]
         ideal = top_state(roll, goal_roll, None)
         turn_moves.append(distance(ideal, top_state(roll, goal_roll + 5.0, None), "l1"))
         camera_moves.append(distance(ideal, top_state(roll, goal_roll, cameras.sample(rng)[0]), "l1"))
+        env.set_camera(None)
+        env.physics.move_to(90.0, goal_roll, 0.5, rng)
+        codebook = Codebook(ideal.shape[0])
+        codebook.add(ideal)
+        pose_spread.append(codebook.match(env.perceive(env.physics.render()))[1] / codebook.threshold)
     env.close()
     return {"one_colour_share": float(np.max(shares)), "rotation_read_error_5deg": float(np.median(misses)),
             "goal_seen_real_camera": float(np.mean(seen)), "light_misread_noise": float(np.median(noisy)),
-            "tone_read_right": float(np.mean(right)),
+            "tone_read_right": float(np.mean(right)), "top_pose_spread": float(np.median(pose_spread)),
             "state_turn_5deg": float(np.median(turn_moves)), "state_real_camera": float(np.median(camera_moves)),
             "light_misread": float(np.median(gains)), "tone_misread_share": float(np.mean(toned)),
             "goal_tolerance_deg": env.goal_check.tolerance_deg}
@@ -193,7 +203,9 @@ def line(name: str, runs: list[dict], limit: dict) -> str:
             f"{limit.get('tone_read_right', float('nan')):.0%}; through read noise 6/255 the light read off by "
             f"{limit.get('light_misread_noise', float('nan')):.2f}; a real camera moves the top view's state "
             f"{limit.get('state_real_camera', float('nan')) / limit.get('state_turn_5deg', float('nan')):.1f}x as far as "
-            f"a 5-deg turn does; the right top view judged goal through a real camera "
+            f"a 5-deg turn does; two views of one top pose (joint noise) lie "
+            f"{limit.get('top_pose_spread', float('nan')):.1f}x the codebook's threshold apart; "
+            f"the right top view judged goal through a real camera "
             f"{limit.get('goal_seen_real_camera', float('nan')):.0%}")
 
 
@@ -202,8 +214,9 @@ def table(by_object: dict, limit: dict) -> str:
             "(per seed) | 0:360:1 mean / p95 / max (per seed) | states | train s | one colour | rotation read off at 5 deg "
             "| light read off (ideal camera) | tone read (ideal camera) | known curve read the right way "
             "| light read off (read noise 6/255) "
-            "| top state moved by a real camera / by a 5-deg turn | goal seen (real camera) |",
-            "| --- | ---: | --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+            "| top state moved by a real camera / by a 5-deg turn | one top pose's views apart (x threshold) "
+            "| goal seen (real camera) |",
+            "| --- | ---: | --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for name, runs in by_object.items():
         needed = [steps_to_targets(r) for r in runs]
         train = [r["train_rolls"] for r in runs]
@@ -222,6 +235,7 @@ def table(by_object: dict, limit: dict) -> str:
                     f"{limit[name].get('light_misread_noise', float('nan')):.2f} | "
                     f"{limit[name].get('state_real_camera', float('nan')):.3f} / "
                     f"{limit[name].get('state_turn_5deg', float('nan')):.3f} | "
+                    f"{limit[name].get('top_pose_spread', float('nan')):.1f} | "
                     f"{limit[name].get('goal_seen_real_camera', float('nan')):.0%} |")
     return "\n".join(rows) + "\n"
 
