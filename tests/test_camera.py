@@ -279,3 +279,26 @@ def test_the_light_is_read_from_the_image_as_the_labels_see_it():
         env.reset(seed=int(roll), options={"object_roll_deg": roll})
         assert np.abs(np.asarray(env._gains)[:3] - 1.0).max() < 0.1, (roll, env._gains)
     env.close()
+
+
+def test_the_nominal_cell_is_only_borrowed():
+    """The goal image, the tone-trust check and the derived tolerance look at the nominal cell
+    (``KatanaPhysics.nominal_cell``); the arm, the object's roll, the mount, the placement and
+    the light are as they were afterwards, and so is the camera's image."""
+    from services.sim_actor.env import AcchServoEnv
+    env = AcchServoEnv(object="hex-tin", camera={"mount_tilt_deg": 1.5, "mount_offset_mm": 2.0},
+                       placement_offset_mm=(8.0, -5.0), light=(0.7, 0.9, 1.2))
+    env.reset(seed=3, options={"object_roll_deg": 47.0})
+    env.elevation_deg, env.roll_deg = 40.0, 15.0
+    env._move()
+    physics = env.physics
+    before = (physics.joints(), physics.mount, physics.placement_offset_mm, physics.light, physics.render())
+    env.goal_image(130.0)
+    with physics.nominal_cell(scene_light=True):
+        assert physics.mount == (0.0, 0.0) and physics.placement_offset_mm == (0.0, 0.0)
+        assert physics.light == (1.0, 1.0, 1.0)
+        physics.set_object_roll(200.0)
+    after = (physics.joints(), physics.mount, physics.placement_offset_mm, physics.light, physics.render())
+    assert np.array_equal(before[0], after[0]) and before[1:4] == after[1:4]
+    assert np.array_equal(before[4], after[4]), "the object is back at its roll, the camera sees what it saw"
+    env.close()
