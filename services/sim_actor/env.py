@@ -176,7 +176,9 @@ class AcchServoEnv(gym.Env):
     def labels(self, rgb: np.ndarray, gains: np.ndarray | None = None) -> np.ndarray:
         """Palette labels of an image after colour constancy (``gains``: a correction already
         estimated; otherwise estimated from this image alone, as the labels see it: smoothed)."""
-        smoothed = self._smoothed(rgb)
+        return self._labelled(self._smoothed(rgb), gains)
+
+    def _labelled(self, smoothed: np.ndarray, gains: np.ndarray | None = None) -> np.ndarray:
         if gains is None:
             gains = self.constancy.estimate(smoothed)
         return self.palette.labels(self.constancy.correct(smoothed, gains))
@@ -188,7 +190,10 @@ class AcchServoEnv(gym.Env):
 
     def observe(self, rgb: np.ndarray, gains: np.ndarray | None = None) -> np.ndarray:
         """The state: ACCH of the camera's disk of view, with this env's palette and settings."""
-        return acch(self.labels(rgb, gains), self.n_colors, self.n_angle_bins, self.radius, self.mask)
+        return self._state(self.labels(rgb, gains))
+
+    def _state(self, labels: np.ndarray) -> np.ndarray:
+        return acch(labels, self.n_colors, self.n_angle_bins, self.radius, self.mask)
 
     def goal_features(self, rgb: np.ndarray, gains: np.ndarray | None = None) -> np.ndarray:
         """What the goal check compares: a finer ACCH of the camera's disk."""
@@ -258,8 +263,9 @@ class AcchServoEnv(gym.Env):
         # refine the correction from there. Read from the image as the labels see it (smoothed):
         # a sensor's noise on a mostly white object otherwise fits a light 3x too dark
         # (docs/objects.md)
-        self._gains = self.constancy.estimate(self._smoothed(self._image), self._gains)
-        return self.observe(self._image, self._gains)
+        smoothed = self._smoothed(image)
+        self._gains = self.constancy.estimate(smoothed, self._gains)
+        return self._state(self._labelled(smoothed, self._gains))
 
     def _read_tone(self, image: np.ndarray) -> None:
         """The tone curve from the episode's first image (read from the smoothed image, as the
