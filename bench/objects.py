@@ -96,7 +96,6 @@ def limits(name: str) -> dict:
         env.perceive(apply(env.physics.render(), env.camera, rng))
         turned, _, coherent = env.goal_comparison(env._image, roll)
         seen.append(env.goal_check.is_goal(turned, coherent))
-    # the light read through a noisy sensor alone (read noise 6/255): it should still read none
     from services.acch import distance
     from services.sim_actor.camera import CameraSettings
     # the tone read of one start view through a known curve: the share read the right way
@@ -110,6 +109,7 @@ def limits(name: str) -> dict:
             evidence = env.constancy.tone_evidence(env._smoothed(image))
             read = 1.0 if evidence is None else env.constancy.decide_tone(evidence, 1)[0]
             right.append((read - 1.0) * (gamma - 1.0) > 0)
+    # the light read through a noisy sensor alone (read noise 6/255): it should still read none
     env.set_placement((0.0, 0.0))
     noisy = []
     env.set_camera(CameraSettings(read_noise=6.0))
