@@ -118,7 +118,7 @@ def main() -> int:
     rng = np.random.default_rng(args.seed)
     trained_states = policy.codebook.size
     if args.states > policy.codebook.budget:
-        policy.codebook.set_rule(policy.codebook.metric, policy.codebook.threshold, args.states)
+        policy.codebook.set_rule(policy.codebook.metric, policy.codebook.threshold, args.states, policy.codebook.harmonic)
     print(f"control rate: filling the codebook from {trained_states} to {args.states} states with real views..."
           if args.states > trained_states else f"control rate: the codebook holds {trained_states} states already",
           file=sys.stderr, flush=True)

@@ -139,7 +139,7 @@ def limits(name: str) -> dict:
         camera_moves.append(distance(ideal, top_state(roll, goal_roll, cameras.sample(rng)[0]), "l1"))
         env.set_camera(None)
         env.physics.move_to(90.0, goal_roll, 0.5, rng)
-        codebook = Codebook(ideal.shape[0])
+        codebook = Codebook(ideal.shape[0], harmonic=env.state_harmonic())
         codebook.add(ideal)
         pose_spread.append(codebook.match(env.perceive(env.physics.render()))[1] / codebook.threshold)
     env.close()

@@ -39,6 +39,7 @@ MAX_BATCH = 4096
 MAX_NEW_ACCHS = 200                   # new ACCHs a transition batch may carry (200 x 8400 B = 1.7 MB)
 MAX_FINAL_VIEWS = 64                  # final views a transition batch may carry (64 x 30 KB = 1.9 MB)
 MAX_STATES = 1_000_000                # the largest codebook the learner accepts
+MAX_STATE_HARMONIC = 4                # the codebook's rotation read (of 10 angle bins; the 5th reads every bin alike)
 MAX_PARTS = 4096
 MAX_INT = 2**62                       # counters and versions stay far inside int64 and msgpack
 MAX_ACTORS = 4096                     # actor ids a learner keeps apart (and lists in its status)
@@ -190,6 +191,9 @@ class TransitionBatch(Message):
     object_digest: str = Field("", pattern=r"^[0-9a-f]{0,64}$")
     object_name: str = Field("", max_length=64)
     symmetry_deg: float = Field(180.0, ge=5, le=180)
+    # the angular harmonic the codebook reads rotations from on this object (1: the first; an
+    # object whose top repeats a quarter turn on reads from the 2nd, services/acch/codebook.py)
+    state_harmonic: int = Field(1, ge=1, le=MAX_STATE_HARMONIC)
     first_seq: int = Field(ge=0, le=MAX_INT - MAX_BATCH)
     episode_id: Array
     step: Array
@@ -341,6 +345,7 @@ class CodebookUpdate(Message):
     metric: Word                                       # the learner's codebook rule,
     threshold: float = Field(gt=0, le=100)             # which replicas follow
     budget: int = Field(ge=1, le=MAX_STATES)
+    harmonic: int = Field(1, ge=1, le=MAX_STATE_HARMONIC)
 
     @model_validator(mode="after")
     def _check(self) -> "CodebookUpdate":

@@ -19,13 +19,14 @@ def connect(learner, actor) -> None:
     the learner plans at the same points every time: a seed gives the same Q-table, bit for bit."""
     replica, book = actor.replica, learner.codebook
     actor.batches.flush_seconds = None
-    replica.codebook.set_rule(book.metric, book.threshold, book.budget)
+    replica.codebook.set_rule(book.metric, book.threshold, book.budget, replica.codebook.harmonic)
     replica.learner_incarnation = replica.table.incarnation = "in-process"
 
     def publish(payload: bytes) -> None:
         learner.apply(decode(payload))
         learner.plan()
         learner.changed = False
+        replica.codebook.set_rule(book.metric, book.threshold, book.budget, book.harmonic)   # the object's, from the first batch
         replica.codebook.extend(replica.codebook.size, book.acchs[replica.codebook.size:])
         table = learner.q.astype(np.float32)
         for message in table_messages("in-process", "in-process", replica.version + 1, table,

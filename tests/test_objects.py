@@ -97,15 +97,16 @@ def test_hindsight_knows_the_goal_modulo_the_grasp_symmetry():
     env.close()
 
 
-@pytest.mark.parametrize("name", ["tea-box"])
+@pytest.mark.parametrize("name", ["tea-box", "milk-pack"])
 def test_a_built_in_objects_calibration_is_what_the_env_derives(name):
-    """A built-in object carries its goal tolerance and whether the tone read is trusted on it,
-    as the env derives them for a user's object (under the default view; the one here is the
-    one where the tone read is turned off; bench/objects.py measures every object's)."""
+    """A built-in object carries its goal tolerance, whether the tone read is trusted on it and
+    the codebook's harmonic, as the env derives them for a user's object (under the default
+    view; the tea box is the one where the tone read is off and the codebook reads the second
+    harmonic, the milk pack the one where all is as it always was)."""
     from services.sim_actor.builtin_objects import CALIBRATION, builtin
     from services.sim_actor.env import AcchServoEnv
     env = AcchServoEnv(object=builtin(name, calibrated=False), smoothing_px=1.5, tone_correction=True)
-    assert (env.goal_check.tolerance_deg, env.tone_trusted()) == CALIBRATION[name]
+    assert (env.goal_check.tolerance_deg, env.tone_trusted(), env.state_harmonic()) == CALIBRATION[name]
     env.close()
 
 

@@ -11,6 +11,10 @@ Metrics (``METRICS``): the L1 distance between the ACCHs' cross-colour parts
 (``cross_color_part``), plus a weight per degree of the rotation read between them
 (``rotation.part_harmonics``): 0 (``cross_l1``), 0.08 (``cross_l1_rot``), 0.12
 (``cross_l1_rot_fine``, the default). Why these, with the measurements: docs/codebook.md.
+The rotation is read from the angular histograms' ``harmonic``-th harmonic (1: unambiguous over
+a half turn): an object whose top carries little of the first (a square white lid: every edge
+repeats a quarter turn on) has it read from the one it carries (``AcchServoEnv.state_harmonic``;
+docs/objects.md).
 
 Search: L1 of non-negative vectors is ``|a| + |b| - 2 sum min(a, b)``, and the sum needs only
 the query's non-zero bins, so the stored features are kept bin-major and the kernel walks the
@@ -23,6 +27,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from protocol.messages import MAX_STATE_HARMONIC
+
 from .histogram import cross_color_part
 from .rotation import part_harmonics
 
@@ -33,8 +39,9 @@ DEFAULT_STATE_BUDGET = 8192
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
-def _nearest(features_t, sums, size, idx, vals, q_sum, h_re, h_im, q_re, q_im, weight):  # pragma: no cover
-    """Nearest stored state by L1 of the cross-colour parts plus ``weight`` x |rotation| (deg)."""
+def _nearest(features_t, sums, size, idx, vals, q_sum, h_re, h_im, q_re, q_im, weight, harmonic):  # pragma: no cover
+    """Nearest stored state by L1 of the cross-colour parts plus ``weight`` x |rotation| (deg),
+    the rotation read from the ``harmonic``-th angular harmonic."""
     overlap = np.zeros(size, dtype=np.float32)    # float32: the loop below runs 8 states a vector (1.4 -> 1.1 ms at 8,192)
     for j in range(idx.shape[0]):
         row = features_t[idx[j]]
@@ -59,7 +66,7 @@ def _nearest(features_t, sums, size, idx, vals, q_sum, h_re, h_im, q_re, q_im, w
         for p in range(q_re.shape[0]):
             re += h_re[k, p] * q_re[p] + h_im[k, p] * q_im[p]
             im += h_re[k, p] * q_im[p] - h_im[k, p] * q_re[p]
-        d = l1[k] + weight * abs(np.degrees(np.arctan2(im, re)) / 2.0)
+        d = l1[k] + weight * abs(np.degrees(np.arctan2(im, re)) / (2.0 * harmonic))
         if d < best_d:
             best_d, best = d, k
     return best, best_d
@@ -70,8 +77,11 @@ class Codebook:
 
     def __init__(self, n_bins: int, metric: str = DEFAULT_STATE_METRIC,
                  threshold: float = DEFAULT_STATE_THRESHOLD, acchs: np.ndarray | None = None,
-                 n_colors: int = 20, n_angle_bins: int = 10, budget: int = DEFAULT_STATE_BUDGET):
-        self.set_rule(metric, threshold, budget)
+                 n_colors: int = 20, n_angle_bins: int = 10, budget: int = DEFAULT_STATE_BUDGET,
+                 harmonic: int = 1):
+        self.harmonic = 1
+        self.size = 0
+        self.set_rule(metric, threshold, budget, harmonic)
         self.n_bins = int(n_bins)
         self.n_colors, self.n_angle_bins = n_colors, n_angle_bins
         n_features = cross_color_part(np.zeros(self.n_bins, np.float32), n_colors, n_angle_bins).shape[0]
@@ -82,7 +92,6 @@ class Codebook:
         n_cross_pairs = n_features // n_angle_bins
         self._h_re = np.zeros((capacity, n_cross_pairs), dtype=np.float64)
         self._h_im = np.zeros((capacity, n_cross_pairs), dtype=np.float64)
-        self.size = 0
         if acchs is not None and len(acchs):
             self.extend(0, acchs)
 
@@ -102,20 +111,28 @@ class Codebook:
             return -1, float("inf")
         f = self.features(acch)
         idx = np.flatnonzero(f)
-        h = part_harmonics(f, self.n_angle_bins) if self.weight else np.zeros(0, np.complex128)
+        h = part_harmonics(f, self.n_angle_bins, self.harmonic) if self.weight else np.zeros(0, np.complex128)
         index, dist = _nearest(self._features_t, self._sums, self.size, idx,
                                f[idx].astype(np.float32), float(f.sum(dtype=np.float64)),
-                               self._h_re, self._h_im, h.real.copy(), h.imag.copy(), self.weight)
+                               self._h_re, self._h_im, h.real.copy(), h.imag.copy(), self.weight,
+                               self.harmonic)
         return int(index), float(dist)
 
-    def set_rule(self, metric: str, threshold: float, budget: int) -> None:
+    def set_rule(self, metric: str, threshold: float, budget: int, harmonic: int) -> None:
         """The matching rule; a replica adopts its learner's from every update."""
         if metric not in METRICS:
             raise ValueError(f"codebook metric must be one of {sorted(METRICS)}, got {metric!r}")
         if int(budget) < 1:
             raise ValueError(f"codebook budget must be at least 1 state, got {budget!r}")
+        if not (isinstance(harmonic, (int, np.integer)) and 1 <= harmonic <= MAX_STATE_HARMONIC):
+            raise ValueError(f"codebook harmonic must be a whole number in 1..{MAX_STATE_HARMONIC}, got {harmonic!r}")
         self.metric, self.weight = metric, METRICS[metric]
         self.threshold, self.budget = float(threshold), int(budget)
+        if int(harmonic) != self.harmonic:
+            self.harmonic = int(harmonic)
+            for k in range(self.size):    # the stored states' harmonics, read afresh
+                h = part_harmonics(self._features_t[:, k], self.n_angle_bins, self.harmonic)
+                self._h_re[k], self._h_im[k] = h.real, h.imag
 
     @property
     def full(self) -> bool:
@@ -141,7 +158,7 @@ class Codebook:
         self._acchs[self.size] = acch
         self._features_t[:, self.size] = f
         self._sums[self.size] = float(f.sum(dtype=np.float64))
-        h = part_harmonics(f, self.n_angle_bins)
+        h = part_harmonics(f, self.n_angle_bins, self.harmonic)
         self._h_re[self.size], self._h_im[self.size] = h.real, h.imag
         self.size += 1
         return self.size - 1
@@ -174,3 +191,25 @@ class Codebook:
         for row in acchs[self.size - first_id:]:
             self.add(row)
         return True
+
+
+def harmonic_for(views, metric: str = DEFAULT_STATE_METRIC,
+                 threshold: float = DEFAULT_STATE_THRESHOLD) -> tuple[int, dict[int, tuple[float, float]]]:
+    """The angular harmonic the codebook should read rotations from on an object, from its top
+    views ``views``: (one pose's view, another view of that pose, the view a roll step on), as
+    ACCHs. The lowest harmonic under which one pose is one state and a roll step another (the
+    median distance of the second view from the first within ``threshold``, of the third past
+    it); where none is, the one that tells them apart best. Also the figures: harmonic ->
+    (median distances of the second and the third view, in thresholds)."""
+    figures = {}
+    for harmonic in range(1, MAX_STATE_HARMONIC + 1):
+        spread, turn = [], []
+        for view, again, turned in views:
+            book = Codebook(len(view), metric, threshold, harmonic=harmonic)
+            book.add(view)
+            spread.append(book.match(again)[1] / threshold)
+            turn.append(book.match(turned)[1] / threshold)
+        figures[harmonic] = (float(np.median(spread)), float(np.median(turn)))
+    fits = [h for h, (spread, turn) in figures.items() if spread <= 1.0 < turn]
+    best = fits[0] if fits else max(figures, key=lambda h: figures[h][1] / max(figures[h][0], 1e-9))
+    return best, figures

@@ -103,7 +103,7 @@ class Trained:
 
     @property
     def object(self) -> dict | None:
-        """The object its transitions were of: digest, name, symmetry_deg (None: not recorded,
+        """The object its transitions were of: digest, name, symmetry_deg, state_harmonic (None: not recorded,
         which only a checkpoint from before objects could be chosen is: the milk pack)."""
         found = self.meta.get("object")
         return found if isinstance(found, dict) and found.get("digest") else None
@@ -119,9 +119,11 @@ def load_trained(path: Path) -> Trained:
             raise ValueError(f"codebook {acchs.shape} and Q {q.shape} do not fit together")
         if len(acchs) == 0:
             raise CheckpointError(f"checkpoint {path} has no states yet; train longer")
+        recorded = meta.get("object") if isinstance(meta.get("object"), dict) else {}
         codebook = Codebook(acchs.shape[1], settings.get("state_metric", "cross_l1"),
                             settings.get("state_threshold", 0.12), acchs,
-                            budget=max(len(acchs), settings.get("state_budget", 1)))
+                            budget=max(len(acchs), settings.get("state_budget", 1)),
+                            harmonic=int(recorded.get("state_harmonic", 1)))
     except CheckpointError:
         raise
     except (KeyError, TypeError, ValueError) as exc:

@@ -114,7 +114,7 @@ class TabularLearner:
         self.expected_seq: dict[str, tuple[str, int]] = {}  # actor -> (incarnation, next seq)
         self.palette: str | None = None      # what the first batch named (None: no batch yet)
         self.step_cost: float | None = None
-        self.task_object: dict | None = None  # the object the first batch named: digest, name, symmetry_deg
+        self.task_object: dict | None = None  # the object the first batch named: digest, name, symmetry_deg, state_harmonic
         self._episodes: dict[str, tuple[int, list]] = {}     # actor -> (episode id, rows) of whole-episode rules
         self.changed = False
 
@@ -169,7 +169,7 @@ class TabularLearner:
         self.palette, self.step_cost = batch.palette, batch.step_cost
         if self.task_object is None:
             self._take_object({"digest": batch.object_digest, "name": batch.object_name,
-                               "symmetry_deg": batch.symmetry_deg})
+                               "symmetry_deg": batch.symmetry_deg, "state_harmonic": batch.state_harmonic})
         new_ids: dict[int, int] = {}
         states = self._resolve(batch, batch.state[skip:], new_ids)
         next_states = self._resolve(batch, batch.next_state[skip:], new_ids)
@@ -194,11 +194,14 @@ class TabularLearner:
         number expected next from this actor)."""
         if batch.new_acchs.shape[0] and batch.new_acchs.shape[1] != self.codebook.n_bins:
             raise ProtocolError("bins", f"ACCHs of {batch.new_acchs.shape[1]} bins, expected {self.codebook.n_bins}")
-        theirs = (batch.object_digest, batch.symmetry_deg)
-        if self.task_object is not None and theirs != (self.task_object["digest"], self.task_object["symmetry_deg"]):
+        theirs = (batch.object_digest, batch.symmetry_deg, batch.state_harmonic)
+        ours = self.task_object and tuple(self.task_object[k] for k in ("digest", "symmetry_deg", "state_harmonic"))
+        if self.task_object is not None and theirs != ours:
             raise ProtocolError("task_mismatch", f"transitions of object {batch.object_name or '(unnamed)'} "
-                                f"({batch.object_digest or 'not said'}), this learner's are of "
-                                f"{self.task_object['name'] or '(unnamed)'} ({self.task_object['digest'] or 'not said'})")
+                                f"({batch.object_digest or 'not said'}, symmetry {batch.symmetry_deg:g} deg, "
+                                f"codebook harmonic {batch.state_harmonic}), this learner's are of "
+                                f"{self.task_object['name'] or '(unnamed)'} ({self.task_object['digest'] or 'not said'}, "
+                                f"symmetry {ours[1]:g} deg, codebook harmonic {ours[2]})")
         if self.palette is not None and batch.palette != self.palette:
             raise ProtocolError("palette_mismatch", f"ACCHs labelled with palette {batch.palette!r}, "
                                 f"this learner's are {self.palette!r}")
@@ -350,9 +353,13 @@ class TabularLearner:
 
     def _take_object(self, task_object: dict) -> None:
         """The object this learner's transitions are of; its grasp's symmetry is what the goal
-        roll is known modulo (hindsight.py)."""
+        roll is known modulo (hindsight.py), and the codebook reads rotations from the angular
+        harmonic its top carries (``AcchServoEnv.state_harmonic``; 1 where not said)."""
         self.task_object = {"digest": str(task_object.get("digest", "")), "name": str(task_object.get("name", "")),
-                            "symmetry_deg": float(task_object.get("symmetry_deg", 180.0))}
+                            "symmetry_deg": float(task_object.get("symmetry_deg", 180.0)),
+                            "state_harmonic": int(task_object.get("state_harmonic", 1))}
+        book = self.codebook
+        book.set_rule(book.metric, book.threshold, book.budget, self.task_object["state_harmonic"])
         if self.hindsight is not None:
             self.hindsight.period = self.task_object["symmetry_deg"]
 

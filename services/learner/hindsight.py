@@ -36,10 +36,9 @@ import math
 import numpy as np
 
 from services.acch.rotation import rotation_deg, turn_bins
-from services.task.actions import ACTIONS_DEG, MAX_TURNS_IN_PLACE, RISE_DEG
+from services.task.actions import ACTIONS_DEG, MAX_TURNS_IN_PLACE, RISE_DEG, ROLL_STEP_DEG
 from services.task import GOAL_ELEVATION_DEG
 
-ROLL_STEP_DEG = 5.0
 TURN_EARLY = 0.002   # of value per turn still to make: breaks the ties between turning now and later
 HALF_TURN = 180.0
 

@@ -179,7 +179,8 @@ class LearnerService:
         acchs, step = codebook.acchs, codebook_chunk_rows(codebook.n_bins)
         return [CodebookUpdate(run_id=self.run_id, learner_incarnation=self.incarnation, first_id=start,
                                acchs=acchs[start:start + step].copy(), total=len(acchs), metric=codebook.metric,
-                               threshold=codebook.threshold, budget=codebook.budget)
+                               threshold=codebook.threshold, budget=codebook.budget,
+                               harmonic=codebook.harmonic)
                 for start in range(first_id, max(first_id + 1, len(acchs)), step)]
 
     def status_message(self, error: str | None = None) -> LearnerStatus:

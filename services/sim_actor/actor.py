@@ -58,13 +58,14 @@ class Actor:
         self.shard = Shard(config.actor_id, config.actor_index, config.n_actors)
         stream = config.actor_index if config.actor_index is not None else zlib.crc32(config.actor_id.encode())
         self.rng = np.random.default_rng([config.seed, stream])
-        self.replica = Replica(run_id, self.env.observation_space.shape[0])
+        harmonic = self.env.state_harmonic()
+        self.replica = Replica(run_id, self.env.observation_space.shape[0], harmonic)
         self.signer, self.verifier = signer, verifier   # --secrets: sign what it sends, check what it takes
         obj = self.env.object
         self.batches = BatchBuilder(run_id, config.actor_id, new_incarnation(),
                                     self.env.view_digest, self.env.rewards.step_cost,
                                     task_object={"object_digest": obj.digest, "object_name": obj.name[:64],
-                                                 "symmetry_deg": obj.symmetry_deg})
+                                                 "symmetry_deg": obj.symmetry_deg, "state_harmonic": harmonic})
         self.transitions_sent = 0
         self.episodes_done = 0
         self.steps_done = 0       # env steps taken (the --steps budget counts them)

@@ -19,7 +19,7 @@ class BatchBuilder:
         self.flush_seconds = flush_seconds
         self.run_id, self.actor_id, self.incarnation = run_id, actor_id, incarnation
         self.palette, self.step_cost = palette, step_cost
-        self.task_object = task_object or {}   # object_digest, object_name, symmetry_deg of the batches
+        self.task_object = task_object or {}   # object_digest, object_name, symmetry_deg, state_harmonic of the batches
         self.next_seq = 0
         self.rows: list[tuple] = []
         self.new_acchs: list[np.ndarray] = []

@@ -200,12 +200,14 @@ BUILT_IN = {"milk-pack": milk_pack, "spice-box": spice_box, "cereal-box": cereal
             "twin-box": twin_box, "hex-tin": hex_tin, "oval-tin": oval_tin}
 
 
-# (goal tolerance, tone read trusted) of each, as AcchServoEnv derives them under the default
-# view (smoothing 1.5 px, tone correction on; tests/test_objects.py checks some): the oval lid's
-# rotation reads 0.89 of a true turn, and on the tea box and the two tins the tone read finds a
-# curve on the ideal camera's own views (docs/objects.md)
-CALIBRATION = {"milk-pack": (2.5, True), "spice-box": (2.5, True), "cereal-box": (2.5, True),
-               "tea-box": (2.5, False), "twin-box": (2.5, True), "hex-tin": (2.5, False), "oval-tin": (2.23, False)}
+# (goal tolerance, tone read trusted, codebook harmonic) of each, as AcchServoEnv derives them
+# under the default view (smoothing 1.5 px, tone correction on; tests/test_objects.py checks
+# some): the oval lid's rotation reads 0.89 of a true turn, on the tea box and the two tins the
+# tone read finds a curve on the ideal camera's own views, and the tea box's square white top
+# carries its rotation in the second angular harmonic, not the first (docs/objects.md)
+CALIBRATION = {"milk-pack": (2.5, True, 1), "spice-box": (2.5, True, 1), "cereal-box": (2.5, True, 1),
+               "tea-box": (2.5, False, 2), "twin-box": (2.5, True, 1), "hex-tin": (2.5, False, 1),
+               "oval-tin": (2.23, False, 1)}
 
 
 @functools.lru_cache(maxsize=None)

@@ -64,7 +64,8 @@ from services.acch.constancy import PaletteConstancy
 from services.acch import (DEFAULT_RADIUS, acch, acch_length, coherence, cross_color_part, disk_mask,
                            distance, rotation_deg)
 
-from services.task.actions import ACTIONS_DEG, N_ACTIONS
+from services.acch.codebook import harmonic_for
+from services.task.actions import ACTIONS_DEG, N_ACTIONS, ROLL_STEP_DEG
 from .camera import IDEAL as IDEAL_CAMERA
 from .camera import CameraSettings
 from .camera import apply as camera_image
@@ -75,6 +76,7 @@ from services.task import (DEFAULT_GOAL_TOLERANCE_DEG, DEFAULT_JOINT_NOISE_DEG, 
 
 _TOLERANCES: dict[tuple[str, str], float] = {}   # (object digest, view digest) -> derived goal tolerance
 _TONE_TRUSTED: dict[tuple, bool] = {}             # (object, palette, smoothing) -> the tone read can be trusted
+_HARMONICS: dict[tuple[str, str], int] = {}       # (object digest, view digest) -> the codebook's harmonic
 TONE_REREAD_FRAMES = 4   # an unsettled tone curve is read again every 4th frame (the arm has risen
 TONE_READS = 4           # or turned since), from at most 4 images in all
 GOAL_IMAGES_KEPT = 32    # goal images kept rendered (to be read through each episode's camera)
@@ -375,6 +377,34 @@ class AcchServoEnv(gym.Env):
             _TOLERANCES[key] = (DEFAULT_GOAL_TOLERANCE_DEG if abs(scale - 1.0) <= 0.1
                                 else round(DEFAULT_GOAL_TOLERANCE_DEG * scale, 2))
         return _TOLERANCES[key]
+
+    def state_harmonic(self) -> int:
+        """The angular harmonic the codebook reads rotations from on this object
+        (``services.acch.codebook.harmonic_for``): the first, unless under it one top pose's
+        views lie farther apart than the codebook's threshold (a square white lid carries almost
+        none of it: 2) or a roll step's do not. Read at object rolls 0, 20, .., 160 through the
+        ideal camera under the scene's light, each top view after its start view's light read,
+        a pose seen again with the default joint noise; once a process per object and view (a
+        built-in object carries it, measured under the default view)."""
+        if self.object.calibration is not None:
+            return self.object.calibration[2]
+        key = (self.object.digest, self.view_digest)
+        if key not in _HARMONICS:
+            rng, views = np.random.default_rng(0), []
+            with self.physics.nominal_cell(scene_light=True) as physics:
+                for roll in range(0, 180, 20):
+                    physics.set_object_roll(roll)
+                    physics.move_to(0.0, 0.0)
+                    gains = self.constancy.estimate(self._smoothed(physics.render()), None)
+                    goal_roll, row = self.goal_rolls(roll)[0], []
+                    for gripper_roll, noise in ((goal_roll, 0.0), (goal_roll, DEFAULT_JOINT_NOISE_DEG),
+                                                (goal_roll + ROLL_STEP_DEG, 0.0)):
+                        physics.move_to(GOAL_ELEVATION_DEG, gripper_roll, noise, rng)
+                        smoothed = self._smoothed(physics.render())
+                        row.append(self._state(self._labelled(smoothed, self.constancy.estimate(smoothed, gains))))
+                    views.append(row)
+            _HARMONICS[key] = harmonic_for(views)[0]
+        return _HARMONICS[key]
 
     def roll_error(self, gripper_roll_deg: float, object_roll_deg: float) -> tuple[float, float]:
         """(grasp error in [0, symmetry / 2], the paper's literal error in [0, 180]): the gripper

@@ -61,9 +61,10 @@ class SceneObject:
     symmetry_deg: float = 180.0
     source: str = "built-in"       # or the folder it was read from
     description: str = ""
-    # (goal tolerance deg, tone read trusted) as the env derives them (AcchServoEnv.derived_tolerance,
-    # tone_trusted), measured once under the default view for a built-in; None: derived when used
-    calibration: tuple[float, bool] | None = None
+    # (goal tolerance deg, tone read trusted, codebook harmonic) as the env derives them
+    # (AcchServoEnv.derived_tolerance, tone_trusted, state_harmonic), measured once under the
+    # default view for a built-in; None: derived when used
+    calibration: tuple[float, bool, int] | None = None
 
     @functools.cached_property
     def vertices(self) -> np.ndarray:

@@ -27,9 +27,9 @@ MAX_PENDING_ROWS = 50_000
 
 
 class Replica:
-    def __init__(self, run_id: str, n_bins: int):
+    def __init__(self, run_id: str, n_bins: int, harmonic: int = 1):
         self.run_id = run_id
-        self.codebook = Codebook(n_bins, DEFAULT_STATE_METRIC)
+        self.codebook = Codebook(n_bins, DEFAULT_STATE_METRIC, harmonic=harmonic)   # the learner's rule from its first update
         self.table = QTableReplica()
         self.learner_incarnation: str | None = None   # whose codebook this is
         self.codebook_total = 0                       # the learner's size, as its last update said
@@ -98,10 +98,10 @@ class Replica:
             if update.first_id != 0:
                 return     # another learner's chunk, and not its first: ask for its full set
             # a learner (re)started, perhaps from an older checkpoint: take its codebook whole
-            self.codebook = Codebook(self.codebook.n_bins, update.metric)
+            self.codebook = Codebook(self.codebook.n_bins, update.metric, harmonic=update.harmonic)
             self.learner_incarnation, self.codebook_total, self._pending = update.learner_incarnation, 0, {}
         try:
-            self.codebook.set_rule(update.metric, update.threshold, update.budget)
+            self.codebook.set_rule(update.metric, update.threshold, update.budget, update.harmonic)
         except ValueError:
             self._count("invalid")
             return

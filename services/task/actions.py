@@ -24,6 +24,7 @@ assert len(ACTIONS_DEG) == N_ACTIONS, "the action table and the Q-table's width 
 
 MAX_TURNS_IN_PLACE = 8
 RISE_DEG = 5.0
+ROLL_STEP_DEG = 5.0     # a turn's, either way
 
 
 def must_rise(steps_taken: int, max_steps: int, elevation_deg: float, goal_elevation_deg: float = 90.0) -> bool:
