@@ -120,13 +120,13 @@ def limits(name: str) -> dict:
         env.perceive(apply(env.physics.render(), env.camera, rng))
         noisy.append(float(np.abs(np.asarray(env._gains)[:3] - 1.0).max()))
     # how far a real camera moves the top view's state, against how far a 5-degree turn does
-    def top_state(roll, gripper_roll, camera):
+    def top_state(roll, gripper_roll, camera, joint_noise_deg=0.0):
         env.set_camera(camera)
         env.physics.set_object_roll(roll)
         env.physics.move_to(0.0, 0.0)
         env.new_view()
         env.perceive(apply(env.physics.render(), env.camera, rng))
-        env.physics.move_to(90.0, gripper_roll)
+        env.physics.move_to(90.0, gripper_roll, joint_noise_deg, rng)
         return env.perceive(apply(env.physics.render(), env.camera, rng))
     # and how far apart the codebook (its metric, services/acch/codebook.py) puts two views of one
     # top pose, noise-free and with the default joint noise: past its threshold, a new state
@@ -137,11 +137,10 @@ def limits(name: str) -> dict:
         ideal = top_state(roll, goal_roll, None)
         turn_moves.append(distance(ideal, top_state(roll, goal_roll + 5.0, None), "l1"))
         camera_moves.append(distance(ideal, top_state(roll, goal_roll, cameras.sample(rng)[0]), "l1"))
-        env.set_camera(None)
-        env.physics.move_to(90.0, goal_roll, 0.5, rng)
         codebook = Codebook(ideal.shape[0], harmonic=env.state_harmonic())
         codebook.add(ideal)
-        pose_spread.append(codebook.match(env.perceive(env.physics.render()))[1] / codebook.threshold)
+        again = top_state(roll, goal_roll, None, 0.5)    # the pose again, its own start view read first
+        pose_spread.append(codebook.match(again)[1] / codebook.threshold)
     env.close()
     return {"one_colour_share": float(np.max(shares)), "rotation_read_error_5deg": float(np.median(misses)),
             "goal_seen_real_camera": float(np.mean(seen)), "light_misread_noise": float(np.median(noisy)),

@@ -224,3 +224,59 @@ def test_a_checkpoint_records_its_object_and_eval_refuses_another(short_run, tmp
     train_steps(other, 30, 0)
     with pytest.raises(ProtocolError, match="transitions of object milk-pack"):
         learner.apply(decode(sent[0]))
+
+
+def test_the_codebook_reads_rotations_from_the_harmonic_the_objects_top_carries(tmp_path):
+    """The tea box's square white top carries its rotation in the second angular harmonic: its
+    actors say so in every batch, the learner takes it with the object, its codebook and every
+    replica read with it, a checkpoint keeps it, and a batch read with another is refused."""
+    from protocol.messages import ProtocolError, decode, encode
+    from services.acch import Codebook
+    from services.in_process import connected_actor, train_steps
+    from services.learner import checkpoint, load_trained
+    from services.learner.core import LearnerSettings, TabularLearner
+    from services.learner.service import LearnerService
+    from services.sim_actor.replica import Replica
+
+    learner = TabularLearner(LearnerSettings(algo="hindsight", seed=0))
+    actor = connected_actor(learner, "harm", 0, object="tea-box")
+    assert actor.env.state_harmonic() == 2 and actor.replica.codebook.harmonic == 2
+    sent = []
+    publish = actor.publish
+    actor.publish = lambda payload: (sent.append(payload), publish(payload))
+    train_steps(actor, 60, 0)
+    assert decode(sent[0]).state_harmonic == 2
+    assert learner.task_object["state_harmonic"] == 2 and learner.codebook.harmonic == 2 and learner.codebook.size
+
+    # every state matches as a codebook built with that harmonic matches it, not as the first's
+    rows, probe = learner.codebook.acchs, learner.codebook.acchs[-1]
+    fresh = Codebook(rows.shape[1], harmonic=2, acchs=rows[:-1])
+    assert fresh.match(probe) != Codebook(rows.shape[1], harmonic=1, acchs=rows[:-1]).match(probe)
+    changed = Codebook(rows.shape[1], harmonic=1, acchs=rows[:-1])
+    changed.set_rule(changed.metric, changed.threshold, changed.budget, 2)     # the stored harmonics read afresh
+    assert changed.match(probe) == fresh.match(probe)
+
+    # a replica follows the learner's broadcast rule
+    service = LearnerService.__new__(LearnerService)
+    service.learner, service.run_id, service.incarnation = learner, "harm", "inc1"
+    replica = Replica("harm", rows.shape[1])
+    for message in service.codebook_messages():
+        assert message.harmonic == 2
+        replica.on_codebook(encode(message))
+    assert replica.codebook.harmonic == 2 and replica.codebook.size == learner.codebook.size
+
+    # a checkpoint keeps it
+    arrays, meta = learner.state_dict()
+    path = tmp_path / checkpoint.CHECKPOINT_NAME
+    checkpoint.save(path, arrays, {**meta, "version": 1})
+    assert load_trained(path).codebook.harmonic == 2
+    resumed = TabularLearner(LearnerSettings(algo="hindsight", seed=0))
+    resumed.load_state_dict(*checkpoint.load(path))
+    assert resumed.codebook.harmonic == 2
+
+    # the same object's transitions read with the first harmonic are not this learner's
+    with pytest.raises(ProtocolError, match="codebook harmonic 1") as info:
+        learner.apply(decode(sent[-1]).model_copy(update={"state_harmonic": 1, "first_seq": 10**6}))
+    assert info.value.reason == "task_mismatch"
+    with pytest.raises(ValueError, match="codebook harmonic"):
+        Codebook(10, harmonic=0)
