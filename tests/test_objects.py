@@ -256,19 +256,6 @@ def test_the_codebook_reads_rotations_from_the_harmonic_the_objects_top_carries(
     changed.set_rule(changed.metric, changed.threshold, changed.budget, 2)     # the stored harmonics read afresh
     assert changed.match(probe) == fresh.match(probe)
 
-    # the side views carry the first harmonic and are still read from it; the top view is not
-    env = actor.env
-    def seen(elevation, gripper_roll):
-        env.set_camera(None)
-        env.new_view()
-        env.physics.set_object_roll(0.0)
-        env.physics.move_to(elevation, gripper_roll)
-        return env.perceive(env.physics.render())
-    for elevation, alike in ((0.0, True), (90.0, False)):
-        by = {h: Codebook(rows.shape[1], harmonic=h, acchs=seen(elevation, 0.0)[None]) for h in (1, 2)}
-        turned = seen(elevation, 5.0)
-        assert (by[1].match(turned) == by[2].match(turned)) == alike, elevation
-
     # a replica follows the learner's broadcast rule
     service = LearnerService.__new__(LearnerService)
     service.learner, service.run_id, service.incarnation = learner, "harm", "inc1"

@@ -11,12 +11,10 @@ Metrics (``METRICS``): the L1 distance between the ACCHs' cross-colour parts
 (``cross_color_part``), plus a weight per degree of the rotation read between them
 (``rotation.part_harmonics``): 0 (``cross_l1``), 0.08 (``cross_l1_rot``), 0.12
 (``cross_l1_rot_fine``, the default). Why these, with the measurements: docs/codebook.md.
-The rotation is read from the angular histograms' first harmonic (unambiguous over a half
-turn). An object whose top carries little of it (a square white lid: every edge repeats a
-quarter turn on) has a ``harmonic`` > 1: where two views agree in the first harmonic less than
-``COHERENT`` (the magnitude of their pooled phase over the sum of the magnitudes), the rotation
-is read from that harmonic instead; its side views, which carry the first, still read it
-(``harmonic_for`` decides; ``AcchServoEnv.state_harmonic``; docs/codebook.md).
+The rotation is read from the angular histograms' ``harmonic``-th harmonic (1: unambiguous over
+a half turn): an object whose top carries little of the first (a square white lid: every edge
+repeats a quarter turn on) has it read from the one it carries (``AcchServoEnv.state_harmonic``;
+docs/objects.md).
 
 Search: L1 of non-negative vectors is ``|a| + |b| - 2 sum min(a, b)``, and the sum needs only
 the query's non-zero bins, so the stored features are kept bin-major and the kernel walks the
@@ -38,16 +36,12 @@ METRICS = {"cross_l1": 0.0, "cross_l1_rot": 0.08, "cross_l1_rot_fine": 0.12}   #
 DEFAULT_STATE_METRIC = "cross_l1_rot_fine"
 DEFAULT_STATE_THRESHOLD = 0.4
 DEFAULT_STATE_BUDGET = 8192
-COHERENT = 0.9    # two views agree in their first harmonic at least this well: it is read
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
-def _nearest(features_t, sums, size, idx, vals, q_sum, h_re, h_im, q_re, q_im, g_re, g_im, r_re, r_im,
-             weight, harmonic):  # pragma: no cover
-    """Nearest stored state by L1 of the cross-colour parts plus ``weight`` x |rotation| (deg).
-    The rotation is read from the first angular harmonic (``h``, the query's ``q``); with
-    ``harmonic`` > 1, where the two views agree in the first less than ``COHERENT`` (pooled
-    phase magnitude over the sum of magnitudes), from that harmonic (``g``, the query's ``r``)."""
+def _nearest(features_t, sums, size, idx, vals, q_sum, h_re, h_im, q_re, q_im, weight, harmonic):  # pragma: no cover
+    """Nearest stored state by L1 of the cross-colour parts plus ``weight`` x |rotation| (deg),
+    the rotation read from the ``harmonic``-th angular harmonic."""
     overlap = np.zeros(size, dtype=np.float32)    # float32: the loop below runs 8 states a vector (1.4 -> 1.1 ms at 8,192)
     for j in range(idx.shape[0]):
         row = features_t[idx[j]]
@@ -64,7 +58,6 @@ def _nearest(features_t, sums, size, idx, vals, q_sum, h_re, h_im, q_re, q_im, g
             first_d, first = d, k
     if weight == 0.0 or first < 0:
         return first, max(first_d, 0.0)
-    q_abs = np.sqrt(q_re * q_re + q_im * q_im)
     best, best_d = -1, np.inf
     for k in range(size):      # the rotation term only where the L1 alone is below the best score
         if l1[k] >= best_d:
@@ -73,18 +66,7 @@ def _nearest(features_t, sums, size, idx, vals, q_sum, h_re, h_im, q_re, q_im, g
         for p in range(q_re.shape[0]):
             re += h_re[k, p] * q_re[p] + h_im[k, p] * q_im[p]
             im += h_re[k, p] * q_im[p] - h_im[k, p] * q_re[p]
-        turn = np.degrees(np.arctan2(im, re)) / 2.0
-        if harmonic > 1:
-            magnitude = 0.0
-            for p in range(q_re.shape[0]):
-                magnitude += np.sqrt(h_re[k, p] * h_re[k, p] + h_im[k, p] * h_im[k, p]) * q_abs[p]
-            if np.sqrt(re * re + im * im) < COHERENT * magnitude:
-                re, im = 0.0, 0.0
-                for p in range(r_re.shape[0]):
-                    re += g_re[k, p] * r_re[p] + g_im[k, p] * r_im[p]
-                    im += g_re[k, p] * r_im[p] - g_im[k, p] * r_re[p]
-                turn = np.degrees(np.arctan2(im, re)) / (2.0 * harmonic)
-        d = l1[k] + weight * abs(turn)
+        d = l1[k] + weight * abs(np.degrees(np.arctan2(im, re)) / (2.0 * harmonic))
         if d < best_d:
             best_d, best = d, k
     return best, best_d
@@ -97,7 +79,9 @@ class Codebook:
                  threshold: float = DEFAULT_STATE_THRESHOLD, acchs: np.ndarray | None = None,
                  n_colors: int = 20, n_angle_bins: int = 10, budget: int = DEFAULT_STATE_BUDGET,
                  harmonic: int = 1):
-        self.harmonic, self.size = 1, 0
+        self.harmonic = 1
+        self.size = 0
+        self.set_rule(metric, threshold, budget, harmonic)
         self.n_bins = int(n_bins)
         self.n_colors, self.n_angle_bins = n_colors, n_angle_bins
         n_features = cross_color_part(np.zeros(self.n_bins, np.float32), n_colors, n_angle_bins).shape[0]
@@ -108,8 +92,6 @@ class Codebook:
         n_cross_pairs = n_features // n_angle_bins
         self._h_re = np.zeros((capacity, n_cross_pairs), dtype=np.float64)
         self._h_im = np.zeros((capacity, n_cross_pairs), dtype=np.float64)
-        self._g_re = self._g_im = np.zeros((capacity, 0), dtype=np.float64)   # the harmonic-th (harmonic > 1)
-        self.set_rule(metric, threshold, budget, harmonic)
         if acchs is not None and len(acchs):
             self.extend(0, acchs)
 
@@ -129,11 +111,11 @@ class Codebook:
             return -1, float("inf")
         f = self.features(acch)
         idx = np.flatnonzero(f)
-        h, g = self._harmonics(f)
+        h = part_harmonics(f, self.n_angle_bins, self.harmonic) if self.weight else np.zeros(0, np.complex128)
         index, dist = _nearest(self._features_t, self._sums, self.size, idx,
                                f[idx].astype(np.float32), float(f.sum(dtype=np.float64)),
-                               self._h_re, self._h_im, h.real.copy(), h.imag.copy(),
-                               self._g_re, self._g_im, g.real.copy(), g.imag.copy(), self.weight, self.harmonic)
+                               self._h_re, self._h_im, h.real.copy(), h.imag.copy(), self.weight,
+                               self.harmonic)
         return int(index), float(dist)
 
     def set_rule(self, metric: str, threshold: float, budget: int, harmonic: int) -> None:
@@ -148,20 +130,9 @@ class Codebook:
         self.threshold, self.budget = float(threshold), int(budget)
         if int(harmonic) != self.harmonic:
             self.harmonic = int(harmonic)
-            width = self._h_re.shape[1] if self.harmonic > 1 else 0
-            self._g_re = np.zeros((self._h_re.shape[0], width), dtype=np.float64)
-            self._g_im = np.zeros_like(self._g_re)
-            for k in range(self.size):    # the stored states' harmonic-th harmonics, read afresh
-                g = self._harmonics(self._features_t[:, k])[1]
-                if g.size:
-                    self._g_re[k], self._g_im[k] = g.real, g.imag
-
-    def _harmonics(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The first and the ``harmonic``-th angular harmonic of every pair (the second empty
-        when ``harmonic`` is 1)."""
-        first = part_harmonics(features, self.n_angle_bins, 1)
-        return first, (part_harmonics(features, self.n_angle_bins, self.harmonic) if self.harmonic > 1
-                       else np.zeros(0, np.complex128))
+            for k in range(self.size):    # the stored states' harmonics, read afresh
+                h = part_harmonics(self._features_t[:, k], self.n_angle_bins, self.harmonic)
+                self._h_re[k], self._h_im[k] = h.real, h.imag
 
     @property
     def full(self) -> bool:
@@ -183,16 +154,12 @@ class Codebook:
             self._sums = np.concatenate([self._sums, np.zeros(self.size)])
             self._h_re = np.concatenate([self._h_re, np.zeros_like(self._h_re)])
             self._h_im = np.concatenate([self._h_im, np.zeros_like(self._h_im)])
-            self._g_re = np.concatenate([self._g_re, np.zeros_like(self._g_re)])
-            self._g_im = np.concatenate([self._g_im, np.zeros_like(self._g_im)])
         f = self.features(acch)
         self._acchs[self.size] = acch
         self._features_t[:, self.size] = f
         self._sums[self.size] = float(f.sum(dtype=np.float64))
-        h, g = self._harmonics(f)
+        h = part_harmonics(f, self.n_angle_bins, self.harmonic)
         self._h_re[self.size], self._h_im[self.size] = h.real, h.imag
-        if self.harmonic > 1:
-            self._g_re[self.size], self._g_im[self.size] = g.real, g.imag
         self.size += 1
         return self.size - 1
 
