@@ -20,7 +20,9 @@ goal check judges goal through a random real camera (``--camera-randomize real``
 sensor's read noise alone (6/255), how far the light read strays; and how far a random real
 camera moves the top view's state (L1 of the default view's ACCH), against a 5-degree turn;
 and how far apart the codebook's metric puts two views of one top pose (joint noise 0.5 deg),
-in units of its threshold (past 1: each is a new state).
+in units of its threshold (past 1: each is a new state), and the views on either side of the
+goal (gripper roll goal +- 10, 20, 30 deg, elevations 60-85; below 1: one state, which cannot
+tell which way to turn).
 
 Prints one line per object (steps to every target per seed, first/for good; mean / p95 / max
 at the end on both roll sets; training time; states; the two limits) and a summary line;
@@ -120,13 +122,13 @@ def limits(name: str) -> dict:
         env.perceive(apply(env.physics.render(), env.camera, rng))
         noisy.append(float(np.abs(np.asarray(env._gains)[:3] - 1.0).max()))
     # how far a real camera moves the top view's state, against how far a 5-degree turn does
-    def top_state(roll, gripper_roll, camera, joint_noise_deg=0.0):
+    def top_state(roll, gripper_roll, camera, joint_noise_deg=0.0, elevation=90.0):
         env.set_camera(camera)
         env.physics.set_object_roll(roll)
         env.physics.move_to(0.0, 0.0)
         env.new_view()
         env.perceive(apply(env.physics.render(), env.camera, rng))
-        env.physics.move_to(90.0, gripper_roll, joint_noise_deg, rng)
+        env.physics.move_to(elevation, gripper_roll, joint_noise_deg, rng)
         return env.perceive(apply(env.physics.render(), env.camera, rng))
     # and how far apart the codebook (its metric, services/acch/codebook.py) puts two views of one
     # top pose, noise-free and with the default joint noise: past its threshold, a new state
@@ -141,10 +143,23 @@ def limits(name: str) -> dict:
         codebook.add(ideal)
         again = top_state(roll, goal_roll, None, 0.5)    # the pose again, its own start view read first
         pose_spread.append(codebook.match(again)[1] / codebook.threshold)
+    # and how far apart it puts the views on either side of the goal (gripper roll goal + d and
+    # goal - d, noise-free, elevations 60-85): below 1 they are one state, which cannot tell which
+    # way to turn; the nearest pair (over d = 10, 20, 30 deg) of the medians over rolls and elevations
+    sides = {d: [] for d in (10.0, 20.0, 30.0)}
+    for elevation in (60.0, 75.0, 85.0):
+        for roll in range(0, 180, 30):
+            goal_roll = env.goal_rolls(roll)[0]
+            for d in sides:
+                codebook = Codebook(ideal.shape[0], harmonic=env.state_harmonic())
+                codebook.add(top_state(roll, goal_roll + d, None, elevation=elevation))
+                sides[d].append(codebook.match(top_state(roll, goal_roll - d, None, elevation=elevation))[1]
+                                / codebook.threshold)
     env.close()
     return {"one_colour_share": float(np.max(shares)), "rotation_read_error_5deg": float(np.median(misses)),
             "goal_seen_real_camera": float(np.mean(seen)), "light_misread_noise": float(np.median(noisy)),
             "tone_read_right": float(np.mean(right)), "top_pose_spread": float(np.median(pose_spread)),
+            "goal_sides_apart": float(min(np.median(v) for v in sides.values())),
             "state_turn_5deg": float(np.median(turn_moves)), "state_real_camera": float(np.median(camera_moves)),
             "light_misread": float(np.median(gains)), "tone_misread_share": float(np.mean(toned)),
             "goal_tolerance_deg": env.goal_check.tolerance_deg}
@@ -203,7 +218,8 @@ def line(name: str, runs: list[dict], limit: dict) -> str:
             f"{limit.get('light_misread_noise', float('nan')):.2f}; a real camera moves the top view's state "
             f"{limit.get('state_real_camera', float('nan')) / limit.get('state_turn_5deg', float('nan')):.1f}x as far as "
             f"a 5-deg turn does; two views of one top pose (joint noise) lie "
-            f"{limit.get('top_pose_spread', float('nan')):.1f}x the codebook's threshold apart; "
+            f"{limit.get('top_pose_spread', float('nan')):.1f}x the codebook's threshold apart, the views on either "
+            f"side of the goal (elevation 60-85) {limit.get('goal_sides_apart', float('nan')):.1f}x; "
             f"the right top view judged goal through a real camera "
             f"{limit.get('goal_seen_real_camera', float('nan')):.0%}")
 
@@ -214,8 +230,8 @@ def table(by_object: dict, limit: dict) -> str:
             "| light read off (ideal camera) | tone read (ideal camera) | known curve read the right way "
             "| light read off (read noise 6/255) "
             "| top state moved by a real camera / by a 5-deg turn | one top pose's views apart (x threshold) "
-            "| goal seen (real camera) |",
-            "| --- | ---: | --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+            "| the goal's two sides apart (x threshold) | goal seen (real camera) |",
+            "| --- | ---: | --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for name, runs in by_object.items():
         needed = [steps_to_targets(r) for r in runs]
         train = [r["train_rolls"] for r in runs]
@@ -235,6 +251,7 @@ def table(by_object: dict, limit: dict) -> str:
                     f"{limit[name].get('state_real_camera', float('nan')):.3f} / "
                     f"{limit[name].get('state_turn_5deg', float('nan')):.3f} | "
                     f"{limit[name].get('top_pose_spread', float('nan')):.1f} | "
+                    f"{limit[name].get('goal_sides_apart', float('nan')):.1f} | "
                     f"{limit[name].get('goal_seen_real_camera', float('nan')):.0%} |")
     return "\n".join(rows) + "\n"
 
