@@ -48,7 +48,9 @@ gripper's fingers up with the object's grasp axis, modulo the grasp's symmetry (
 90 for a square footprint, 60 for a hexagonal tin): ``goal_rolls`` lists them within a half
 turn, the goal check takes the nearest, and ``roll_error_deg`` is the distance to it (in [0,
 symmetry / 2]). ``camera_distance_m`` (default: the object's framing, ``cell.py``) is how far the
-camera looks from.
+camera looks from. Three things are derived per object (a built-in carries them): the goal
+tolerance (``derived_tolerance``), whether the tone read is trusted (``tone_trusted``) and the
+angular harmonic a codebook of its states reads rotations from (``state_harmonic``).
 """
 
 from __future__ import annotations
