@@ -4,8 +4,8 @@ The learner owns it and grows it online; actors keep replicas from its broadcast
 evaluation loads it from a checkpoint. Ids are append-only, so an id means the same state
 everywhere for ever. A new ACCH farther than ``threshold`` from every stored one becomes a
 state, until ``budget`` states are stored; from then on every ACCH is matched to its nearest
-state, however far. The learner sends its metric, threshold and budget with every update, so
-replicas decide exactly as it does.
+state, however far. The learner sends its metric, threshold, budget and harmonic with every
+update, so replicas decide exactly as it does.
 
 Metrics (``METRICS``): the L1 distance between the ACCHs' cross-colour parts
 (``cross_color_part``), plus a weight per degree of the rotation read between them
