@@ -78,7 +78,8 @@ def test_the_output_shown_is_what_train_prints():
     """The README's train output: its first line and its last are the shape train really prints."""
     shown = next(text for page, text in blocks("") if page.name == "README.md" and text.startswith("train: run"))
     first = shown.splitlines()[0]
-    assert re.fullmatch(r"train: run \S+, 2 actors, algo hindsight \(the default: the best measured, "
+    assert re.fullmatch(r"train: run \S+, 2 actors, object milk-pack \([\d.]+ x [\d.]+ x [\d.]+ cm, grasp symmetry "
+                        r"180 deg\), algo hindsight \(the default: the best measured, "
                         r"bench/repeatability.py\), budget 20000 env steps, light randomised 0.35:1.6:1.8, "
                         r"camera randomised real, images smoothed 1.5 px and tone-corrected, router \S+, out \S+",
                         first), first
