@@ -41,6 +41,7 @@ from services.task import Rewards
 
 LEARNING_WAIT_S = 30.0   # the longest an actor waits for a table that learned from anything
 FINAL_WAIT_S = 120.0     # ... and, its budget spent, for the learner to apply every row it sent
+STOP_WAIT_S = 5.0        # ... and, asked to stop, the same (a learner that is gone is not waited for long)
 FETCH_INTERVAL_S = 0.5   # the most often an actor that is out of step asks for the full snapshots
 
 
@@ -148,13 +149,17 @@ class Actor:
 
     def _wait_until_applied(self, poll, timeout: float = FINAL_WAIT_S) -> None:
         """The budget spent: stay (sending again what a restarted learner lacks) until the learner
-        has applied every row, so none is lost with this process; not when asked to stop."""
+        has applied every row, so none is lost with this process. Asked to stop, the same for at
+        most ``STOP_WAIT_S``: the learner drops the unfinished episode of an actor whose token is
+        gone, and rows that reached it after the token went (a token's end can overtake the last
+        batch) would start an episode that never ends there."""
         waited = time.monotonic()
-        while not self.stop_requested and self._learner_behind():
-            if time.monotonic() - waited > timeout:
+        while self._learner_behind():
+            limit = min(timeout, STOP_WAIT_S) if self.stop_requested else timeout
+            if time.monotonic() - waited > limit:
                 print(f"actor {self.config.actor_id}: the learner has not applied rows "
                       f"{self._learner_seen[1] if self._learner_seen else 0}..{self.batches.next_seq - 1} within "
-                      f"{timeout:g} s of the last episode; stopping without them", flush=True)
+                      f"{limit:g} s of the last episode; stopping without them", flush=True)
                 return
             poll(0.1)
 
