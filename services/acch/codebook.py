@@ -13,8 +13,8 @@ Metrics (``METRICS``): the L1 distance between the ACCHs' cross-colour parts
 (``cross_l1_rot_fine``, the default). Why these, with the measurements: docs/codebook.md.
 The rotation is read from the angular histograms' ``harmonic``-th harmonic (1: unambiguous over
 a half turn): an object whose top carries little of the first (a square white lid: every edge
-repeats a quarter turn on) has it read from the one it carries (``AcchServoEnv.state_harmonic``;
-docs/objects.md).
+repeats a quarter turn on) has it read from the one it carries (``harmonic_for`` decides,
+``AcchServoEnv.state_harmonic`` per object; docs/codebook.md).
 
 Search: L1 of non-negative vectors is ``|a| + |b| - 2 sum min(a, b)``, and the sum needs only
 the query's non-zero bins, so the stored features are kept bin-major and the kernel walks the

@@ -195,8 +195,9 @@ class TabularLearner:
         if batch.new_acchs.shape[0] and batch.new_acchs.shape[1] != self.codebook.n_bins:
             raise ProtocolError("bins", f"ACCHs of {batch.new_acchs.shape[1]} bins, expected {self.codebook.n_bins}")
         theirs = (batch.object_digest, batch.symmetry_deg, batch.state_harmonic)
-        ours = self.task_object and tuple(self.task_object[k] for k in ("digest", "symmetry_deg", "state_harmonic"))
-        if self.task_object is not None and theirs != ours:
+        ours = self.task_object and (self.task_object["digest"], self.task_object["symmetry_deg"],
+                                     self.task_object["state_harmonic"])
+        if ours and theirs != ours:
             raise ProtocolError("task_mismatch", f"transitions of object {batch.object_name or '(unnamed)'} "
                                 f"({batch.object_digest or 'not said'}, symmetry {batch.symmetry_deg:g} deg, "
                                 f"codebook harmonic {batch.state_harmonic}), this learner's are of "

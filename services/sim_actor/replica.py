@@ -29,7 +29,7 @@ MAX_PENDING_ROWS = 50_000
 class Replica:
     def __init__(self, run_id: str, n_bins: int, harmonic: int = 1):
         self.run_id = run_id
-        self.codebook = Codebook(n_bins, DEFAULT_STATE_METRIC, harmonic=harmonic)   # the learner's rule from its first update
+        self.codebook = Codebook(n_bins, DEFAULT_STATE_METRIC, harmonic=harmonic)   # its object's; the learner's rule from its first update on
         self.table = QTableReplica()
         self.learner_incarnation: str | None = None   # whose codebook this is
         self.codebook_total = 0                       # the learner's size, as its last update said
