@@ -156,7 +156,7 @@ def main() -> int:
             t3 = time.perf_counter()
             state = policy.state(state_acch)
             t4 = time.perf_counter()
-            greedy_action(policy.q[state], InPlace(), False)
+            greedy_action(policy.q[state], InPlace(), False, no_rise_into_crash=True)   # as policy.action
             t5 = time.perf_counter()
             for name, dt in zip(stage_ms, (t1 - t0 - (t3 - t1), t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
                 stage_ms[name].append(dt * 1e3)

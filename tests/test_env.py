@@ -254,7 +254,29 @@ def test_greedy_controller_rules():
     assert greedy_action([0.9, 0.0, 0.3, 0.2, 1.0], after(3)) == 0    # turning on in place is allowed
 
 
-def test_the_greedy_controller_visits_no_pose_three_times():
+def test_the_trained_controller_turns_rather_than_rise_into_an_expected_crash():
+    from services.task.actions import MAX_TURNS_IN_PLACE, InPlace, greedy_action
+
+    def after(*actions):
+        in_place = InPlace()
+        for action in actions:
+            in_place = in_place.after(action)
+        return in_place
+
+    crash = [-1.1, -1.2, -1.0, -1.05, -1.3]     # every action expects a crash; the rise least
+    assert greedy_action(crash) == 2 and greedy_action(crash, no_rise_into_crash=True) == 0
+    assert greedy_action([0.2, 0.1, 0.5, 0.3, 0.0], no_rise_into_crash=True) == 2   # a rise expecting a goal
+    assert greedy_action(crash, rise=True, no_rise_into_crash=True) == 2     # the steps left are for rising
+    assert greedy_action(crash, after(*[0] * MAX_TURNS_IN_PLACE), no_rise_into_crash=True) == 2
+    # the turn in place obeys the turning rules: not back a second time, on the corrected way yes
+    assert greedy_action(crash, after(1, 0, 0), no_rise_into_crash=True) == 0
+    assert greedy_action([-1.2, -1.1, -1.0, -1.3, -1.3], after(0, 1), no_rise_into_crash=True) == 1
+    # wanting to turn back a second time: that rule's rise stands
+    assert greedy_action([-1.0, -1.2, -1.1, -1.3, -1.3], after(0, 1), no_rise_into_crash=True) == 2
+
+
+@pytest.mark.parametrize("no_rise_into_crash", [False, True])
+def test_the_greedy_controller_visits_no_pose_three_times(no_rise_into_crash):
     """Whatever the Q-values say, at one elevation no commanded roll is visited a third time."""
     from services.task.actions import ACTIONS_DEG, InPlace, greedy_action
 
@@ -264,7 +286,7 @@ def test_the_greedy_controller_visits_no_pose_three_times():
         in_place, elevation, roll, visits = InPlace(), 0.0, 0.0, {(0.0, 0.0): 1}
         for _ in range(60):
             q = q_by_roll.setdefault((elevation, roll), rng.normal(size=5))   # one view per pose
-            action = greedy_action(q, in_place)
+            action = greedy_action(q, in_place, no_rise_into_crash=no_rise_into_crash)
             in_place = in_place.after(action)
             elevation, roll = elevation + ACTIONS_DEG[action][0], roll + ACTIONS_DEG[action][1]
             visits[(elevation, roll)] = visits.get((elevation, roll), 0) + 1

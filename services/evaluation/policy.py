@@ -25,8 +25,9 @@ class GreedyPolicy:
         return self.codebook.match(acch)[0]
 
     def action(self, acch: np.ndarray, in_place: InPlace = InPlace(), rise: bool = False) -> int:
-        """argmax Q of the nearest state over the allowed actions (actions.greedy_action)."""
-        return greedy_action(self.q[self.state(acch)], in_place, rise)
+        """argmax Q of the nearest state over the allowed actions (actions.greedy_action, with
+        the trained controller's rule against a rise its table expects to crash)."""
+        return greedy_action(self.q[self.state(acch)], in_place, rise, no_rise_into_crash=True)
 
     def q_values(self, acch: np.ndarray) -> np.ndarray:
         return self.q[self.state(acch)]

@@ -63,7 +63,8 @@ TURN_DIRECTION = {0: +1, 1: -1}    # the actions that turn in place, and which w
 RISE_TURN_DIRECTION = {3: +1, 4: -1}   # the actions that rise and turn, and which way
 
 
-def greedy_action(q_values: np.ndarray, in_place: InPlace = InPlace(), rise: bool = False) -> int:
+def greedy_action(q_values: np.ndarray, in_place: InPlace = InPlace(), rise: bool = False,
+                  no_rise_into_crash: bool = False) -> int:
     """argmax Q over the actions the greedy controller allows.
 
     Three rules about turning in place (actions 0 and 1), from the arm's own commanded poses:
@@ -78,6 +79,11 @@ def greedy_action(q_values: np.ndarray, in_place: InPlace = InPlace(), rise: boo
 
     And one about rising: a rise does not turn back the way the rise just before it turned (the
     next best action instead), so two aliased low views cannot alternate rise+5 and rise-5.
+
+    ``no_rise_into_crash`` (the trained controller's, ``GreedyPolicy``; not the exploring actor's):
+    a rise whose Q-value is below 0 (the table expects a crash more than a goal after it) gives
+    way to the best turn in place the rules above allow, if there is one: the view a turn on shows
+    is the arm's one chance to find where rising is expected to reach the goal.
     Why each rule, measured: docs/default.md, "Why the tail went away".
     """
     q = np.array(q_values, dtype=np.float64)
@@ -90,4 +96,8 @@ def greedy_action(q_values: np.ndarray, in_place: InPlace = InPlace(), rise: boo
     if in_place.turns_back_again(action):
         q[0] = q[1] = -np.inf
         action = int(np.argmax(q))
+    if no_rise_into_crash and action not in TURN_DIRECTION and q[action] < 0.0:
+        turns = [a for a in TURN_DIRECTION if np.isfinite(q[a]) and not in_place.turns_back_again(a)]
+        if turns:
+            action = max(turns, key=lambda a: q[a])
     return action
