@@ -33,11 +33,18 @@ from services.evaluation.targets import QUALITY as TARGETS, meets  # noqa: E402
 
 
 def evaluate(env, learner, rolls: list[float], seed: int) -> dict:
-    from services.evaluation.policy import GreedyPolicy, rollout
-    from services.evaluation.run_eval import episode_seeds, summarise
+    from services.evaluation.policy import GreedyPolicy
     from services.learner import Trained
 
-    policy = GreedyPolicy(Trained(learner.codebook, learner.q, {}))
+    return evaluate_policy(env, GreedyPolicy(Trained(learner.codebook, learner.q, {})), rolls, seed)
+
+
+def evaluate_policy(env, policy, rolls: list[float], seed: int) -> dict:
+    """The greedy controller's figures over ``rolls`` (joint noise seeded from ``seed``) and its
+    five worst rolls."""
+    from services.evaluation.policy import rollout
+    from services.evaluation.run_eval import episode_seeds, summarise
+
     ends = [rollout(env, policy, r, s) for r, s in zip(rolls, episode_seeds(seed, len(rolls)))]
     figures = summarise(ends)
     figures["worst_rolls"] = [e["object_roll_deg"] for e in sorted(ends, key=lambda e: -e["error_deg"])[:5]]

@@ -1,7 +1,7 @@
 """Any textured object: the default training on every built-in object, held to every target.
 
     python bench/objects.py [--objects all|NAME,...] [--seeds 3] [--steps 20000] [--every 5000]
-                            [--workers 2] [--out runs/objects] [--resume] [--replot]
+                            [--workers 2] [--out runs/objects] [--resume] [--replot] [--reevaluate]
 
 Each (object, seed) run is the default recipe (``acch-servo train``'s: hindsight, 20,000 env
 steps under a random light and camera, its image smoothing and tone correction) with the actor's
@@ -24,6 +24,10 @@ in units of its threshold (past 1: each is a new state), and the views on either
 goal (gripper roll goal +- 10, 20, 30 deg, elevations 60-85; below 1: one state, which cannot
 tell which way to turn).
 
+``--reevaluate`` evaluates the saved checkpoints (DIR/NAME-seedK/) again with the controller as
+the code has it now, on both roll sets, and replaces the end figures (the earlier evaluations
+during training stay as they were measured; each run records ``reevaluated``).
+
 Prints one line per object (steps to every target per seed, first/for good; mean / p95 / max
 at the end on both roll sets; training time; states; the two limits) and a summary line;
 writes DIR/objects.json, DIR/objects.md (the docs' table) and DIR/views.png (each object's start
@@ -45,7 +49,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from few_trials import run_one, steps_to_targets  # noqa: E402
+from few_trials import evaluate_policy, run_one, steps_to_targets  # noqa: E402
 
 from services.evaluation.targets import meets  # noqa: E402
 
@@ -196,6 +200,20 @@ def views(names: list[str], path: Path) -> Path:
     return path
 
 
+def reevaluate(job: tuple[str, int, str, str, int]) -> tuple[str, int, str, dict]:
+    """One saved run's checkpoint, evaluated again on one roll set: (name, seed, rolls, figures)."""
+    from services.evaluation.policy import GreedyPolicy
+    from services.evaluation.run_eval import parse_rolls
+    from services.learner import checkpoint
+    from services.recipes import DEFAULT_ALGO, RECIPES
+    from services.sim_actor.env import AcchServoEnv
+
+    name, seed, rolls, out, noise_seed = job
+    policy = GreedyPolicy.load(Path(out) / f"{name}-seed{seed}" / checkpoint.CHECKPOINT_NAME)
+    env = AcchServoEnv(object=name, **RECIPES[DEFAULT_ALGO].view())   # the view the run trained with
+    return name, seed, rolls, evaluate_policy(env, policy, parse_rolls(rolls), noise_seed)
+
+
 def line(name: str, runs: list[dict], limit: dict) -> str:
     needed = [steps_to_targets(r) for r in runs]
     held = [r["points"][-1] for r in runs]
@@ -269,6 +287,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2, help="runs at once (default 2)")
     parser.add_argument("--out", type=Path, default=Path("runs/objects"))
     parser.add_argument("--replot", action="store_true", help="only print the lines and redraw from the JSON")
+    parser.add_argument("--reevaluate", action="store_true", help="evaluate the saved checkpoints again with "
+                        "the controller as it is now (the end figures; needs DIR/objects.json and the checkpoints)")
     parser.add_argument("--resume", action="store_true", help="keep the runs DIR/objects.json holds and run "
                         "only the others")
     parser.add_argument("--views-only", type=Path, default=None, metavar="PNG",
@@ -286,13 +306,34 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     store = args.out / "objects.json"
     started = time.time()
-    if args.replot:
+    if args.replot or args.reevaluate:
+        flag = "--replot" if args.replot else "--reevaluate"
         if not store.is_file():
-            parser.error(f"--replot: {store} does not exist; run without --replot first")
+            parser.error(f"{flag}: {store} does not exist; run without {flag} first")
         saved = json.loads(store.read_text())
         results = saved["runs"]
         limit = {name: limits(name) for name in names}      # measured again: quick, and what the code is now
-    else:
+    if args.reevaluate:
+        from services.learner import checkpoint
+        runs = {(r["name"], r["seed"]): r for r in results if r["name"] in names and r["seed"] < args.seeds}
+        missing = [f"{n}-seed{k}" for n, k in runs if not (args.out / f"{n}-seed{k}" / checkpoint.CHECKPOINT_NAME).is_file()]
+        if missing:
+            parser.error(f"--reevaluate: no checkpoint in {args.out} for {', '.join(missing)}; train those runs again")
+        jobs = [(n, k, rolls, str(args.out), noise_seed) for n, k in runs
+                for rolls, noise_seed in ((HELD_OUT, 1), ("0:360:1", 0))]
+        with mp.get_context("spawn").Pool(args.workers) as pool:
+            for done, (n, k, rolls, figures) in enumerate(pool.imap_unordered(reevaluate, jobs), 1):
+                run = runs[(n, k)]
+                if rolls == HELD_OUT:
+                    run["points"][-1] = {**run["points"][-1], **figures}
+                else:
+                    run["train_rolls"] = figures
+                run["reevaluated"] = time.strftime("%Y-%m-%d")
+                store.write_text(json.dumps({**saved, "runs": results, "limits": limit}, indent=1))
+                print(f"  {n} seed {k} on {rolls}: mean {figures['mean_error_deg']:.2f} p95 "
+                      f"{figures['p95_error_deg']:.2f} max {figures['max_error_deg']:.2f} deg ({done}/{len(jobs)})",
+                      file=sys.stderr, flush=True)
+    elif not args.replot:
         kept = json.loads(store.read_text()) if args.resume and store.is_file() else {"runs": [], "limits": {}}
         results = [r for r in kept["runs"] if r["name"] in names and r["seed"] < args.seeds]
         done = {(r["name"], r["seed"]) for r in results}

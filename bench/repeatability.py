@@ -1,7 +1,7 @@
 """Every time: the README's first command N times, each run held to every target.
 
     python bench/repeatability.py [--runs 5] [--first-seed 0] [--out runs/repeatability]
-                                  [--workers 2] [--train-arg=--steps=5000 ...]
+                                  [--workers 2] [--train-arg=--steps=5000 ...] [--reevaluate]
 
 Each run is ``acch-servo train --seed K`` exactly as a user types it (the default recipe,
 through the services: router, learner, two actors, monitor, on their own loopback port), which
@@ -11,6 +11,8 @@ ends with its evaluation over the 360 rolls; then the same checkpoint on the hel
 episode at the top; under the lights the mean may be 2.5. Prints one line per run and one
 summary line (how many runs met every target); writes OUT/repeatability.json and the docs'
 table, OUT/repeatability.md. A run that fails is reported with why, and the others go on.
+``--reevaluate`` evaluates OUT's checkpoints again with the controller as the code has it now
+(every condition; the training and its time as OUT/repeatability.json recorded them).
 """
 
 from __future__ import annotations
@@ -58,9 +60,10 @@ def train(seed: int, out: Path, extra: list[str]) -> dict:
             "evaluated": eval_started is not None}
 
 
-def evaluate(checkpoint: Path, out: Path, workers: int) -> dict:
+def evaluate(checkpoint: Path, out: Path, workers: int, again: bool = False) -> dict:
+    """Every condition's figures; ``again``: none taken from the train's own evaluation."""
     from services.evaluation.run_eval import evaluate_checkpoint
-    conditions = {"360 rolls": (out / "eval" / "eval.json", None),
+    conditions = {"360 rolls": (None if again else out / "eval" / "eval.json", None),
                   "held-out": (None, dict(rolls_spec="0.5:360:1", seed=1))}
     conditions.update({f"light {name}": (None, dict(light=rgb)) for name, rgb in LIGHTS.items()})
     figures = {}
@@ -123,6 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--train-arg", action="append", default=[], metavar="ARG",
                         help="an extra flag for every train (repeatable), e.g. --train-arg=--algo=dyna; "
                              "none: the README's first command")
+    parser.add_argument("--reevaluate", action="store_true", help="evaluate OUT's checkpoints again with the "
+                        "controller as it is now (no training)")
     args = parser.parse_args(argv)
     if not 1 <= args.runs <= 100:
         parser.error(f"--runs must lie in 1..100, got {args.runs}")
@@ -134,9 +139,20 @@ def main(argv: list[str] | None = None) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         parser.error(f"--out {args.out} cannot be created: {exc.strerror}")
-    for seed in range(args.first_seed, args.first_seed + args.runs):
-        if (args.out / f"seed-{seed}" / "checkpoint.msgpack").is_file():
-            parser.error(f"{args.out / f'seed-{seed}'} already holds a run; give another --out")
+    seeds = range(args.first_seed, args.first_seed + args.runs)
+    kept = {}
+    if args.reevaluate:
+        store = args.out / "repeatability.json"
+        kept = json.loads(store.read_text())["runs"] if store.is_file() else {}
+        missing = [s for s in seeds if str(s) not in kept or "error" in kept[str(s)]
+                   or not (args.out / f"seed-{s}" / "checkpoint.msgpack").is_file()]
+        if missing:
+            parser.error(f"--reevaluate: {args.out} holds no finished run of seed {', '.join(map(str, missing))} "
+                         f"(repeatability.json and seed-K/checkpoint.msgpack); run those without --reevaluate")
+    else:
+        for seed in seeds:
+            if (args.out / f"seed-{seed}" / "checkpoint.msgpack").is_file():
+                parser.error(f"{args.out / f'seed-{seed}'} already holds a run; give another --out")
 
     rows: dict[int, dict] = {}
     started = time.time()
@@ -144,8 +160,8 @@ def main(argv: list[str] | None = None) -> int:
         for seed in range(args.first_seed, args.first_seed + args.runs):
             out = args.out / f"seed-{seed}"
             try:
-                row = train(seed, out, args.train_arg)
-                row["figures"] = evaluate(out / "checkpoint.msgpack", out, args.workers)
+                row = kept[str(seed)] if args.reevaluate else train(seed, out, args.train_arg)
+                row["figures"] = evaluate(out / "checkpoint.msgpack", out, args.workers, again=args.reevaluate)
                 row["states"] = states(out / "checkpoint.msgpack")
                 row["missed"] = verdicts(row["figures"])
             except Exception as exc:  # noqa: BLE001 - a failed run is reported, the others go on
@@ -153,7 +169,8 @@ def main(argv: list[str] | None = None) -> int:
             rows[seed] = row
             print(run_line(seed, row), flush=True)
             (args.out / "repeatability.json").write_text(json.dumps(
-                {"machine": machine(), "train_args": args.train_arg, "runs": rows}, indent=1, default=str))
+                {"machine": machine(), "train_args": args.train_arg,
+                 "runs": {**kept, **{str(k): v for k, v in rows.items()}}}, indent=1, default=str))
     except KeyboardInterrupt:
         print("repeatability: interrupted; the runs that finished:", flush=True)
     (args.out / "repeatability.md").write_text(table(rows))
