@@ -227,14 +227,18 @@ def test_render_command_writes_png(tmp_path):
     assert cv2.imread(str(out)).shape == (200, 200, 3)
 
 
+def after(*actions):
+    """The controller's record of its turns in place after ``actions``."""
+    from services.task.actions import InPlace
+
+    in_place = InPlace()
+    for action in actions:
+        in_place = in_place.after(action)
+    return in_place
+
+
 def test_greedy_controller_rules():
     from services.task.actions import MAX_TURNS_IN_PLACE, InPlace, greedy_action, must_rise
-
-    def after(*actions):
-        in_place = InPlace()
-        for action in actions:
-            in_place = in_place.after(action)
-        return in_place
 
     q = [1.0, 0.9, 0.1, 0.0, 0.2]
     assert greedy_action(q) == 0
@@ -255,13 +259,7 @@ def test_greedy_controller_rules():
 
 
 def test_the_trained_controller_turns_rather_than_rise_into_an_expected_crash():
-    from services.task.actions import MAX_TURNS_IN_PLACE, InPlace, greedy_action
-
-    def after(*actions):
-        in_place = InPlace()
-        for action in actions:
-            in_place = in_place.after(action)
-        return in_place
+    from services.task.actions import MAX_TURNS_IN_PLACE, greedy_action
 
     crash = [-1.1, -1.2, -1.0, -1.05, -1.3]     # every action expects a crash; the rise least
     assert greedy_action(crash) == 2 and greedy_action(crash, no_rise_into_crash=True) == 0
