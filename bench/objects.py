@@ -22,7 +22,8 @@ camera moves the top view's state (L1 of the default view's ACCH), against a 5-d
 and how far apart the codebook's metric puts two views of one top pose (joint noise 0.5 deg),
 in units of its threshold (past 1: each is a new state), and the views on either side of the
 goal (gripper roll goal +- 10, 20, 30 deg, elevations 60-85; below 1: one state, which cannot
-tell which way to turn).
+tell which way to turn); and two views of one gripper roll (goal +- 10, 20, 30 deg) at elevations
+85 and 75 (below 1: one state, whose values cannot say how many rises are left).
 
 ``--reevaluate`` evaluates the saved checkpoints (DIR/NAME-seedK/) again with the controller as
 the code has it now, on both roll sets, and replaces the end figures (the earlier evaluations
@@ -159,8 +160,20 @@ def limits(name: str) -> dict:
                 codebook.add(top_state(roll, goal_roll + d, None, elevation=elevation))
                 sides[d].append(codebook.match(top_state(roll, goal_roll - d, None, elevation=elevation))[1]
                                 / codebook.threshold)
+    # and how far apart it puts two views of one gripper roll 10 deg of elevation apart near the top
+    # (elevations 85 and 75, gripper roll goal +- 10, 20, 30 deg, noise-free): below 1 they are one
+    # state, whose values cannot say how many rises are left (the median, and the share below 1)
+    heights = []
+    for roll in range(0, 180, 30):
+        goal_roll = env.goal_rolls(roll)[0]
+        for d in (-30.0, -20.0, -10.0, 10.0, 20.0, 30.0):
+            codebook = Codebook(ideal.shape[0], harmonic=env.state_harmonic())
+            codebook.add(top_state(roll, goal_roll + d, None, elevation=85.0))
+            heights.append(codebook.match(top_state(roll, goal_roll + d, None, elevation=75.0))[1]
+                           / codebook.threshold)
     env.close()
-    return {"one_colour_share": float(np.max(shares)), "rotation_read_error_5deg": float(np.median(misses)),
+    return {"elevations_apart": float(np.median(heights)), "elevations_one_state": float(np.mean(np.array(heights) < 1.0)),
+            "one_colour_share": float(np.max(shares)), "rotation_read_error_5deg": float(np.median(misses)),
             "goal_seen_real_camera": float(np.mean(seen)), "light_misread_noise": float(np.median(noisy)),
             "tone_read_right": float(np.mean(right)), "top_pose_spread": float(np.median(pose_spread)),
             "goal_sides_apart": float(min(np.median(v) for v in sides.values())),
@@ -237,7 +250,9 @@ def line(name: str, runs: list[dict], limit: dict) -> str:
             f"{limit.get('state_real_camera', float('nan')) / limit.get('state_turn_5deg', float('nan')):.1f}x as far as "
             f"a 5-deg turn does; two views of one top pose (joint noise) lie "
             f"{limit.get('top_pose_spread', float('nan')):.1f}x the codebook's threshold apart, the views on either "
-            f"side of the goal (elevation 60-85) {limit.get('goal_sides_apart', float('nan')):.1f}x; "
+            f"side of the goal (elevation 60-85) {limit.get('goal_sides_apart', float('nan')):.1f}x, one gripper roll at "
+            f"elevations 85 and 75 {limit.get('elevations_apart', float('nan')):.1f}x (one state "
+            f"{limit.get('elevations_one_state', float('nan')):.0%}); "
             f"the right top view judged goal through a real camera "
             f"{limit.get('goal_seen_real_camera', float('nan')):.0%}")
 
@@ -248,8 +263,10 @@ def table(by_object: dict, limit: dict) -> str:
             "| light read off (ideal camera) | tone read (ideal camera) | known curve read the right way "
             "| light read off (read noise 6/255) "
             "| top state moved by a real camera / by a 5-deg turn | one top pose's views apart (x threshold) "
-            "| the goal's two sides apart (x threshold) | goal seen (real camera) |",
-            "| --- | ---: | --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+            "| the goal's two sides apart (x threshold) | elevations 85 and 75 apart (x threshold; one state) "
+            "| goal seen (real camera) |",
+            "| --- | ---: | --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: "
+            "| ---: |"]
     for name, runs in by_object.items():
         needed = [steps_to_targets(r) for r in runs]
         train = [r["train_rolls"] for r in runs]
@@ -270,6 +287,8 @@ def table(by_object: dict, limit: dict) -> str:
                     f"{limit[name].get('state_turn_5deg', float('nan')):.3f} | "
                     f"{limit[name].get('top_pose_spread', float('nan')):.1f} | "
                     f"{limit[name].get('goal_sides_apart', float('nan')):.1f} | "
+                    f"{limit[name].get('elevations_apart', float('nan')):.1f}; "
+                    f"{limit[name].get('elevations_one_state', float('nan')):.0%} | "
                     f"{limit[name].get('goal_seen_real_camera', float('nan')):.0%} |")
     return "\n".join(rows) + "\n"
 
