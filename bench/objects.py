@@ -305,7 +305,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--every", type=int, default=5000, help="evaluate every this many env steps (default 5000)")
     parser.add_argument("--workers", type=int, default=2, help="runs at once (default 2)")
     parser.add_argument("--out", type=Path, default=Path("runs/objects"))
-    parser.add_argument("--replot", action="store_true", help="only print the lines and redraw from the JSON")
+    parser.add_argument("--replot", action="store_true", help="only print the lines and redraw from the JSON "
+                        "(the limits are measured again and stored)")
     parser.add_argument("--reevaluate", action="store_true", help="evaluate the saved checkpoints again with "
                         "the controller as it is now (the end figures; needs DIR/objects.json and the checkpoints)")
     parser.add_argument("--resume", action="store_true", help="keep the runs DIR/objects.json holds and run "
@@ -332,6 +333,8 @@ def main(argv: list[str] | None = None) -> int:
         saved = json.loads(store.read_text())
         results = saved["runs"]
         limit = {name: limits(name) for name in names}      # measured again: quick, and what the code is now
+        saved["limits"] = {**saved.get("limits", {}), **limit}
+        store.write_text(json.dumps(saved, indent=1))
     if args.reevaluate:
         from services.learner import checkpoint
         runs = {(r["name"], r["seed"]): r for r in results if r["name"] in names and r["seed"] < args.seeds}
@@ -348,7 +351,7 @@ def main(argv: list[str] | None = None) -> int:
                 else:
                     run["train_rolls"] = figures
                 run["reevaluated"] = time.strftime("%Y-%m-%d")
-                store.write_text(json.dumps({**saved, "runs": results, "limits": limit}, indent=1))
+                store.write_text(json.dumps({**saved, "runs": results}, indent=1))
                 print(f"  {n} seed {k} on {rolls}: mean {figures['mean_error_deg']:.2f} p95 "
                       f"{figures['p95_error_deg']:.2f} max {figures['max_error_deg']:.2f} deg ({done}/{len(jobs)})",
                       file=sys.stderr, flush=True)
