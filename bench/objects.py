@@ -30,7 +30,7 @@ the code has it now, on both roll sets, and replaces the end figures (the earlie
 during training stay as they were measured; each run records ``reevaluated``).
 
 Prints one line per object (steps to every target per seed, first/for good; mean / p95 / max
-at the end on both roll sets; training time; states; the two limits) and a summary line;
+at the end on both roll sets; training time; states; the limits) and a summary line;
 writes DIR/objects.json, DIR/objects.md (the docs' table) and DIR/views.png (each object's start
 and goal views side by side; ``--views-only`` draws just that, e.g. for the README's picture).
 """
