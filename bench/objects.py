@@ -138,16 +138,20 @@ def limits(name: str) -> dict:
     # and how far apart the codebook (its metric, services/acch/codebook.py) puts two views of one
     # top pose, noise-free and with the default joint noise: past its threshold, a new state
     from services.acch.codebook import Codebook
+
+    def apart(one, other):
+        """How far the codebook puts ``other`` from a state made of ``one``, in thresholds."""
+        codebook = Codebook(one.shape[0], harmonic=env.state_harmonic())
+        codebook.add(one)
+        return codebook.match(other)[1] / codebook.threshold
     turn_moves, camera_moves, pose_spread = [], [], []
     for roll in range(0, 180, 20):
         goal_roll = env.goal_rolls(roll)[0]
         ideal = top_state(roll, goal_roll, None)
         turn_moves.append(distance(ideal, top_state(roll, goal_roll + 5.0, None), "l1"))
         camera_moves.append(distance(ideal, top_state(roll, goal_roll, cameras.sample(rng)[0]), "l1"))
-        codebook = Codebook(ideal.shape[0], harmonic=env.state_harmonic())
-        codebook.add(ideal)
         again = top_state(roll, goal_roll, None, 0.5)    # the pose again, its own start view read first
-        pose_spread.append(codebook.match(again)[1] / codebook.threshold)
+        pose_spread.append(apart(ideal, again))
     # and how far apart it puts the views on either side of the goal (gripper roll goal + d and
     # goal - d, noise-free, elevations 60-85): below 1 they are one state, which cannot tell which
     # way to turn; the nearest pair (over d = 10, 20, 30 deg) of the medians over rolls and elevations
@@ -156,10 +160,8 @@ def limits(name: str) -> dict:
         for roll in range(0, 180, 30):
             goal_roll = env.goal_rolls(roll)[0]
             for d in sides:
-                codebook = Codebook(ideal.shape[0], harmonic=env.state_harmonic())
-                codebook.add(top_state(roll, goal_roll + d, None, elevation=elevation))
-                sides[d].append(codebook.match(top_state(roll, goal_roll - d, None, elevation=elevation))[1]
-                                / codebook.threshold)
+                sides[d].append(apart(top_state(roll, goal_roll + d, None, elevation=elevation),
+                                      top_state(roll, goal_roll - d, None, elevation=elevation)))
     # and how far apart it puts two views of one gripper roll 10 deg of elevation apart near the top
     # (elevations 85 and 75, gripper roll goal +- 10, 20, 30 deg, noise-free): below 1 they are one
     # state, whose values cannot say how many rises are left (the median, and the share below 1)
@@ -167,10 +169,8 @@ def limits(name: str) -> dict:
     for roll in range(0, 180, 30):
         goal_roll = env.goal_rolls(roll)[0]
         for d in (-30.0, -20.0, -10.0, 10.0, 20.0, 30.0):
-            codebook = Codebook(ideal.shape[0], harmonic=env.state_harmonic())
-            codebook.add(top_state(roll, goal_roll + d, None, elevation=85.0))
-            heights.append(codebook.match(top_state(roll, goal_roll + d, None, elevation=75.0))[1]
-                           / codebook.threshold)
+            heights.append(apart(top_state(roll, goal_roll + d, None, elevation=85.0),
+                                 top_state(roll, goal_roll + d, None, elevation=75.0)))
     env.close()
     return {"elevations_apart": float(np.median(heights)), "elevations_one_state": float(np.mean(np.array(heights) < 1.0)),
             "one_colour_share": float(np.max(shares)), "rotation_read_error_5deg": float(np.median(misses)),
