@@ -157,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     rows: dict[int, dict] = {}
     started = time.time()
     try:
-        for seed in range(args.first_seed, args.first_seed + args.runs):
+        for seed in seeds:
             out = args.out / f"seed-{seed}"
             try:
                 row = kept[str(seed)] if args.reevaluate else train(seed, out, args.train_arg)
