@@ -28,7 +28,6 @@ import argparse
 import json
 import math
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -113,9 +112,8 @@ def main(argv: list[str] | None = None) -> int:
 
     name = f"{args.object}-w{args.weight:g}"
     args.out.mkdir(parents=True, exist_ok=True)
-    started = time.time()
     run = run_one(("hindsight", args.seed, args.steps, 10000, "0.5:360:1", str(args.out), {"object": args.object}, name))
-    run.update(wall_s=time.time() - started, weight=args.weight, matches=counts)
+    run.update(weight=args.weight, matches=counts)
     (args.out / f"{name}-seed{args.seed}.json").write_text(json.dumps(run, indent=1, default=str))
     held = run["points"][-1] if run["points"] else None    # none before the first 10,000 steps
     train = run["train_rolls"]
