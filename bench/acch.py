@@ -30,7 +30,7 @@ def scene_labels() -> tuple[str, np.ndarray]:
     """A camera image of the simulated scene (elevation 45, gripper roll 20, object roll 30),
     labelled with the scene palette; a synthetic picture where MuJoCo cannot render."""
     try:
-        from services.sim_actor.env import AcchServoEnv
+        from services.env.acch_servo import AcchServoEnv
 
         env = AcchServoEnv()
         env.physics.set_object_roll(30.0)

@@ -21,7 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services.sim_actor.env import DEFAULT_JOINT_NOISE_DEG, GOAL_ELEVATION_DEG, AcchServoEnv  # noqa: E402
+from services.env.acch_servo import DEFAULT_JOINT_NOISE_DEG, GOAL_ELEVATION_DEG, AcchServoEnv  # noqa: E402
 
 OFFSETS_DEG = (0, 1, 1.5, 2, 2.5, 3, 3.5, 4, 5, 7.5, 10, 20, 45, 90, 135, 180)
 
@@ -76,7 +76,7 @@ def calibrate(env: AcchServoEnv, rolls: list[float], samples: int, seed: int) ->
 
 
 def main() -> None:
-    from services.sim_actor.builtin_objects import BUILT_IN
+    from services.world.builtin_objects import BUILT_IN
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rolls", type=int, default=12, help="object rolls, spread over 0..360")

@@ -52,8 +52,8 @@ def record_episodes(env, policy, n: int, rng) -> list[list[np.ndarray]]:
 
 def fill_codebook(env, codebook, states: int, rng) -> int:
     """Add real views' ACCHs (random actions, light and camera) until ``states`` are stored."""
-    from services.sim_actor.camera import CameraRandomizer
-    from services.sim_actor.physics import DEFAULT_LIGHT, LightRandomizer
+    from services.world.camera import CameraRandomizer
+    from services.world.light import DEFAULT_LIGHT, LightRandomizer
     lights, cameras, added = LightRandomizer(0.35, 1.6, 1.8), CameraRandomizer(), 0
     while codebook.size < min(states, codebook.budget):
         env.set_light(lights.sample(rng))
@@ -74,8 +74,8 @@ def fill_codebook(env, codebook, states: int, rng) -> int:
 
 
 def main() -> int:
-    from services.sim_actor.camera import add_arguments as camera_flags
-    from services.sim_actor.camera import describe, from_args as camera_from_args
+    from services.world.camera import add_arguments as camera_flags
+    from services.world.camera import describe, from_args as camera_from_args
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", type=Path, default=ROOT / "runs" / "train" / "checkpoint.msgpack",
@@ -101,7 +101,7 @@ def main() -> int:
     from services.evaluation.run_eval import check_palette, checkpoint_object, checkpoint_view
     from services.learner import CheckpointError
     from services.task.actions import InPlace
-    from services.sim_actor.env import AcchServoEnv
+    from services.env.acch_servo import AcchServoEnv
 
     pin_one_core()
     try:

@@ -42,7 +42,7 @@ def patch(weight: float) -> dict:
     """Wrap the env and the codebook as the module docstring says; returns the counts."""
     from services.acch import codebook as books
     from services.acch.rotation import part_harmonics
-    from services.sim_actor import env as envs
+    from services.env import acch_servo as envs
 
     elevation_of, counts = {}, {"matched": 0, "unknown": 0, "checked": 0}
 
@@ -93,7 +93,7 @@ def patch(weight: float) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from services.sim_actor.builtin_objects import BUILT_IN
+    from services.world.builtin_objects import BUILT_IN
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--object", required=True, help=f"one of {', '.join(BUILT_IN)}")

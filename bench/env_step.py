@@ -21,7 +21,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.acch import acch  # noqa: E402
-from services.sim_actor.env import AcchServoEnv  # noqa: E402
+from services.env.acch_servo import AcchServoEnv  # noqa: E402
 from timing import median_ms, pin_one_core  # noqa: E402  (bench/timing.py)
 
 

@@ -50,7 +50,7 @@ def picture(path: Path, task_object=None) -> None:
     """One view of ``task_object`` (object roll 30, elevation 60, gripper roll 20) under each
     light."""
     from services.plotting import pyplot
-    from services.sim_actor.physics import KatanaPhysics
+    from services.world.physics import KatanaPhysics
 
     plt = pyplot()
     physics = KatanaPhysics(object=task_object)

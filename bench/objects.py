@@ -66,7 +66,7 @@ def limits(name: str) -> dict:
     views given a tone curve."""
     from services.acch import rotation_deg
     from services.recipes import DEFAULT_ALGO, RECIPES
-    from services.sim_actor.env import AcchServoEnv
+    from services.env.acch_servo import AcchServoEnv
 
     env = AcchServoEnv(object=name)
     n, bins = env.n_colors, env.goal_check.n_angle_bins
@@ -89,7 +89,7 @@ def limits(name: str) -> dict:
         toned.append(env._tone not in (None, 1.0))
     # the right view through a real camera, as a training episode meets it: the start view read
     # first (light and tone), then the top view at the goal roll, with the default joint noise
-    from services.sim_actor.camera import CameraRandomizer, apply
+    from services.world.camera import CameraRandomizer, apply
     cameras, rng, seen = CameraRandomizer.parse("real"), np.random.default_rng(0), []
     for roll in range(0, 360, 20):
         camera, placement = cameras.sample(rng)
@@ -104,7 +104,7 @@ def limits(name: str) -> dict:
         turned, _, coherent = env.goal_comparison(env._image, roll)
         seen.append(env.goal_check.is_goal(turned, coherent))
     from services.acch import distance
-    from services.sim_actor.camera import CameraSettings
+    from services.world.camera import CameraSettings
     # the tone read of one start view through a known curve: the share read the right way
     # (an exponent on the curve's side of 1), for gamma 0.75 and 1.33
     right = []
@@ -187,7 +187,7 @@ def views(names: list[str], path: Path) -> Path:
     object at roll 30, side by side: one row per object, named."""
     import cv2
 
-    from services.sim_actor.env import AcchServoEnv
+    from services.env.acch_servo import AcchServoEnv
 
     tiles = []
     for name in names:
@@ -219,7 +219,7 @@ def reevaluate(job: tuple[str, int, str, str, int]) -> tuple[str, int, str, dict
     from services.evaluation.run_eval import parse_rolls
     from services.learner import checkpoint
     from services.recipes import DEFAULT_ALGO, RECIPES
-    from services.sim_actor.env import AcchServoEnv
+    from services.env.acch_servo import AcchServoEnv
 
     name, seed, rolls, out, noise_seed = job
     policy = GreedyPolicy.load(Path(out) / f"{name}-seed{seed}" / checkpoint.CHECKPOINT_NAME)
@@ -294,7 +294,7 @@ def table(by_object: dict, limit: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from services.sim_actor.builtin_objects import BUILT_IN
+    from services.world.builtin_objects import BUILT_IN
     from services.recipes import DEFAULT_ALGO, RECIPES
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -46,7 +46,7 @@ def run_one(job: tuple) -> dict:
 
     from services.evaluation.policy import rollout
     from services.evaluation.run_eval import episode_seeds, parse_rolls, summarise
-    from services.sim_actor.env import AcchServoEnv
+    from services.env.acch_servo import AcchServoEnv
 
     torch.set_num_threads(1)
     env = AcchServoEnv()

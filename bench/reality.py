@@ -6,7 +6,7 @@
 For each condition (each at two levels: sensor noise, shot noise, defocus and motion blur,
 JPEG, gamma both ways, exposure, white balance, vignetting, a tilted and a shifted mount, the
 pack off its place; and all of them together at half the higher level) and each checkpoint,
-``acch-servo eval`` over the rolls with that camera (services/sim_actor/camera.py), and with the
+``acch-servo eval`` over the rolls with that camera (services/world/camera.py), and with the
 image smoothing and tone correction its states were labelled with (eval finds them:
 ``run_eval.checkpoint_view``). One line per condition, the checkpoints side by side (mean / p95 / max deg,
 % at the top), a summary line (how many conditions each checkpoint meets: mean <= 2.5, p95 <=
@@ -50,7 +50,7 @@ CONDITIONS = {
 
 
 def split(condition: dict):
-    from services.sim_actor.camera import CameraSettings
+    from services.world.camera import CameraSettings
     fields = dict(condition)
     placement = fields.pop("placement", (0.0, 0.0))
     return CameraSettings(**fields), placement
@@ -62,8 +62,8 @@ def picture(path: Path, task_object=None) -> Path:
     import numpy as np
 
     from services.plotting import pyplot, save
-    from services.sim_actor.camera import apply
-    from services.sim_actor.physics import KatanaPhysics
+    from services.world.camera import apply
+    from services.world.physics import KatanaPhysics
 
     plt = pyplot()
     physics = KatanaPhysics(object=task_object)

@@ -187,7 +187,7 @@ class TransitionBatch(Message):
     palette: str = Field("", pattern=r"^[0-9a-f]{0,64}$")   # digest of the palette the actor labels with
     step_cost: float = Field(0.0, ge=0, le=1)  # the task's cost per step, already in ``reward``
     # the object on the turntable (its digest; "" from an actor that does not say) and its grasp's
-    # symmetry: the goal roll is known modulo it (services/sim_actor/objects.py)
+    # symmetry: the goal roll is known modulo it (services/world/objects.py)
     object_digest: str = Field("", pattern=r"^[0-9a-f]{0,64}$")
     object_name: str = Field("", max_length=64)
     symmetry_deg: float = Field(180.0, ge=5, le=180)

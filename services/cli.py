@@ -14,7 +14,7 @@ from services.lifecycle import die_with_parent
 # subcommand -> (module with add_arguments/run, one-line help)
 SUBCOMMANDS = {
     "acch": ("services.acch.__main__", "print the ACCH summary of an image"),
-    "render": ("services.sim_actor.render_cli", "render the gripper camera's view of a pose to a PNG"),
+    "render": ("services.world.render_cli", "render the gripper camera's view of a pose to a PNG"),
     "router": ("services.router", "run a zenoh router (tcp/127.0.0.1:7447 unless -l)"),
     "learner": ("services.learner.service", "run the learner service"),
     "actor": ("services.sim_actor.actor", "run one simulation actor"),

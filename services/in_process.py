@@ -67,8 +67,8 @@ def train_steps(actor, steps: int, seed: int) -> int:
 def evaluation_env(actor, **settings):
     """An env of ``actor``'s object that labels images as it does (its smoothing and tone correction), for
     evaluating what it trained: another view would match other states."""
-    from services.sim_actor.config import VIEW_FLAGS
-    from services.sim_actor.env import AcchServoEnv
+    from services.env.view import VIEW_FLAGS
+    from services.env.acch_servo import AcchServoEnv
     settings.setdefault("object", actor.env.object)
     return AcchServoEnv(**{name: getattr(actor.config, name) for name in VIEW_FLAGS}, **settings)
 

@@ -1,4 +1,4 @@
-"""The camera model (services/sim_actor/camera.py), the mount and the placement: each effect
+"""The camera model (services/world/camera.py), the mount and the placement: each effect
 seeded and reproducible, with the statistics it claims, and every flag's one-sentence error."""
 
 import json
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from services.sim_actor.camera import CameraRandomizer, CameraSettings, apply, to_flags
+from services.world.camera import CameraRandomizer, CameraSettings, apply, to_flags
 
 GREY = np.full((200, 200, 3), 128, np.uint8)
 
@@ -62,7 +62,7 @@ def test_motion_blur_draws_a_streak_of_its_length():
 
 
 def test_jpeg_costs_what_its_quality_says():
-    from services.sim_actor.physics import KatanaPhysics
+    from services.world.physics import KatanaPhysics
     physics = KatanaPhysics()
     physics.set_joints(physics.inverse_kinematics(60.0, 20.0))
     view = physics.render()
@@ -84,7 +84,7 @@ def test_tone_exposure_white_balance_and_vignetting():
 
 
 def test_the_mount_moves_the_view_not_the_gripper():
-    from services.sim_actor.physics import KatanaPhysics
+    from services.world.physics import KatanaPhysics
     physics = KatanaPhysics()
     physics.set_joints(physics.inverse_kinematics(60.0, 20.0))
     before, pose = physics.render(), physics.achieved_pose()
@@ -98,7 +98,7 @@ def test_the_mount_moves_the_view_not_the_gripper():
 
 
 def test_a_misplaced_pack_is_off_the_optical_axis():
-    from services.sim_actor.physics import KatanaPhysics
+    from services.world.physics import KatanaPhysics
     physics = KatanaPhysics()
     physics.set_joints(physics.inverse_kinematics(60.0, 20.0))
     physics.set_placement((15.0, -8.0))
@@ -108,7 +108,7 @@ def test_a_misplaced_pack_is_off_the_optical_axis():
 
 
 def test_the_env_takes_a_camera_and_keeps_its_goal_image_nominal():
-    from services.sim_actor.env import AcchServoEnv
+    from services.env.acch_servo import AcchServoEnv
     env = AcchServoEnv(camera={"read_noise": 4, "mount_tilt_deg": 1}, placement_offset_mm=(10, 0))
     ideal = AcchServoEnv()
     assert np.array_equal(env.goal_image(30.0), ideal.goal_image(30.0))
@@ -165,7 +165,7 @@ def test_camera_flags_are_one_sentence(command, argv, message, tmp_path):
 def test_the_tone_curve_is_read_from_the_image():
     """The env's tone read recovers a camera's gamma within one step of its grid, and leaves the
     ideal camera's images exactly as they were."""
-    from services.sim_actor.env import AcchServoEnv
+    from services.env.acch_servo import AcchServoEnv
     env, plain = AcchServoEnv(tone_correction=True), AcchServoEnv()
     obs, _ = env.reset(seed=1, options={"object_roll_deg": 100.0})
     assert env._tone == 1.0 and np.array_equal(obs, plain.reset(seed=1, options={"object_roll_deg": 100.0})[0])
@@ -188,7 +188,7 @@ def test_an_unsure_tone_curve_is_read_again_from_later_views():
     assert decide({0.6: 0.80, 0.9: 0.82, 1.0: 2.0, 1.3: 1.8}, 2) == (0.9, True)  # near-equal: the gentlest
     assert decide({0.6: 0.40, 1.0: 1.0, 1.3: 0.9}) == (0.6, False)           # a curve: from two views
     assert decide({0.6: 0.95, 1.0: 1.0, 1.3: 0.97}) == (1.0, True)           # none clearly better
-    from services.sim_actor.env import AcchServoEnv
+    from services.env.acch_servo import AcchServoEnv
     env = AcchServoEnv(camera=CameraSettings(gamma=1.4), smoothing_px=1.5, tone_correction=True, joint_noise_deg=0.0)
     env.reset(seed=0, options={"object_roll_deg": 167.0})
     assert not env._tone_settled and env._tone < 1.0, env._tone
@@ -205,7 +205,7 @@ def test_the_view_settings_are_part_of_what_states_are_labelled_with(short_run, 
     """Smoothing and tone correction change every label: a checkpoint trained with the default's
     (1.5 px, tone corrected) is refused by an eval told to use raw images, in one sentence naming
     the flags; without the flags eval finds the view itself."""
-    from services.sim_actor.env import AcchServoEnv
+    from services.env.acch_servo import AcchServoEnv
     plain, smoothed = AcchServoEnv(), AcchServoEnv(smoothing_px=1.5, tone_correction=True)
     assert plain.view_digest == plain.palette.digest != smoothed.view_digest
     plain.close()
@@ -229,7 +229,7 @@ def test_the_goal_check_sees_the_right_view_through_a_real_camera(camera):
     """The right roll through a noisy, compressed or toned camera is still judged a goal (its
     coherence with the goal image stays high although its L1 distance grows), one roll step
     off is not, and neither is another face."""
-    from services.sim_actor.env import AcchServoEnv
+    from services.env.acch_servo import AcchServoEnv
     env = AcchServoEnv(camera=CameraSettings(**camera), smoothing_px=1.5, tone_correction=True, joint_noise_deg=0.0)
     judged = {}
     for offset, elevation in ((0.0, 90.0), (5.0, 90.0), (90.0, 90.0), (0.0, 50.0)):
@@ -252,7 +252,7 @@ def test_the_goal_image_is_seen_through_the_episodes_camera(camera):
     noise), read with the episode's own correction, so the right roll is judged a goal (against
     the render read on its own it was not, in each of these cameras), one roll step off is not,
     nor half its symmetry (45 deg) off."""
-    from services.sim_actor.env import AcchServoEnv
+    from services.env.acch_servo import AcchServoEnv
     env = AcchServoEnv(object="tea-box", camera=CameraSettings(**camera), smoothing_px=1.5, tone_correction=True,
                        joint_noise_deg=0.0)
     judged = {}
@@ -273,7 +273,7 @@ def test_the_light_is_read_from_the_image_as_the_labels_see_it():
     """A sensor's read noise on the tea box's mostly white start views: read from the raw image
     the light came out about 2.8x too dark (median of 12 rolls, bench/objects.py); read from the
     smoothed image, as the labels see it, there is no light to correct."""
-    from services.sim_actor.env import AcchServoEnv
+    from services.env.acch_servo import AcchServoEnv
     env = AcchServoEnv(object="tea-box", camera=CameraSettings(read_noise=6.0), smoothing_px=1.5, tone_correction=True)
     for roll in (0.0, 100.0, 230.0):
         env.reset(seed=int(roll), options={"object_roll_deg": roll})
@@ -285,7 +285,7 @@ def test_the_nominal_cell_is_only_borrowed():
     """The goal image, the tone-trust check and the derived tolerance look at the nominal cell
     (``KatanaPhysics.nominal_cell``); the arm, the object's roll, the mount, the placement and
     the light are as they were afterwards, and so is the camera's image."""
-    from services.sim_actor.env import AcchServoEnv
+    from services.env.acch_servo import AcchServoEnv
     env = AcchServoEnv(object="hex-tin", camera={"mount_tilt_deg": 1.5, "mount_offset_mm": 2.0},
                        placement_offset_mm=(8.0, -5.0), light=(0.7, 0.9, 1.2))
     env.reset(seed=3, options={"object_roll_deg": 47.0})

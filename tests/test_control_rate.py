@@ -13,8 +13,8 @@ from conftest import ROOT
 def test_perceive_is_the_env_s_own_path_from_image_to_state():
     """Frames recorded from an episode and replayed through ``perceive`` after ``new_view``
     give the states the episode saw, bit for bit (the tone and light read from its first)."""
-    from services.sim_actor.camera import CameraSettings
-    from services.sim_actor.env import AcchServoEnv
+    from services.world.camera import CameraSettings
+    from services.env.acch_servo import AcchServoEnv
     env = AcchServoEnv(camera=CameraSettings(read_noise=4.0, gamma=1.2), tone_correction=True, smoothing_px=1.0,
                        light=(1.3, 1.0, 0.8))
     frames, seen = [], []

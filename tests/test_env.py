@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import services.sim_actor  # noqa: F401  (registers AcchServo-v0)
+import services.env  # noqa: F401  (registers AcchServo-v0)
 from services.acch import distance
-from services.sim_actor.env import ACTIONS_DEG, AcchServoEnv, roll_error_deg
-from services.sim_actor.physics import KatanaPhysics
+from services.env.acch_servo import ACTIONS_DEG, AcchServoEnv, roll_error_deg
+from services.world.physics import KatanaPhysics
 
 
 @pytest.fixture(scope="module")
@@ -308,7 +308,7 @@ def test_the_greedy_controller_never_undoes_a_rising_turn():
 VECTOR_ROLLOUT = """
 import json, sys
 import gymnasium as gym, numpy as np
-import services.sim_actor  # registers AcchServo-v0
+import services.env  # registers AcchServo-v0
 
 def rollout(mode):
     envs = gym.make_vec("AcchServo-v0", num_envs=2, vectorization_mode=mode)

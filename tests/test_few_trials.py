@@ -66,7 +66,7 @@ def test_a_goal_episode_labels_its_own_path_as_the_best():
 
 @pytest.fixture(scope="module")
 def renders():
-    from services.sim_actor.env import AcchServoEnv
+    from services.env.acch_servo import AcchServoEnv
     env = AcchServoEnv()
     env.reset(seed=0, options={"object_roll_deg": 0.0})
     rng = np.random.default_rng(3)
@@ -176,7 +176,7 @@ def test_final_views_that_do_not_fit_are_refused_and_change_nothing():
 
 
 def test_a_random_light_each_episode_stays_in_its_range():
-    from services.sim_actor.physics import LightRandomizer
+    from services.world.light import LightRandomizer
     lights = LightRandomizer.parse("0.35:1.6:1.8")
     rng = np.random.default_rng(0)
     drawn = np.array([lights.sample(rng) for _ in range(2000)])

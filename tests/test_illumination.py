@@ -10,7 +10,7 @@ import pytest
 
 from services.acch.constancy import IDENTITY
 from services.processes import ROOT
-from services.sim_actor.env import AcchServoEnv
+from services.env.acch_servo import AcchServoEnv
 
 # (object roll, elevation, gripper roll): views spread over the pose space
 POSES = [(0, 0, 0), (50, 20, 10), (113, 45, 80), (200, 60, 150), (290, 75, 30), (340, 85, 170), (30, 90, 30),

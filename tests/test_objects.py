@@ -24,7 +24,7 @@ def cli(*argv, timeout=120):
 def test_the_milk_pack_scene_is_the_one_every_earlier_checkpoint_was_trained_in():
     """Objects are chosen now, but the default scene's files are byte for byte what they were
     (so its palette, and every checkpoint labelled with it, still match)."""
-    from services.sim_actor.physics import KatanaPhysics, scene_digest
+    from services.world.physics import KatanaPhysics, scene_digest
     assert scene_digest() == "1489af6aa5d5effe"
     physics = KatanaPhysics()
     assert physics.camera_distance_m == 0.20 and tuple(physics.pack_centre) == pytest.approx((0.31, 0.0, -0.11))
@@ -35,8 +35,8 @@ def test_every_built_in_object_stands_in_view_and_within_reach():
     """Seven objects that differ in size, top, texture and footprint: each laid out so the arm
     reaches every elevation, filling a fair part of the view from the side and from above, its
     goal rolls spaced by its grasp's symmetry."""
-    from services.sim_actor.builtin_objects import BUILT_IN, builtin
-    from services.sim_actor.physics import ARM_GEOM_GROUP, KatanaPhysics
+    from services.world.builtin_objects import BUILT_IN, builtin
+    from services.world.physics import ARM_GEOM_GROUP, KatanaPhysics
     assert len(BUILT_IN) >= 6
     symmetries = {builtin(name).symmetry_deg for name in BUILT_IN}
     assert {180.0, 90.0, 60.0} <= symmetries
@@ -63,7 +63,7 @@ def test_every_built_in_object_stands_in_view_and_within_reach():
 def test_the_goal_and_the_error_follow_the_grasp_symmetry():
     """A hexagonal tin grasps across any pair of flats: three gripper rolls in a half turn are
     the goal, and the error is the distance to the nearest; the view at each is judged goal."""
-    from services.sim_actor.env import AcchServoEnv
+    from services.env.acch_servo import AcchServoEnv
     env = AcchServoEnv(object="hex-tin", joint_noise_deg=0.0)
     assert env.goal_rolls(40.0) == [40.0, 100.0, 160.0]
     assert env.roll_error(100.0, 40.0) == (0.0, 60.0)
@@ -82,7 +82,7 @@ def test_hindsight_knows_the_goal_modulo_the_grasp_symmetry():
     turned into line before they are averaged into the reference, and a crash's final view is
     read against it modulo the symmetry."""
     from services.learner.hindsight import HindsightLabels, _turns
-    from services.sim_actor.env import AcchServoEnv
+    from services.env.acch_servo import AcchServoEnv
     assert _turns(65.0, 0.0) == 13 and _turns(65.0, 0.0, 60.0) == 1
     env = AcchServoEnv(object="hex-tin", joint_noise_deg=0.0)
     labels = HindsightLabels(period=60.0)
@@ -103,8 +103,8 @@ def test_a_built_in_objects_calibration_is_what_the_env_derives(name):
     the codebook's harmonic, as the env derives them for a user's object (under the default
     view; the tea box is the one where the tone read is off and the codebook reads the second
     harmonic, the milk pack the one where all is as it always was)."""
-    from services.sim_actor.builtin_objects import CALIBRATION, builtin
-    from services.sim_actor.env import AcchServoEnv
+    from services.world.builtin_objects import CALIBRATION, builtin
+    from services.env.acch_servo import AcchServoEnv
     env = AcchServoEnv(object=builtin(name, calibrated=False), smoothing_px=1.5, tone_correction=True)
     assert (env.goal_check.tolerance_deg, env.tone_trusted(), env.state_harmonic()) == CALIBRATION[name]
     env.close()
@@ -115,7 +115,7 @@ def test_a_users_own_object_renders_and_steps(folder, tmp_path):
     """The README's textured OBJ in mm with a flat label side: render draws it, and the Gymnasium
     env steps on it (the box by six face images is the README's commands', run by test_docs)."""
     import gymnasium as gym
-    import services.sim_actor  # noqa: F401 - registers AcchServo-v0
+    import services.env  # noqa: F401 - registers AcchServo-v0
     proc = cli("render", "--object", str(EXAMPLES / folder), "--elevation", "90", "--out", str(tmp_path / "v.png"))
     assert proc.returncode == 0 and folder in proc.stdout, proc.stderr
     env = gym.make("AcchServo-v0", object=str(EXAMPLES / folder))
@@ -158,8 +158,8 @@ FLASK = {"name": "flask", "mesh": "flask.obj", "texture": "flask.png", "size_m":
 def test_a_bad_object_folder_is_one_sentence_naming_the_file(change, message, tmp_path):
     """Each problem with an object folder: ObjectError (a UsageError: one sentence, exit 2 on
     the command line), naming the file."""
-    from services.sim_actor.objects import ObjectError
-    from services.sim_actor.physics import checked_object
+    from services.world.objects import ObjectError
+    from services.world.physics import checked_object
     folder = _bad_folder(tmp_path, change)
     with pytest.raises(ObjectError) as caught:
         checked_object(str(folder))
@@ -197,7 +197,7 @@ def test_a_checkpoint_records_its_object_and_eval_refuses_another(short_run, tmp
     from services.in_process import connected_actor, train_steps
     from services.learner import checkpoint, load_trained
     from services.learner.core import LearnerSettings, TabularLearner
-    from services.sim_actor.builtin_objects import builtin
+    from services.world.builtin_objects import builtin
     trained = load_trained(short_run / "checkpoint.msgpack")
     assert trained.object["name"] == "milk-pack" and trained.object["digest"] == builtin("milk-pack").digest
     refused = cli("eval", "--checkpoint", str(short_run / "checkpoint.msgpack"), "--out", str(tmp_path / "e"),

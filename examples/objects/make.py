@@ -14,7 +14,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from services.sim_actor.objects import prism_mesh  # noqa: E402
+from services.world.meshes import prism_mesh  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 

@@ -35,7 +35,7 @@ def q_grid(policy, object_roll_deg: float = 50.0, step_deg: float = 5.0,
            action: int = 2, task_object=None) -> tuple[np.ndarray, np.ndarray]:
     """(Q of ``action``, the matched state) at every (elevation, gripper roll) of 0..90 x 0..90,
     noise-free renders; rows are elevations, columns gripper rolls."""
-    from services.sim_actor.env import AcchServoEnv
+    from services.env.acch_servo import AcchServoEnv
 
     env = AcchServoEnv(object=task_object, joint_noise_deg=0.0)
     physics = env.physics

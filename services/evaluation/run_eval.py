@@ -22,14 +22,15 @@ from pydantic import ValidationError
 from services.errors import UsageError, from_validation
 from services.events import EventLog
 from services.acch.constancy import DEFAULT_METHOD, METHODS
-from services.sim_actor.camera import IDEAL as IDEAL_CAMERA
-from services.sim_actor.camera import CameraSettings, check_placement, describe
-from services.sim_actor.camera import add_arguments as camera_flags
-from services.sim_actor.camera import from_args as camera_from_args
-from services.sim_actor.config import VIEW_FLAGS, ActorConfig
-from services.sim_actor.config import add_view_arguments as view_flags
-from services.sim_actor.physics import DEFAULT_LIGHT, parse_light
-from services.task import DEFAULT_JOINT_NOISE_DEG
+from services.world.camera import IDEAL as IDEAL_CAMERA
+from services.world.camera import CameraSettings, check_placement, describe
+from services.world.camera import add_arguments as camera_flags
+from services.world.camera import from_args as camera_from_args
+from services.env.view import VIEW_FLAGS, ViewSettings
+from services.env.view import add_view_arguments as view_flags
+from services.world.light import DEFAULT_LIGHT, parse_light
+from services.task import DEFAULT_JOINT_NOISE_DEG, DEFAULT_MAX_STEPS
+from services.world.physics import checked_object
 
 _worker = {}
 
@@ -76,7 +77,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _init(checkpoint_path: str, noise_deg: float, light, color_constancy: str, camera: dict, placement,
           view: dict, task_object) -> None:
-    from services.sim_actor.env import AcchServoEnv
+    from services.env.acch_servo import AcchServoEnv
 
     from .policy import GreedyPolicy
 
@@ -152,7 +153,7 @@ def checkpoint_view(policy, palette_digest: str, checkpoint_path: Path, given: d
     been trained with (its run's train.json, the recipes', none) by the digest it records
     (the scene's palette ``palette_digest`` with the view, ``env.view_digest``)."""
     from services.recipes import RECIPES
-    from services.sim_actor.env import view_digest
+    from services.env.view import view_digest
 
     given = {k: v for k, v in (given or {}).items() if v is not None}
     recorded = policy.trained.palette
@@ -175,8 +176,7 @@ def checkpoint_object(policy, checkpoint_path: Path, given=None):
     """The object to evaluate on: ``given`` (``--object``), which must be the one the checkpoint
     records, or by default the one it records (a built-in by its name, a user's by the folder its
     run's train.json names); UsageError in one sentence otherwise."""
-    from services.sim_actor.builtin_objects import BUILT_IN, builtin
-    from services.sim_actor.physics import checked_object
+    from services.world.builtin_objects import BUILT_IN, builtin
 
     recorded = policy.trained.object
     if given is not None:
@@ -205,7 +205,7 @@ def checkpoint_object(policy, checkpoint_path: Path, given=None):
 def _where(recorded: dict, checkpoint_path: Path) -> str:
     """What to pass as --object for a recorded object: its built-in name, or the folder its run's
     train.json names (FOLDER when neither is known)."""
-    from services.sim_actor.builtin_objects import BUILT_IN
+    from services.world.builtin_objects import BUILT_IN
 
     if recorded["name"] in BUILT_IN:
         return recorded["name"]
@@ -237,58 +237,19 @@ def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:3
     the image smoothing and tone correction (None, or a None in it: the checkpoint's own,
     ``checkpoint_view``). ``task_object``: the object (``--object``; None: the checkpoint's own,
     ``checkpoint_object``)."""
-    from services.learner import CheckpointError
-    from services.sim_actor.env import AcchServoEnv
-
-    from .policy import GreedyPolicy
-
     rolls = parse_rolls(rolls_spec)
-    if task_object is not None:
-        from services.sim_actor.physics import checked_object
-        task_object = checked_object(task_object)    # a bad folder: one sentence, before anything else
-    if workers < 1:
-        raise UsageError(f"--workers must be >= 1, got {workers}")
-    if not (math.isfinite(noise_deg) and noise_deg >= 0):
-        raise UsageError(f"--noise-deg must be a number >= 0, got {noise_deg}")
-    light = parse_light(light) if isinstance(light, str) else parse_light(",".join(map(str, light)))
-    placement = check_placement(placement)
-    if color_constancy not in METHODS:
-        raise UsageError(f"--color-constancy must be one of {', '.join(METHODS)}, got {color_constancy!r}")
-    try:
-        policy = GreedyPolicy.load(checkpoint_path)   # fail here, not in every worker
-    except CheckpointError as exc:
-        raise UsageError(str(exc)) from None
-    try:
-        ActorConfig(**{k: v for k, v in (view or {}).items() if v is not None})   # the flags given: as train checks them
-    except ValidationError as exc:
-        raise from_validation(exc) from None
-    task_object = checkpoint_object(policy, checkpoint_path, task_object)
-    env = AcchServoEnv(object=task_object, joint_noise_deg=noise_deg)
-    view = checkpoint_view(policy, env.palette.digest, checkpoint_path, view)
-    env.set_view(**view)
-    check_palette(policy, env)
-    env.close()
+    light, placement = _check_settings(workers, noise_deg, light, placement, color_constancy)
+    policy, task_object, view, palette = _controller(checkpoint_path, task_object, view, noise_deg)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UsageError(f"--out {out} cannot be created: {exc.strerror}") from None
-    tty = sys.stderr.isatty()
     started = time.time()
-
-    def progress(done: int, total: int) -> None:
-        if tty or done == total or done % max(1, total // 10) == 0:
-            width = 30
-            bar = "#" * (width * done // total)
-            rate = done / max(time.time() - started, 1e-9)
-            print(f"\reval [{bar:<{width}}] {done}/{total} rolls, {rate:.1f}/s", end="" if tty else "\n",
-                  file=sys.stderr, flush=True)
-    results = evaluate(checkpoint_path, rolls, workers, noise_deg, seed, progress, light, color_constancy,
-                       camera, placement, view, task_object)
-    if tty:
-        print(file=sys.stderr)
+    results = evaluate(checkpoint_path, rolls, workers, noise_deg, seed, _progress_bar(started), light,
+                       color_constancy, camera, placement, view, task_object)
     report = {**summarise(results),
               "config": {"rolls": rolls_spec, "workers": workers, "noise_deg": noise_deg,
-                         "seed": seed, "max_steps": env.max_steps, "palette": env.palette.digest,
+                         "seed": seed, "max_steps": DEFAULT_MAX_STEPS, "palette": palette,
                          "object": {"name": task_object.name, "digest": task_object.digest,
                                     "symmetry_deg": task_object.symmetry_deg, "source": task_object.source},
                          "light": list(light), "color_constancy": color_constancy,
@@ -301,19 +262,78 @@ def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:3
               "per_roll": [{k: r[k] for k in ("object_roll_deg", "final_roll_deg", "error_deg",
                                               "error_360_deg", "outcome", "steps")} for r in results]}
     (out / "eval.json").write_text(json.dumps(report, indent=1))
-    report["figures"] = []
-    events = EventLog(out)          # the figures and headline figures, for TensorBoard
+    report["figures"] = _figures(report, results, policy, task_object, out, figures)
+    return report
+
+
+def _check_settings(workers: int, noise_deg: float, light, placement, color_constancy: str):
+    """The evaluation's own settings, each one sentence when wrong; (light, placement) parsed."""
+    if workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {workers}")
+    if not (math.isfinite(noise_deg) and noise_deg >= 0):
+        raise UsageError(f"--noise-deg must be a number >= 0, got {noise_deg}")
+    light = parse_light(light) if isinstance(light, str) else parse_light(",".join(map(str, light)))
+    if color_constancy not in METHODS:
+        raise UsageError(f"--color-constancy must be one of {', '.join(METHODS)}, got {color_constancy!r}")
+    return light, check_placement(placement)
+
+
+def _controller(checkpoint_path: Path, task_object, view: dict | None, noise_deg: float):
+    """The checkpoint's greedy controller, the object and the view it was trained with (each
+    refused in one sentence when it does not fit) and the scene's palette digest."""
+    from services.env.acch_servo import AcchServoEnv
+    from services.learner import CheckpointError
+
+    from .policy import GreedyPolicy
+
+    if task_object is not None:
+        task_object = checked_object(task_object)    # a bad folder: one sentence, before anything else
+    try:
+        policy = GreedyPolicy.load(checkpoint_path)   # fail here, not in every worker
+    except CheckpointError as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        ViewSettings(**{k: v for k, v in (view or {}).items() if v is not None})   # the flags given: as train checks them
+    except ValidationError as exc:
+        raise from_validation(exc) from None
+    task_object = checkpoint_object(policy, checkpoint_path, task_object)
+    env = AcchServoEnv(object=task_object, joint_noise_deg=noise_deg)
+    try:
+        view = checkpoint_view(policy, env.palette.digest, checkpoint_path, view)
+        env.set_view(**view)
+        check_palette(policy, env)
+        return policy, task_object, view, env.palette.digest
+    finally:
+        env.close()
+
+
+def _progress_bar(started: float):
+    tty = sys.stderr.isatty()
+
+    def progress(done: int, total: int) -> None:
+        if tty or done == total or done % max(1, total // 10) == 0:
+            width = 30
+            bar = "#" * (width * done // total)
+            rate = done / max(time.time() - started, 1e-9)
+            print(f"\reval [{bar:<{width}}] {done}/{total} rolls, {rate:.1f}/s",
+                  end=("\n" if done == total else "") if tty else "\n", file=sys.stderr, flush=True)
+    return progress
+
+
+def _figures(report: dict, results: list[dict], policy, task_object, out: Path, figures: bool) -> list[Path]:
+    """The headline figures for TensorBoard, and (``figures``) the paper's two plots."""
+    events = EventLog(out)
     events.scalars(0, {f"eval/{name}": report[name] for name in (
         "mean_error_deg", "median_error_deg", "p95_error_deg", "max_error_deg", "success_rate", "reached_top_rate")})
+    written = []
     if figures:
         from . import plots
-        report["figures"] = [plots.roll_errors(results, report["mean_error_deg"], out / "roll_errors.png"),
-                             plots.q_values_action3(policy, out / "q_values_action3.png",
-                                                       task_object=task_object)]
-        for figure in report["figures"]:
+        written = [plots.roll_errors(results, report["mean_error_deg"], out / "roll_errors.png"),
+                   plots.q_values_action3(policy, out / "q_values_action3.png", task_object=task_object)]
+        for figure in written:
             events.image(f"eval/{figure.stem}", figure)
     events.close()
-    return report
+    return written
 
 
 def summary_line(report: dict, out: Path) -> str:

@@ -5,7 +5,7 @@ moves the commanded pose by the steps of the action table (``services/task/actio
 every step is the sum of the actions before it. The pack does not move during an episode. So
 an episode that ends in the goal at gripper roll ``g_f`` tells, in hindsight, where the goal
 was for each of its views: the goal roll is ``g_f`` modulo a half turn (modulo the grasp's
-symmetry, for an object with more than one grasp in a half turn: ``services/sim_actor/objects.py``). From a view's pose
+symmetry, for an object with more than one grasp in a half turn: ``services/world/objects.py``). From a view's pose
 (e, g) the value of *every* action, tried or not, then follows from the action table alone:
 
     after action a the pose is (e', g');  n = (90 - e') / 5 rises are left and

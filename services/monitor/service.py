@@ -186,6 +186,58 @@ class Monitor:
             wall_time=now, rejected=dict(self.rejected), errors=dict(self.errors))
 
 
+class Logs:
+    """What a monitor with ``--out`` keeps: its statuses and the episodes' summaries as rotating
+    JSON lines, and the headline figures for TensorBoard (every ``SCALARS_EVERY_S``, and the
+    run's last); without ``--out`` nothing."""
+
+    def __init__(self, out: Path | None, log_mb: float):
+        self.out = out
+        self.status_file = self.episodes_file = self.events = None
+        self.unplotted = None       # the latest status not yet in TensorBoard
+        self.last_scalars = 0.0
+        if out is None:
+            return
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            self.status_file, self.episodes_file = (RotatingJsonl(out / name, int(log_mb * 1e6))
+                                                    for name in ("status.jsonl", "episodes.jsonl"))
+        except OSError as exc:
+            raise UsageError(f"--out {out} cannot be written: {exc.strerror}") from None
+        self.events = EventLog(out)       # TensorBoard: tensorboard --logdir runs
+
+    def episode(self, summary) -> None:
+        if self.episodes_file:
+            self.episodes_file.write(summary.model_dump_json(by_alias=True))
+
+    def status(self, status: MonitorStatus) -> None:
+        if not self.status_file:
+            return
+        self.status_file.write(status.model_dump_json(by_alias=True))
+        self.unplotted = status
+        if time.time() - self.last_scalars >= SCALARS_EVERY_S:
+            self.events.scalars(status.episodes, monitor_scalars(status))
+            self.last_scalars, self.unplotted = time.time(), None
+
+    def close(self) -> None:
+        for handle in (self.status_file, self.episodes_file):
+            if handle:
+                handle.close()
+
+    def finish(self, window: int, episodes: int) -> None:
+        """The run's last figures in TensorBoard, and the learning curve."""
+        if self.out is None:
+            return
+        if self.unplotted is not None:
+            self.events.scalars(self.unplotted.episodes, monitor_scalars(self.unplotted))
+        from .plots import learning_curve
+        figure = learning_curve(self.out, window)
+        if figure is not None:
+            self.events.image("figures/learning_curve", figure, episodes)
+            print(f"monitor: wrote {figure}", flush=True)
+        self.events.close()
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         config = MonitorConfig(**picked(args, MonitorConfig.model_fields))
@@ -195,73 +247,54 @@ def run(args: argparse.Namespace) -> int:
     monitor = Monitor(args.run_id, config)
     stop = {"now": False}
     stop_on_signals(lambda: stop.update(now=True))
-    status_file = episodes_file = events = None
-    if args.out is not None:
-        try:
-            args.out.mkdir(parents=True, exist_ok=True)
-            status_file, episodes_file = (RotatingJsonl(args.out / name, int(config.log_mb * 1e6))
-                                          for name in ("status.jsonl", "episodes.jsonl"))
-        except OSError as exc:
-            raise UsageError(f"--out {args.out} cannot be written: {exc.strerror}") from None
-        events = EventLog(args.out)       # TensorBoard: tensorboard --logdir runs
-    run_id = args.run_id
-    inbox = Inbox(verifier=login.verifier, rejected=monitor.rejected)
-    with open_session(args, "monitor", login=login) as session:
-        entities = [
-            session.declare_subscriber(keys.all_episodes(run_id), inbox.callback("episode")),
-            session.declare_subscriber(keys.qtable(run_id), inbox.callback("qtable", drop_when_full=True)),
-            session.declare_subscriber(keys.learner_status(run_id), inbox.callback("learner", drop_when_full=True)),
-            session.liveliness().declare_subscriber(keys.all_alive(run_id), inbox.callback("alive"),
-                                                    history=True),
-            session.liveliness().declare_token(keys.alive(run_id, "monitor", "0")),
-        ]
-        publisher = session.declare_publisher(keys.monitor_status(run_id))
-        print(f"monitor: run {run_id}, publishing {keys.monitor_status(run_id)}", flush=True)
-
-        def on_episode(item: Item) -> None:
-            summary = monitor.on_episode(item.payload)
-            if summary is not None and episodes_file:
-                episodes_file.write(summary.model_dump_json(by_alias=True))
-
-        def catch_up() -> None:
-            for payload in query_payloads(session, keys.qtable(run_id), 2.0, login.verifier, monitor.rejected):
-                monitor.on_qtable(payload)
-
-        handlers = {"episode": on_episode, "qtable": lambda item: monitor.on_qtable(item.payload),
-                    "learner": lambda item: monitor.on_learner(item.payload),
-                    "alive": lambda item: monitor.on_alive(item.key, item.kind)}
-        last = last_scalars = 0.0
-        unplotted = None       # the latest status not yet in TensorBoard
-        try:
-            while not stop["now"]:
-                inbox.dispatch(handlers, 0.05)
-                if time.time() - last >= 0.5:
-                    if monitor.table.behind:
-                        catch_up()      # a broadcast was lost (or a new learner): its full table
-                    status = monitor.status()
-                    put(publisher, status, login.signer)
-                    if status_file:
-                        status_file.write(status.model_dump_json(by_alias=True))
-                        unplotted = status
-                        if time.time() - last_scalars >= SCALARS_EVERY_S:
-                            events.scalars(status.episodes, monitor_scalars(status))
-                            last_scalars, unplotted = time.time(), None
-                    last = time.time()
-            if unplotted is not None:
-                events.scalars(unplotted.episodes, monitor_scalars(unplotted))   # the run's last figures
-        finally:
-            inbox.close()
-            for entity in entities:
-                entity.undeclare()
-            for handle in (status_file, episodes_file):
-                if handle:
-                    handle.close()
-    if args.out is not None:
-        from .plots import learning_curve
-        figure = learning_curve(args.out, args.window)
-        if figure is not None:
-            events.image("figures/learning_curve", figure, monitor.n_episodes)
-            print(f"monitor: wrote {figure}", flush=True)
-        events.close()
+    logs = Logs(args.out, config.log_mb)
+    try:
+        with open_session(args, "monitor", login=login) as session:
+            serve(session, monitor, login, logs, lambda: stop["now"])
+    finally:
+        logs.close()
+    logs.finish(args.window, monitor.n_episodes)
     print(f"monitor: stopped after {monitor.n_episodes} episodes", flush=True)
     return 0
+
+
+def serve(session, monitor: Monitor, login, logs: Logs, stopped) -> None:
+    """Listen to the run (episodes, tables, the learner's status, who is alive) and publish the
+    monitor's status every half second until ``stopped()``."""
+    run_id = monitor.run_id
+    inbox = Inbox(verifier=login.verifier, rejected=monitor.rejected)
+    entities = [
+        session.declare_subscriber(keys.all_episodes(run_id), inbox.callback("episode")),
+        session.declare_subscriber(keys.qtable(run_id), inbox.callback("qtable", drop_when_full=True)),
+        session.declare_subscriber(keys.learner_status(run_id), inbox.callback("learner", drop_when_full=True)),
+        session.liveliness().declare_subscriber(keys.all_alive(run_id), inbox.callback("alive"), history=True),
+        session.liveliness().declare_token(keys.alive(run_id, "monitor", "0")),
+    ]
+    publisher = session.declare_publisher(keys.monitor_status(run_id))
+    print(f"monitor: run {run_id}, publishing {keys.monitor_status(run_id)}", flush=True)
+
+    def on_episode(item: Item) -> None:
+        summary = monitor.on_episode(item.payload)
+        if summary is not None:
+            logs.episode(summary)
+
+    handlers = {"episode": on_episode, "qtable": lambda item: monitor.on_qtable(item.payload),
+                "learner": lambda item: monitor.on_learner(item.payload),
+                "alive": lambda item: monitor.on_alive(item.key, item.kind)}
+    last = 0.0
+    try:
+        while not stopped():
+            inbox.dispatch(handlers, 0.05)
+            if time.time() - last < 0.5:
+                continue
+            if monitor.table.behind:     # a broadcast was lost (or a new learner): its full table
+                for payload in query_payloads(session, keys.qtable(run_id), 2.0, login.verifier, monitor.rejected):
+                    monitor.on_qtable(payload)
+            status = monitor.status()
+            put(publisher, status, login.signer)
+            logs.status(status)
+            last = time.time()
+    finally:
+        inbox.close()
+        for entity in entities:
+            entity.undeclare()

@@ -1,15 +1,8 @@
-"""Simulation actor: the Katana physics (``physics.py``: model, kinematics, joint noise,
-rendering), the visual-servoing task (``services.task``), the ``AcchServo-v0`` environment that puts
-them together (``env.py``) and the Zenoh actor loop around it (``actor.py``).
+"""The simulation actor service (``acch-servo actor``): a thin loop around the ``AcchServo-v0``
+environment (``services.env``) that acts from its replica of the learner's tables and publishes
+transitions over Zenoh (``actor.py``; its batches, outbox, replica, shard and config beside it).
 
-    import gymnasium as gym
-    import services.sim_actor  # registers AcchServo-v0
-    env = gym.make("AcchServo-v0")
+Importing it registers ``AcchServo-v0`` too (``services.env`` does), as it always has.
 """
 
-import gymnasium as gym
-
-ENV_ID = "AcchServo-v0"
-
-if ENV_ID not in gym.registry:
-    gym.register(id=ENV_ID, entry_point="services.sim_actor.env:AcchServoEnv")
+import services.env  # noqa: F401  (registers AcchServo-v0)

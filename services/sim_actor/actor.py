@@ -33,8 +33,8 @@ from services.task.actions import InPlace, greedy_action, must_rise
 from .batches import BatchBuilder
 from .outbox import RESEND_AFTER_S, Outbox, OutboxError
 from .config import ActorConfig, add_arguments, config_from_args  # noqa: F401 (the CLI's entry points)
-from .camera import CameraRandomizer, describe
-from .physics import LightRandomizer
+from services.world.camera import CameraRandomizer, describe
+from services.world.light import LightRandomizer
 from .replica import Replica
 from .shard import Shard
 from services.task import Rewards
@@ -48,7 +48,7 @@ FETCH_INTERVAL_S = 0.5   # the most often an actor that is out of step asks for 
 class Actor:
     def __init__(self, config: ActorConfig, run_id: str, env=None, signer: Signer | None = None,
                  verifier: Verifier | None = None):
-        from .env import AcchServoEnv
+        from services.env.acch_servo import AcchServoEnv
 
         self.config = config
         self.run_id = run_id
@@ -183,13 +183,7 @@ class Actor:
         short (its transitions are still sent)."""
         env, replica, batches = self.env, self.replica, self.batches
         epsilon = self.config.epsilon(episode_id)
-        if self.lights is not None:
-            env.set_light(self.lights.sample(self.rng))
-        if self.cameras is not None:
-            camera, placement = self.cameras.sample(self.rng)
-            env.set_camera(camera)
-            env.set_placement(placement)
-        obs, info = env.reset(seed=int(self.rng.integers(2**31)), options={"object_roll_deg": object_roll})
+        obs, info = self._start_episode(object_roll)
         state, nearest = replica.state_id(obs)
         looked_up_at = replica.codebook.size   # the codebook size that lookup searched
         looked_up_in = replica.learner_incarnation   # ... and whose codebook it was
@@ -231,53 +225,50 @@ class Actor:
         self.flush()
         if not (terminated or truncated):
             return None
-        elapsed = time.perf_counter() - t0
+        return self._summary(episode_id, info, steps, total, epsilon, time.perf_counter() - t0)
+
+    def _start_episode(self, object_roll: float):
+        """The episode's light and camera (a random one each, when training under them), then
+        the env's reset at ``object_roll``: its first observation and info."""
+        env = self.env
+        if self.lights is not None:
+            env.set_light(self.lights.sample(self.rng))
+        if self.cameras is not None:
+            camera, placement = self.cameras.sample(self.rng)
+            env.set_camera(camera)
+            env.set_placement(placement)
+        return env.reset(seed=int(self.rng.integers(2**31)), options={"object_roll_deg": object_roll})
+
+    def _summary(self, episode_id: int, info: dict, steps: int, total: float, epsilon: float,
+                 elapsed: float) -> EpisodeSummary:
+        """The summary the monitor and train read: the episode's end, and this actor's counters."""
+        outbox = self.outbox
         return EpisodeSummary(
             run_id=self.run_id, actor_id=self.config.actor_id, episode_id=episode_id,
             object_roll_deg=info["object_roll_deg"], final_roll_deg=info["gripper_roll_deg"],
             roll_error_deg=info["roll_error_deg"], roll_error_360_deg=info["roll_error_360_deg"],
             outcome=info["outcome"], steps=steps, episode_return=total,
-            policy_version=replica.version, epsilon=epsilon, transitions_sent=self.transitions_sent,
+            policy_version=self.replica.version, epsilon=epsilon, transitions_sent=self.transitions_sent,
             env_steps_per_s=steps / elapsed if elapsed > 0 else 0.0, wall_time=time.time(),
             rejected=dict(self.replica.rejected), received_bytes=self.replica.received_bytes,
-            **({} if self.outbox is None else {"outbox_bytes": self.outbox.bytes, "resent": self.outbox.resent,
-                                               "outbox_waits": self.outbox.waits}),
+            **({} if outbox is None else {"outbox_bytes": outbox.bytes, "resent": outbox.resent,
+                                          "outbox_waits": outbox.waits}),
             dropped=dict(self.inbox.dropped) if self.inbox is not None else {},
             shard_index=self.shard.index, shard_count=self.shard.count)
 
     def run(self, session) -> None:
-        import zenoh
-
-        run, cfg, replica = self.run_id, self.config, self.replica
-        inbox = self.inbox = Inbox(verifier=self.verifier, rejected=replica.rejected)
+        """Wait for a learner, get in step with it, then run episodes over this actor's share of
+        the rolls until its budget is spent or it is asked to stop; then wait (at most
+        ``FINAL_WAIT_S``) until the learner has applied what it sent."""
+        cfg, replica = self.config, self.replica
+        self.inbox = Inbox(verifier=self.verifier, rejected=replica.rejected)
         if self.outbox is None:
             self.outbox = Outbox(int(cfg.outbox_mb * 1e6))
-        reliable = dict(congestion_control=zenoh.CongestionControl.BLOCK,
-                        reliability=zenoh.Reliability.RELIABLE)
-        pub_transitions = session.declare_publisher(keys.transitions(run, cfg.actor_id), **reliable)
-        pub_episodes = session.declare_publisher(keys.episodes(run, cfg.actor_id), **reliable)
-        replica.live_learners = set()   # from now on, updates from a live learner only
-        subs = [session.declare_subscriber(keys.codebook(run), inbox.callback("codebook", drop_when_full=True)),
-                session.declare_subscriber(keys.qtable(run), inbox.callback("qtable", drop_when_full=True)),
-                session.liveliness().declare_subscriber(keys.alive_role(run, "learner"),
-                                                        inbox.callback("learner_alive"), history=True),
-                session.declare_subscriber(keys.learner_status(run), inbox.callback("learner_status",
-                                                                                    drop_when_full=True))]
-        token = session.liveliness().declare_token(keys.alive(run, "actor", cfg.actor_id))
-        transitions_encoding = zenoh_encoding("transitions")
-        transitions_key, signer = keys.transitions(run, cfg.actor_id), self.signer
-        self.publish = lambda payload: pub_transitions.put(
-            payload, encoding=transitions_encoding,
-            attachment=signer.attachment(transitions_key, payload) if signer is not None else None)
-        handlers = {"codebook": lambda item: replica.on_codebook(item.payload),
-                    "qtable": lambda item: replica.on_qtable(item.payload),
-                    "learner_alive": lambda item: replica.on_learner_alive(item.key, item.kind),
-                    "learner_status": lambda item: self.on_learner_status(item.payload)}
-
-        last_fetch = [0.0]
+        entities, pub_episodes = self._declare(session)
+        handlers, last_fetch = self._handlers(), [0.0]
 
         def poll(timeout: float = 0.0) -> None:
-            inbox.dispatch(handlers, timeout)
+            self.inbox.dispatch(handlers, timeout)
             if not replica.in_step and time.monotonic() - last_fetch[0] >= FETCH_INTERVAL_S:
                 last_fetch[0] = time.monotonic()
                 self._fetch_snapshots(session)   # a gap, a late join or a new learner
@@ -292,33 +283,69 @@ class Actor:
             else:
                 print(f"actor {cfg.actor_id}: not in step with the learner after asking "
                       f"({replica.codebook.size} of {replica.codebook_total} states); going on", flush=True)
-            joined = (replica.learner_incarnation, replica.version)
-            episode_id = 0
-            while not self.stop_requested and not self.budget_spent(episode_id):
-                self._refresh_shard(session)
-                rolls = self.shard.rolls()
-                order = self.rng.permutation(len(rolls))
-                for i in order:
-                    if self.stop_requested or self.budget_spent(episode_id):
-                        break
-                    if i != order[0] and self._refresh_shard(session):
-                        break   # replicas came or went: start a pass over the new share
-                    if episode_id == 1:
-                        self._wait_for_learning(poll, joined)
-                    left = None if cfg.steps is None else cfg.steps - self.steps_done
-                    summary = self.episode(self.first_episode + episode_id, float(rolls[i]), poll, left)
-                    if summary is None:
-                        break
-                    put(pub_episodes, summary, self.signer)
-                    self.episodes_done += 1
-                    episode_id += 1
+            self._episodes(session, poll, lambda summary: put(pub_episodes, summary, self.signer))
             self.flush()
             self._wait_until_applied(poll)
         finally:
             self.flush()
-            inbox.close()
-            for entity in (*subs, token):
+            self.inbox.close()
+            for entity in entities:
                 entity.undeclare()
+
+    def _declare(self, session):
+        """Its publishers, the subscribers to the learner's broadcasts, its liveliness token, and
+        ``self.publish`` (signed when it has a key); returns (what to undeclare, the episodes'
+        publisher)."""
+        import zenoh
+
+        run, cfg, replica, inbox = self.run_id, self.config, self.replica, self.inbox
+        reliable = dict(congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+        pub_transitions = session.declare_publisher(keys.transitions(run, cfg.actor_id), **reliable)
+        pub_episodes = session.declare_publisher(keys.episodes(run, cfg.actor_id), **reliable)
+        replica.live_learners = set()   # from now on, updates from a live learner only
+        entities = [
+            session.declare_subscriber(keys.codebook(run), inbox.callback("codebook", drop_when_full=True)),
+            session.declare_subscriber(keys.qtable(run), inbox.callback("qtable", drop_when_full=True)),
+            session.liveliness().declare_subscriber(keys.alive_role(run, "learner"), inbox.callback("learner_alive"),
+                                                    history=True),
+            session.declare_subscriber(keys.learner_status(run), inbox.callback("learner_status", drop_when_full=True)),
+            session.liveliness().declare_token(keys.alive(run, "actor", cfg.actor_id))]
+        encoding, key, signer = zenoh_encoding("transitions"), keys.transitions(run, cfg.actor_id), self.signer
+        self.publish = lambda payload: pub_transitions.put(
+            payload, encoding=encoding, attachment=signer.attachment(key, payload) if signer is not None else None)
+        return entities, pub_episodes
+
+    def _handlers(self) -> dict:
+        replica = self.replica
+        return {"codebook": lambda item: replica.on_codebook(item.payload),
+                "qtable": lambda item: replica.on_qtable(item.payload),
+                "learner_alive": lambda item: replica.on_learner_alive(item.key, item.kind),
+                "learner_status": lambda item: self.on_learner_status(item.payload)}
+
+    def _episodes(self, session, poll, publish_summary) -> None:
+        """Passes over the shard's rolls in a seeded order, a new pass when the live actors change,
+        until the budget is spent or a stop is asked."""
+        cfg, replica = self.config, self.replica
+        joined = (replica.learner_incarnation, replica.version)
+        episode_id = 0
+        while not self.stop_requested and not self.budget_spent(episode_id):
+            self._refresh_shard(session)
+            rolls = self.shard.rolls()
+            order = self.rng.permutation(len(rolls))
+            for i in order:
+                if self.stop_requested or self.budget_spent(episode_id):
+                    break
+                if i != order[0] and self._refresh_shard(session):
+                    break   # replicas came or went: start a pass over the new share
+                if episode_id == 1:
+                    self._wait_for_learning(poll, joined)
+                left = None if cfg.steps is None else cfg.steps - self.steps_done
+                summary = self.episode(self.first_episode + episode_id, float(rolls[i]), poll, left)
+                if summary is None:
+                    break
+                publish_summary(summary)
+                self.episodes_done += 1
+                episode_id += 1
 
     def take_outbox(self, folder: Path) -> None:
         """Keep the outbox in ``folder`` (outbox.py), taking over what a predecessor with this id left

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import uuid
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from protocol import keys
 from services.config import add_field_flag, picked
@@ -13,13 +13,15 @@ from services.errors import from_validation
 from services.recipes import DEFAULT_ALGO, EPSILON_EPISODES_BY_ALGO, unless_off
 from services.session import add_session_arguments
 
-from .camera import IDEAL as IDEAL_CAMERA
-from .camera import CameraRandomizer, CameraSettings
-from .camera import add_arguments as camera_flags
-from .camera import from_args as camera_from_args
-from .builtin_objects import BUILT_IN
-from .objects import DEFAULT_OBJECT
-from .physics import LightRandomizer, checked_object
+from services.env.view import ViewSettings
+from services.world.builtin_objects import BUILT_IN
+from services.world.camera import IDEAL as IDEAL_CAMERA
+from services.world.camera import CameraRandomizer, CameraSettings
+from services.world.camera import add_arguments as camera_flags
+from services.world.camera import from_args as camera_from_args
+from services.world.catalog import DEFAULT_OBJECT
+from services.world.light import LightRandomizer
+from services.world.physics import checked_object
 from services.task import DEFAULT_JOINT_NOISE_DEG, DEFAULT_STEP_COST
 
 # Exploration by learning rule (services/recipes.py): the one-step rules need more of it than
@@ -29,7 +31,8 @@ FLAGS = ("object", "episodes", "steps", "light_randomize", "camera_randomize", "
          "joint_noise_deg", "step_cost")
 
 
-class ActorConfig(BaseModel):
+class ActorConfig(ViewSettings):
+    """An actor's settings; the view's (``smoothing_px``, ``tone_correction``) from ``ViewSettings``."""
     model_config = ConfigDict(extra="forbid")
     actor_index: int | None = Field(0, ge=0)   # None: auto (see shard.py)
     n_actors: int = Field(1, ge=1)
@@ -61,11 +64,6 @@ class ActorConfig(BaseModel):
                                          "real (sensor noise, blur, JPEG, tone, white balance, vignetting, "
                                          "mount and placement up to a real cell's levels, camera.py), or off "
                                          "(default: the ideal camera)")
-    smoothing_px: float = Field(0.0, ge=0, le=5, allow_inf_nan=False,
-                                description="Gaussian blur (sigma, px) of each image before its colours are "
-                                "labelled: sensor noise and JPEG flip far fewer labels (0: none)")
-    tone_correction: bool = Field(False, description="read the camera's tone curve (gamma) from each episode's "
-                                  "first image and undo it before labelling")
     camera: CameraSettings = Field(IDEAL_CAMERA, description="the camera's image effects and mount (camera.py)")
     placement_offset_mm: tuple[float, float] = Field((0.0, 0.0), description="the pack off its nominal place, mm")
     snapshot_timeout_s: float = Field(5.0, gt=0)
@@ -117,21 +115,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         add_field_flag(parser, ActorConfig, name, flag)
     camera_flags(parser)
     add_session_arguments(parser)
-
-
-VIEW_FLAGS = ("smoothing_px", "tone_correction")   # how an image becomes labels: the same in training and eval
-
-
-def add_view_arguments(parser: argparse.ArgumentParser, defaults: str | None = None) -> None:
-    """--smoothing-px and --tone-correction, for the commands that do not take every actor flag;
-    with ``defaults`` (what the command takes when they are not given, in words) their parsed
-    default is None."""
-    for name in VIEW_FLAGS:
-        if defaults is None:
-            add_field_flag(parser, ActorConfig, name)
-        else:
-            add_field_flag(parser, ActorConfig, name, default=None,
-                           help=f"{ActorConfig.model_fields[name].description} (default: {defaults})")
 
 
 def config_from_args(args: argparse.Namespace) -> ActorConfig:

@@ -89,25 +89,7 @@ class Outbox:
         actor (None: a new folder, for ``incarnation``). Raises OutboxError."""
         folder = Path(folder)
         box = cls(max_bytes)
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-            lock = open(folder / "lock", "a+")
-        except OSError as exc:
-            raise OutboxError(f"cannot keep an outbox in {folder}: {exc.strerror or exc}; give --outbox-dir "
-                              "a folder this user may write") from None
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            lock.seek(0)
-            holder = lock.read().strip() or "?"
-            lock.close()
-            raise OutboxError(f"another process (pid {holder}) keeps the outbox {folder}; give this actor "
-                              "another --actor-id, or stop that one first") from None
-        lock.seek(0)
-        lock.truncate()
-        lock.write(str(os.getpid()))
-        lock.flush()
-        box.folder, box._lock = folder, lock
+        box.folder, box._lock = folder, _locked(folder)
         for tmp in folder.glob("*.tmp"):
             tmp.unlink()         # a write the process was killed in: that batch was never published
         state_file = folder / "state.json"
@@ -264,3 +246,27 @@ def _load_kept(path: Path) -> Kept:
     except Exception as exc:  # noqa: BLE001 - whatever is wrong with the file, one sentence names it
         raise OutboxError(f"{path} is damaged ({type(exc).__name__}: {exc}); move it away to start without it "
                           "(its rows then count as lost)") from None
+
+
+def _locked(folder: Path):
+    """``folder``'s lock file, held by this process (its pid in it) until closed; OutboxError when
+    the folder cannot be written or another process holds it."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        lock = open(folder / "lock", "a+")
+    except OSError as exc:
+        raise OutboxError(f"cannot keep an outbox in {folder}: {exc.strerror or exc}; give --outbox-dir "
+                          "a folder this user may write") from None
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        lock.seek(0)
+        holder = lock.read().strip() or "?"
+        lock.close()
+        raise OutboxError(f"another process (pid {holder}) keeps the outbox {folder}; give this actor "
+                          "another --actor-id, or stop that one first") from None
+    lock.seek(0)
+    lock.truncate()
+    lock.write(str(os.getpid()))
+    lock.flush()
+    return lock

@@ -2,7 +2,7 @@
 the goal, the rewards, the error measures and the defaults; the action table and the
 controller's rules are in ``actions.py``. The simulation actor (which acts on the task) and the
 learner (which reasons about it) both import this package, and it imports no service: no MuJoCo
-here; ``services/sim_actor/env.py`` puts the task and the physics (``physics.py``) together as the
+here; ``services/env/acch_servo.py`` puts the task and the physics (``services/world/physics.py``) together as the
 Gymnasium environment.
 
 Defaults, with the reasons in docs/calibration.md and docs/system.md:

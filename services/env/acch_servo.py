@@ -1,5 +1,5 @@
 """``AcchServo-v0``: the visual-servoing task (``services.task``) on the Katana physics
-(``physics.py``) as a Gymnasium environment. What it returns is what is learned from: the
+(``services/world/physics.py``) as a Gymnasium environment. What it returns is what is learned from: the
 actors publish its rewards, step cost included, and the learner adds nothing.
 
 ## Observation Space
@@ -68,11 +68,13 @@ from services.acch import (DEFAULT_RADIUS, acch, acch_length, coherence, cross_c
 
 from services.acch.codebook import harmonic_for
 from services.task.actions import ACTIONS_DEG, N_ACTIONS, ROLL_STEP_DEG
-from .camera import IDEAL as IDEAL_CAMERA
-from .camera import CameraSettings
-from .camera import apply as camera_image
-from .palette_cache import install_constancy_table, scene_palette
-from .physics import DEFAULT_LIGHT, KatanaPhysics
+from services.world.camera import IDEAL as IDEAL_CAMERA
+from services.world.camera import CameraSettings
+from services.world.camera import apply as camera_image
+from services.world.light import DEFAULT_LIGHT
+from services.world.palette_cache import install_constancy_table, scene_palette
+from services.world.physics import KatanaPhysics
+from .view import view_digest
 from services.task import (DEFAULT_GOAL_TOLERANCE_DEG, DEFAULT_JOINT_NOISE_DEG, DEFAULT_MAX_STEPS,  # noqa: F401
                    GOAL_ELEVATION_DEG, GoalCheck, Rewards, roll_error_deg)
 
@@ -83,15 +85,6 @@ TONE_REREAD_FRAMES = 4   # an unsettled tone curve is read again every 4th frame
 TONE_READS = 4           # or turned since), from at most 4 images in all
 GOAL_IMAGES_KEPT = 32    # goal images kept rendered (to be read through each episode's camera)
 _STILL_RNG = np.random.default_rng(0)   # a still reference draws nothing (no noise, no motion blur)
-
-
-def view_digest(palette_digest: str, smoothing_px: float = 0.0, tone_correction: bool = False) -> str:
-    """The palette's digest with the view's settings (``AcchServoEnv.view_digest``)."""
-    if not smoothing_px and not tone_correction:
-        return palette_digest
-    import hashlib
-    text = f"{palette_digest}:smoothing {float(smoothing_px):g}:tone {int(bool(tone_correction))}"
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 class AcchServoEnv(gym.Env):

@@ -38,12 +38,12 @@ import numpy as np
 
 from services.errors import UsageError
 
+from .meshes import box_mesh
 from .texture import BOX_FACE_NAMES, box_atlas, box_faces_uv, png_bytes
 
 SYMMETRIES_DEG = (10, 15, 20, 30, 45, 60, 90, 180)   # the divisors of 180 that are whole roll steps
 SIZE_RANGE_M = (0.01, 0.5)
 MAX_TEXTURE_PX = 4096
-DEFAULT_OBJECT = "milk-pack"
 
 
 class ObjectError(UsageError):
@@ -111,108 +111,7 @@ class SceneObject:
                 f"{'' if self.source == 'built-in' else ', from ' + self.source})")
 
 
-# -- meshes ----------------------------------------------------------------------------------
-def box_mesh(half_size, faces_uv: dict, comment: str) -> str:
-    """A box as a textured mesh: 4 vertices per face, each face its atlas rectangle
-    (``faces_uv``: face -> u0, v0, u1, v1, v growing downward in the image)."""
-    hx, hy, hz = half_size
-    # face -> corners (counter-clockwise seen from outside), in the order image
-    # bottom-left, bottom-right, top-right, top-left of its atlas cell
-    corners = {
-        "front": [(hx, -hy, -hz), (hx, hy, -hz), (hx, hy, hz), (hx, -hy, hz)],
-        "back": [(-hx, hy, -hz), (-hx, -hy, -hz), (-hx, -hy, hz), (-hx, hy, hz)],
-        "left": [(hx, hy, -hz), (-hx, hy, -hz), (-hx, hy, hz), (hx, hy, hz)],
-        "right": [(-hx, -hy, -hz), (hx, -hy, -hz), (hx, -hy, hz), (-hx, -hy, hz)],
-        "top": [(-hx, -hy, hz), (hx, -hy, hz), (hx, hy, hz), (-hx, hy, hz)],
-        "bottom": [(-hx, hy, -hz), (hx, hy, -hz), (hx, -hy, -hz), (-hx, -hy, -hz)],
-    }
-    lines = [f"# {comment}"]
-    faces = []
-    for n, (face, quad) in enumerate(corners.items()):
-        u0, v0, u1, v1 = faces_uv[face]
-        # OBJ texture v runs upward from the image's bottom row
-        uv = [(u0, 1 - v1), (u1, 1 - v1), (u1, 1 - v0), (u0, 1 - v0)]
-        for (x, y, z), (u, v) in zip(quad, uv):
-            lines.append(f"v {x:.6f} {y:.6f} {z:.6f}")
-            lines.append(f"vt {u:.6f} {v:.6f}")
-        a = 4 * n + 1
-        faces += [f"f {a}/{a} {a + 1}/{a + 1} {a + 2}/{a + 2}",
-                  f"f {a}/{a} {a + 2}/{a + 2} {a + 3}/{a + 3}"]
-    return "\n".join(lines + faces) + "\n"
-
-
-# the prism atlas: lid, base and the side's strip (u0, v0, u1, v1, v growing downward)
-PRISM_ATLAS_PX = 512
-_G = 8 / PRISM_ATLAS_PX
-PRISM_REGIONS = {"top": (_G, _G, 0.5 - _G, 0.5 - _G), "bottom": (0.5 + _G, _G, 1 - _G, 0.5 - _G),
-                 "side": (_G, 0.5 + _G, 1 - _G, 1 - _G)}
-
-
-def prism_mesh(outline: np.ndarray, half_height: float, comment: str) -> str:
-    """A vertical prism over a convex ``outline`` (N x 2 around the origin, either way round): its lid and base mapped flat onto their atlas squares (the outline's
-    bounding box filling them), its side wrapped once round the side strip."""
-    outline = np.asarray(outline, float)
-    x, y = outline[:, 0], outline[:, 1]
-    if np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)) < 0:    # clockwise: turn it round
-        outline = outline[::-1]
-    lo, hi = outline.min(axis=0), outline.max(axis=0)
-    lines, faces = [f"# {comment}"], []
-
-    def vertex(x, y, z, u, v):      # its OBJ index (1-based; each vertex has its own vt)
-        lines.append(f"v {x:.6f} {y:.6f} {z:.6f}")
-        lines.append(f"vt {u:.6f} {1 - v:.6f}")
-        return (len(lines) - 1) // 2
-
-    for cap, z in (("top", half_height), ("bottom", -half_height)):
-        u0, v0, u1, v1 = PRISM_REGIONS[cap]
-
-        def uv(x, y, u0=u0, v0=v0, u1=u1, v1=v1, cap=cap):
-            fx = (x - lo[0]) / (hi[0] - lo[0])
-            fy = (y - lo[1]) / (hi[1] - lo[1])
-            # the lid seen from above (+x right, +y up); the base seen from below (mirrored)
-            return u0 + (fx if cap == "top" else 1 - fx) * (u1 - u0), v0 + (1 - fy) * (v1 - v0)
-
-        centre = vertex(0.0, 0.0, z, *uv(0.0, 0.0))
-        ring = [vertex(x, y, z, *uv(x, y)) for x, y in outline]
-        for i in range(len(ring)):
-            a, b = ring[i], ring[(i + 1) % len(ring)]
-            faces.append(f"f {centre}/{centre} {a}/{a} {b}/{b}" if cap == "top" else
-                         f"f {centre}/{centre} {b}/{b} {a}/{a}")
-    u0, v0, u1, v1 = PRISM_REGIONS["side"]
-    edges = np.linalg.norm(np.roll(outline, -1, axis=0) - outline, axis=1)
-    along = np.concatenate([[0.0], np.cumsum(edges)]) / edges.sum()
-    for i in range(len(outline)):
-        (xa, ya), (xb, yb) = outline[i], outline[(i + 1) % len(outline)]
-        ua, ub = u0 + along[i] * (u1 - u0), u0 + along[i + 1] * (u1 - u0)
-        quad = [vertex(xa, ya, -half_height, ua, v1), vertex(xb, yb, -half_height, ub, v1),
-                vertex(xb, yb, half_height, ub, v0), vertex(xa, ya, half_height, ua, v0)]
-        faces += [f"f {quad[0]}/{quad[0]} {quad[1]}/{quad[1]} {quad[2]}/{quad[2]}",
-                  f"f {quad[0]}/{quad[0]} {quad[2]}/{quad[2]} {quad[3]}/{quad[3]}"]
-    return "\n".join(lines + faces) + "\n"
-
-
 # -- a user's folder -------------------------------------------------------------------------
-def resolve(spec) -> SceneObject:
-    """``--object``: a built-in name, a folder holding ``object.json``, or that file itself (or
-    a ``SceneObject``, returned as it is); ObjectError otherwise."""
-    from .builtin_objects import BUILT_IN, builtin
-
-    if isinstance(spec, SceneObject):
-        return spec
-    if spec is None:
-        spec = DEFAULT_OBJECT
-    text = str(spec)
-    if text in BUILT_IN:
-        return builtin(text)
-    path = Path(text).expanduser()
-    if path.is_dir():
-        path = path / "object.json"
-    elif not path.exists() and ("/" not in text and not text.endswith(".json")):
-        raise ObjectError(f"--object {text!r} is neither a built-in object ({', '.join(BUILT_IN)}) nor a folder; "
-                          f"give one of those names or a folder holding object.json (README: bring your own object)")
-    return load(path)
-
-
 def _number_list(value, n: int, what: str, where: Path) -> list[float]:
     if not (isinstance(value, list) and len(value) == n and
             all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)):
@@ -340,47 +239,7 @@ def _mesh_from_obj(spec: dict, folder: Path, where: Path) -> tuple[str, bytes]:
 def normalise_obj(text: str, file: Path, size: np.ndarray, up: str = "z") -> str:
     """An OBJ's triangles with their texture coordinates, turned z up, centred on the bounding
     box and scaled to ``size`` (metres); ObjectError naming the line for what cannot be used."""
-    vs, vts, faces = [], [], []
-    for number, line in enumerate(text.splitlines(), 1):
-        parts = line.split()
-        if not parts or parts[0].startswith("#"):
-            continue
-        try:
-            if parts[0] == "v":
-                vs.append([float(v) for v in parts[1:4]])
-                if len(vs[-1]) != 3:
-                    raise ValueError
-            elif parts[0] == "vt":
-                vts.append([float(v) for v in parts[1:3]])
-                if len(vts[-1]) != 2:
-                    raise ValueError
-            elif parts[0] == "f":
-                corners = []
-                for corner in parts[1:]:
-                    fields = corner.split("/")
-                    if len(fields) < 2 or not fields[1]:
-                        raise ObjectError(f"{file}: line {number}: a face without texture coordinates "
-                                          f"({corner!r}, not v/vt); export the mesh with its UVs")
-                    v, t = int(fields[0]), int(fields[1])
-                    corners.append((v if v > 0 else len(vs) + v + 1, t if t > 0 else len(vts) + t + 1))
-                if len(corners) < 3:
-                    raise ValueError
-                for k in range(1, len(corners) - 1):     # a polygon as a fan of triangles
-                    faces.append((corners[0], corners[k], corners[k + 1]))
-        except ObjectError:
-            raise
-        except ValueError:
-            raise ObjectError(f"{file}: line {number} ({line.strip()[:40]!r}) is not a valid OBJ line; "
-                              f"export the mesh as Wavefront OBJ") from None
-    if not faces:
-        raise ObjectError(f"{file}: holds no faces; export the mesh with its faces (f v/vt ...)")
-    if not vts:
-        raise ObjectError(f"{file}: has no texture coordinates (vt); export the mesh with its UVs")
-    for face in faces:
-        for v, t in face:
-            if not (1 <= v <= len(vs) and 1 <= t <= len(vts)):
-                raise ObjectError(f"{file}: a face refers to vertex {v} or texture coordinate {t}, which the "
-                                  f"file does not have; export the mesh again")
+    vs, vts, faces = _parse_obj(text, file)
     points = np.array(vs, float)
     if not np.isfinite(points).all() or not np.isfinite(np.array(vts)).all():
         raise ObjectError(f"{file}: holds a coordinate that is not a finite number; export the mesh again")
@@ -400,6 +259,56 @@ def normalise_obj(text: str, file: Path, size: np.ndarray, up: str = "z") -> str
     out += [f"vt {u:.6f} {v:.6f}" for u, v in vts]
     out += ["f " + " ".join(f"{v}/{t}" for v, t in face) for face in faces]
     return "\n".join(out) + "\n"
+
+
+def _parse_obj(text: str, file: Path) -> tuple[list, list, list]:
+    """(vertices, texture coordinates, triangles of (vertex, texture coordinate) 1-based index
+    pairs) of an OBJ's text; ObjectError naming the line for anything it cannot use."""
+    vs, vts, faces = [], [], []
+    for number, line in enumerate(text.splitlines(), 1):
+        parts = line.split()
+        if not parts or parts[0].startswith("#"):
+            continue
+        try:
+            if parts[0] == "v":
+                vs.append([float(v) for v in parts[1:4]])
+                if len(vs[-1]) != 3:
+                    raise ValueError
+            elif parts[0] == "vt":
+                vts.append([float(v) for v in parts[1:3]])
+                if len(vts[-1]) != 2:
+                    raise ValueError
+            elif parts[0] == "f":
+                faces += _triangles(parts[1:], len(vs), len(vts), file, number)
+        except ValueError:
+            raise ObjectError(f"{file}: line {number} ({line.strip()[:40]!r}) is not a valid OBJ line; "
+                              f"export the mesh as Wavefront OBJ") from None
+    if not faces:
+        raise ObjectError(f"{file}: holds no faces; export the mesh with its faces (f v/vt ...)")
+    if not vts:
+        raise ObjectError(f"{file}: has no texture coordinates (vt); export the mesh with its UVs")
+    for face in faces:
+        for v, t in face:
+            if not (1 <= v <= len(vs) and 1 <= t <= len(vts)):
+                raise ObjectError(f"{file}: a face refers to vertex {v} or texture coordinate {t}, which the "
+                                  f"file does not have; export the mesh again")
+    return vs, vts, faces
+
+
+def _triangles(corners_text: list[str], n_vs: int, n_vts: int, file: Path, number: int) -> list:
+    """One ``f`` line's polygon as a fan of triangles (negative indices counted from the end);
+    ValueError for a malformed corner, ObjectError for one without texture coordinates."""
+    corners = []
+    for corner in corners_text:
+        fields = corner.split("/")
+        if len(fields) < 2 or not fields[1]:
+            raise ObjectError(f"{file}: line {number}: a face without texture coordinates "
+                              f"({corner!r}, not v/vt); export the mesh with its UVs")
+        v, t = int(fields[0]), int(fields[1])
+        corners.append((v if v > 0 else n_vs + v + 1, t if t > 0 else n_vts + t + 1))
+    if len(corners) < 3:
+        raise ValueError
+    return [(corners[0], corners[k], corners[k + 1]) for k in range(1, len(corners) - 1)]
 
 
 def _ratio(extent) -> str:

@@ -17,7 +17,8 @@ import numpy as np
 
 from services.acch import Palette, PaletteError
 
-from .physics import DEFAULT_LIGHT, KatanaPhysics, scene_digest
+from .light import DEFAULT_LIGHT
+from .physics import KatanaPhysics, scene_digest
 
 FIT_ELEVATIONS_DEG = tuple(range(0, 91, 15))
 FIT_GRIPPER_ROLLS_DEG = tuple(range(0, 180, 30))

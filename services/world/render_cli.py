@@ -33,7 +33,8 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from .camera import apply, describe, from_args
-    from .physics import KatanaPhysics, checked_object, parse_light
+    from .light import parse_light
+    from .physics import KatanaPhysics, checked_object
 
     for name in ("object_roll", "elevation", "roll"):
         if not math.isfinite(getattr(args, name)):
