@@ -11,21 +11,25 @@ import sys
 from services.errors import ServiceError, UsageError, one_sentence
 from services.lifecycle import die_with_parent
 
-# subcommand -> (module with add_arguments/run, one-line help)
-SUBCOMMANDS = {
-    "acch": ("services.acch.__main__", "print the ACCH summary of an image"),
-    "render": ("services.world.render_cli", "render the gripper camera's view of a pose to a PNG"),
+# subcommand -> (module with add_arguments/run, one-line help): the services, each its own process
+SERVICE_COMMANDS = {
     "router": ("services.router", "run a zenoh router (tcp/127.0.0.1:7447 unless -l)"),
     "learner": ("services.learner.service", "run the learner service"),
     "actor": ("services.sim_actor.actor", "run one simulation actor"),
     "monitor": ("services.monitor.service", "run the convergence monitor"),
+}
+# ... and the jobs and tools around them
+JOB_COMMANDS = {
     "train": ("services.train", "train: router, learner, N actors and the monitor on this machine"),
     "eval": ("services.evaluation.run_eval", "evaluate a checkpoint's greedy controller over object rolls"),
+    "render": ("services.world.render_cli", "render the gripper camera's view of a pose to a PNG"),
+    "acch": ("services.acch.__main__", "print the ACCH summary of an image"),
     "watch": ("services.monitor.watch", "show the live status of a running system"),
     "sub": ("services.topics.sub", "print every sample on a key expression, one JSON line each"),
     "get": ("services.topics.get", "query a key expression (the Q-table, the codebook), one JSON line a reply"),
     "secrets": ("services.secrets", "make a run's keys, logins and access rules (train makes its own)"),
 }
+SUBCOMMANDS = {**SERVICE_COMMANDS, **JOB_COMMANDS}
 
 
 def build_parser() -> argparse.ArgumentParser:

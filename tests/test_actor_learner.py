@@ -2,6 +2,7 @@
 
 import json
 import signal
+import shlex
 import subprocess
 import sys
 import time
@@ -435,36 +436,41 @@ def test_each_service_runs_as_a_module(module):
     assert proc.returncode == 0 and "--run-id" in proc.stdout and "--connect" in proc.stdout
 
 
-@pytest.mark.parametrize("argv,message", [
-    (["actor", "--actor-index", "3", "--actors", "2"], "below the actor count"),
-    (["actor", "--actor-index", "first"], "integer or 'auto'"),
-    (["actor", "-e", "tcp/127.0.0.1:99999"], "port in 0..65535"),
-    (["learner", "--out", "x", "--alpha", "2"], "alpha"),
-    (["train", "--episodes", "0"], "--episodes"),
-    (["train", "--minutes", "-5"], "--minutes must be > 0"),
-    (["train", "--eval-rolls", "0:360"], "--eval-rolls '0:360' must be START:STOP:STEP"),
-    (["learner", "--out", "x", "--state-budget", "-1"], "--state-budget: Input should be greater than or equal to 1"),
-    (["learner", "--out", "x", "--checkpoint-every", "0"], "--checkpoint-every"),
-    (["actor", "--episodes", "-1"], "--episodes"),
-    (["actor", "--noise-deg", "-1"], "--noise-deg"),
-    (["actor", "-e", "nonsense"], "is not a zenoh locator"),
-    (["actor", "--run-id", "a/b"], "run id 'a/b'"),
-    (["actor", "-c", "missing.json5"], "does not exist"),
-    (["monitor", "--window", "0"], "--window: Input should be greater than or equal to 1"),
-    (["learner", "--out", "x", "--inherit-q", "maybe"], "must be on or off"),
-    (["learner", "--out", "x", "--state-metric", "l2"], "--state-metric: invalid choice"),
-    (["train", "--step-cost", "2"], "--step-cost must lie in 0..1"),
-    (["learner", "--out", "x", "--q-order", "sideways"], "--q-order: invalid choice"),
-    (["learner", "--out", "x", "--gamma", "1.5"], "--gamma"),
-    (["learner", "--out", "x", "--mc-alpha", "-0.1"], "--mc-alpha"),
-    (["train", "--steps", "0"], "--steps must be >= 1"),
-    (["train", "--light-randomize", "0.35:1.6"], "--light-randomize: the light range must be LOW:HIGH:RATIO"),
-    (["train", "--light-randomize", "0.01:1:1.5"], "--light-randomize: the light range needs"),
-    (["actor", "--light-randomize", "2:1:1", "--run-id", "x"], "--light-randomize"),
-    (["train", "--steps", "100", "--episodes", "5"], "not allowed with argument"),
-    (["train", "--light-randomize", "sometimes"], "--light-randomize: the light range must be LOW:HIGH:RATIO"),
-    (["actor", "--camera-randomize", "always", "--run-id", "x"], "--camera-randomize"),
-])
+# the command line  =>  what its one sentence says
+BAD_FLAGS = """
+actor --actor-index 3 --actors 2  =>  below the actor count
+actor --actor-index first  =>  integer or 'auto'
+actor -e tcp/127.0.0.1:99999  =>  port in 0..65535
+actor --episodes -1  =>  --episodes
+actor --noise-deg -1  =>  --noise-deg
+actor -e nonsense  =>  is not a zenoh locator
+actor --run-id a/b  =>  run id 'a/b'
+actor -c missing.json5  =>  does not exist
+actor --light-randomize 2:1:1 --run-id x  =>  --light-randomize
+actor --camera-randomize always --run-id x  =>  --camera-randomize
+learner --out x --alpha 2  =>  alpha
+learner --out x --state-budget -1  =>  --state-budget: Input should be greater than or equal to 1
+learner --out x --checkpoint-every 0  =>  --checkpoint-every
+learner --out x --inherit-q maybe  =>  must be on or off
+learner --out x --state-metric l2  =>  --state-metric: invalid choice
+learner --out x --q-order sideways  =>  --q-order: invalid choice
+learner --out x --gamma 1.5  =>  --gamma
+learner --out x --mc-alpha -0.1  =>  --mc-alpha
+train --episodes 0  =>  --episodes
+train --minutes -5  =>  --minutes must be > 0
+train --eval-rolls 0:360  =>  --eval-rolls '0:360' must be START:STOP:STEP
+train --step-cost 2  =>  --step-cost must lie in 0..1
+train --steps 0  =>  --steps must be >= 1
+train --light-randomize 0.35:1.6  =>  --light-randomize: the light range must be LOW:HIGH:RATIO
+train --light-randomize 0.01:1:1.5  =>  --light-randomize: the light range needs
+train --steps 100 --episodes 5  =>  not allowed with argument
+train --light-randomize sometimes  =>  --light-randomize: the light range must be LOW:HIGH:RATIO
+monitor --window 0  =>  --window: Input should be greater than or equal to 1
+"""
+
+
+@pytest.mark.parametrize("argv,message", [(shlex.split(argv), message) for argv, message in
+                                          (line.split("  =>  ") for line in BAD_FLAGS.strip().splitlines())])
 def test_bad_flags_are_one_sentence(argv, message, tmp_path):
     """Every flag is checked at start-up: one sentence, exit status 2, no traceback."""
     proc = subprocess.run([sys.executable, "-m", "services.cli", *argv], cwd=tmp_path, capture_output=True,
