@@ -1,9 +1,12 @@
 """Throughput of the actor-learner system on this machine (real processes, loopback).
 
-    python bench/throughput.py [--seconds 20]
+    python bench/throughput.py [--seconds 20] [--view default|ideal]
 
 Prints one line: env steps/s of the in-process loop (the actor's own code with the learner
-called directly, one process) and of 1 and 2 actor processes through a router and a learner;
+called directly, one process) and of 1 and 2 actor processes through a router and a learner,
+all with the default recipe's view (a random light and a random real camera each episode,
+images smoothed and tone-corrected; ``--view ideal``: the scene's light, the ideal camera);
+the evaluation's rolls per second with 1 and 2 workers (a checkpoint of the in-process run);
 the learner's ingest capacity (transitions applied per second spent applying them, from the
 learner's own counters, for a synthetic publisher of pre-encoded batches); Q broadcast latency
 p50/p99 (creation stamp to arrival at a subscriber, during the 1-actor run); policy lag p50/p99
@@ -34,15 +37,36 @@ from services.in_process import connect  # noqa: E402
 RANDOM = ["--epsilon-start", "1", "--epsilon-end", "1"]
 
 
-def in_process_steps_per_s(seconds: float) -> float:
+def view_settings(view: str) -> dict:
+    """The actor's settings of ``view``: the default recipe's light, camera and view, or none."""
+    from services.recipes import DEFAULT_ALGO, RECIPES
+
+    if view == "ideal":
+        return {}
+    recipe = RECIPES[DEFAULT_ALGO]
+    return {"light_randomize": recipe.light_randomize, "camera_randomize": recipe.camera_randomize, **recipe.view()}
+
+
+def view_flags(view: str) -> list[str]:
+    settings = view_settings(view)
+    if not settings:
+        return []
+    return ["--light-randomize", settings["light_randomize"], "--camera-randomize", settings["camera_randomize"],
+            "--smoothing-px", f"{settings['smoothing_px']:g}", "--tone-correction",
+            "on" if settings["tone_correction"] else "off"]
+
+
+def in_process_steps_per_s(seconds: float, view: str, checkpoint_path: Path) -> float:
     """The whole system in one process, no zenoh: the actor's episode loop, the learner
-    applying each batch as it is flushed, and the actor's replica refreshed from it."""
+    applying each batch as it is flushed, and the actor's replica refreshed from it; its
+    table saved to ``checkpoint_path`` for the evaluation's part."""
+    from services.learner import checkpoint
     from services.learner.core import LearnerSettings, TabularLearner
     from services.sim_actor.actor import Actor
     from services.sim_actor.config import ActorConfig
 
     learner = TabularLearner(LearnerSettings())
-    actor = Actor(ActorConfig(epsilon_start=1.0, epsilon_end=1.0), "bench")
+    actor = Actor(ActorConfig(epsilon_start=1.0, epsilon_end=1.0, **view_settings(view)), "bench")
     connect(learner, actor)
     steps, episode = 0, 0
     actor.episode(0, 0.0, lambda: None)   # warm-up
@@ -50,10 +74,32 @@ def in_process_steps_per_s(seconds: float) -> float:
     while time.perf_counter() - t0 < seconds:
         episode += 1
         steps += actor.episode(episode, float(episode % 360), lambda: None).steps
-    return steps / (time.perf_counter() - t0)
+    rate = steps / (time.perf_counter() - t0)
+    arrays, meta = learner.state_dict()
+    checkpoint.save(checkpoint_path, arrays, {**meta, "version": 1, "saved_at": time.time()})
+    actor.env.close()
+    return rate
 
 
-def zenoh_steps_per_s(n_actors: int, seconds: float, tmp: Path, lags: list, latencies: list) -> float:
+def eval_rolls_per_s(checkpoint_path: Path, workers: int, rolls: int = 36) -> float:
+    """Rolls per second of ``acch-servo eval``'s own pool (spawned workers, each its env) over
+    ``rolls`` object rolls, after the workers are up (their first roll is not counted)."""
+    from services.evaluation.run_eval import checkpoint_view, evaluate, parse_rolls
+    from services.evaluation.policy import GreedyPolicy
+    from services.env.acch_servo import AcchServoEnv
+
+    policy = GreedyPolicy.load(checkpoint_path)
+    env = AcchServoEnv()
+    view = checkpoint_view(policy, env.palette.digest, checkpoint_path)
+    env.close()
+    stamps = []
+    evaluate(checkpoint_path, parse_rolls(f"0:{rolls + workers}:1"), workers, 0.5, 0,
+             progress=lambda done, total: stamps.append(time.perf_counter()), view=view)
+    return (len(stamps) - workers) / (stamps[-1] - stamps[workers - 1])
+
+
+def zenoh_steps_per_s(n_actors: int, seconds: float, tmp: Path, lags: list, latencies: list,
+                      view: str = "default") -> float:
     endpoint = f"tcp/127.0.0.1:{processes.free_port()}"
     run = f"bench-{n_actors}"
     flags = ["-e", endpoint, "--run-id", run]
@@ -78,7 +124,8 @@ def zenoh_steps_per_s(n_actors: int, seconds: float, tmp: Path, lags: list, late
         subs = [session.declare_subscriber(keys.qtable(run), on_q),
                 session.declare_subscriber(keys.all_episodes(run), on_episode),
                 session.declare_subscriber(keys.learner_status(run), on_status)]
-        actors = [processes.start(["actor", "--actor-index", k, "--actors", n_actors, *RANDOM, *flags],
+        actors = [processes.start(["actor", "--actor-index", k, "--actors", n_actors, *RANDOM, *flags,
+                                   *view_flags(view)],
                                   tmp / f"{run}-actor{k}.log") for k in range(n_actors)]
         try:
             processes.wait_for(lambda: len({s.actor_id for _, s in summaries}) == n_actors, 60,
@@ -150,18 +197,23 @@ def learner_ingest(tmp: Path, n_batches: int = 1500, batch: int = 64) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=20.0, help="measuring window per actor count")
+    parser.add_argument("--view", choices=("default", "ideal"), default="default",
+                        help="the default recipe's light, camera and view (default), or the ideal camera's")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        local = in_process_steps_per_s(args.seconds)
+        local = in_process_steps_per_s(args.seconds, args.view, tmp / "checkpoint.msgpack")
+        eval_one, eval_two = (eval_rolls_per_s(tmp / "checkpoint.msgpack", workers) for workers in (1, 2))
         lags: list[float] = []
         latencies: list[float] = []
-        one = zenoh_steps_per_s(1, args.seconds, tmp, [], latencies)
-        two = zenoh_steps_per_s(2, args.seconds, tmp, lags, [])
+        one = zenoh_steps_per_s(1, args.seconds, tmp, [], latencies, args.view)
+        two = zenoh_steps_per_s(2, args.seconds, tmp, lags, [], args.view)
         ingest = learner_ingest(tmp)
     lat = np.array(latencies) * 1e3
-    print(f"throughput: in-process {local:.0f} steps/s; zenoh 1 actor {one:.0f} steps/s "
-          f"({one / local:.0%} of in-process), 2 actors {two:.0f} steps/s ({two / one:.2f}x one); "
+    print(f"throughput ({args.view} view, 2 cores): in-process {local:.0f} steps/s; zenoh 1 actor {one:.0f} steps/s "
+          f"({one / local:.0%} of in-process), 2 actors {two:.0f} steps/s ({two / one:.2f}x one, "
+          f"{two / local:.2f}x in-process); eval {eval_one:.1f} rolls/s with 1 worker, {eval_two:.1f} with 2 "
+          f"({eval_two / eval_one:.2f}x); "
           f"learner ingest {ingest:,.0f} transitions/s; Q broadcast latency p50 {np.percentile(lat, 50):.2f} ms "
           f"p99 {np.percentile(lat, 99):.2f} ms; policy lag p50 {lags[0] if lags else float('nan'):.0f} "
           f"p99 {lags[1] if lags else float('nan'):.0f} versions")

@@ -69,6 +69,7 @@ from services.acch import (DEFAULT_RADIUS, acch, acch_length, coherence, cross_c
 from services.acch.codebook import harmonic_for
 from services.task.actions import ACTIONS_DEG, N_ACTIONS, ROLL_STEP_DEG
 from services.world.camera import IDEAL as IDEAL_CAMERA
+from services.world.camera import NEUTRAL as CAMERA_NEUTRAL
 from services.world.camera import CameraSettings
 from services.world.camera import apply as camera_image
 from services.world.light import DEFAULT_LIGHT
@@ -83,7 +84,8 @@ _TONE_TRUSTED: dict[tuple, bool] = {}             # (object, palette, smoothing)
 _HARMONICS: dict[tuple[str, str], int] = {}       # (object digest, view digest) -> the codebook's harmonic
 TONE_REREAD_FRAMES = 4   # an unsettled tone curve is read again every 4th frame (the arm has risen
 TONE_READS = 4           # or turned since), from at most 4 images in all
-GOAL_IMAGES_KEPT = 32    # goal images kept rendered (to be read through each episode's camera)
+GOAL_IMAGES_KEPT = 360   # goal images kept rendered (to be read through each episode's camera): an
+                         # actor's whole shard of whole-degree rolls (120 kB each)
 _STILL_RNG = np.random.default_rng(0)   # a still reference draws nothing (no noise, no motion blur)
 
 
@@ -124,6 +126,7 @@ class AcchServoEnv(gym.Env):
         self.constancy = PaletteConstancy(self.palette, self.mask, color_constancy, self.physics.light_headroom())
         install_constancy_table(self.constancy, self.palette_path)
         self._goal_features: dict[tuple, np.ndarray] = {}
+        self._episode_goal_features: dict[tuple, np.ndarray] = {}   # as an ideal camera records them
         self._goal_images: dict[tuple, np.ndarray] = {}   # the latest GOAL_IMAGES_KEPT rendered
         self.set_light(light)
         self.set_camera(camera)
@@ -155,6 +158,7 @@ class AcchServoEnv(gym.Env):
         self.physics.set_light(light)
         self.light = self.physics.light
         self._goal_features.clear()
+        self._episode_goal_features.clear()
         self._goal_images.clear()
 
     def set_camera(self, camera: CameraSettings | dict | None = None) -> None:
@@ -235,6 +239,8 @@ class AcchServoEnv(gym.Env):
             raise ValueError(f"smoothing_px must be a Gaussian sigma in 0..5 px, got {smoothing_px!r}")
         self.smoothing_px = float(smoothing_px)
         self.tone_correction = bool(tone_correction)
+        for kept in ("_goal_features", "_episode_goal_features"):    # labelled under the view of before
+            getattr(self, kept, {}).clear()
         self.new_view()
 
     def new_view(self) -> None:
@@ -249,27 +255,30 @@ class AcchServoEnv(gym.Env):
         """Everything between a camera image and the state: the tone correction, the colour
         constancy (both read from the episode's first image, refined after), the smoothing,
         the palette labels and the ACCH. What a real cell runs on each frame of its camera."""
+        smoothed = None
         if self.tone_correction:
             if not self._tone_settled and self._frames % TONE_REREAD_FRAMES == 0:
-                self._read_tone(image)
+                smoothed = self._smoothed(image)     # read as the labels will see it
+                self._read_tone(smoothed)
             if self._tone_lut is not None:
-                image = self._tone_lut[image]
+                image, smoothed = cv2.LUT(image, self._tone_lut), None
         self._frames += 1
         self._image = image
         # the light stays through an episode: its first image gets the full search, later ones
         # refine the correction from there. Read from the image as the labels see it (smoothed):
         # a sensor's noise on a mostly white object otherwise fits a light 3x too dark
         # (docs/objects.md)
-        smoothed = self._smoothed(image)
+        if smoothed is None:
+            smoothed = self._smoothed(image)
         self._gains = self.constancy.estimate(smoothed, self._gains)
         return self._state(self._labelled(smoothed, self._gains))
 
-    def _read_tone(self, image: np.ndarray) -> None:
-        """The tone curve from the episode's first image (read from the smoothed image, as the
-        labels will see it); when a curve bending the other way fits that image nearly as well,
-        from it and the images every ``TONE_REREAD_FRAMES`` frames after, at most
-        ``TONE_READS`` in all. The curve stays through the episode once settled."""
-        evidence = self.constancy.tone_evidence(self._smoothed(image)) if self.tone_trusted() else None
+    def _read_tone(self, smoothed: np.ndarray) -> None:
+        """The tone curve from the episode's first image (``smoothed``, as the labels will see
+        it); when a curve bending the other way fits that image nearly as well, from it and the
+        images every ``TONE_REREAD_FRAMES`` frames after, at most ``TONE_READS`` in all. The
+        curve stays through the episode once settled."""
+        evidence = self.constancy.tone_evidence(smoothed) if self.tone_trusted() else None
         if evidence is not None:
             for t, e in evidence.items():
                 self._tone_evidence[t] = self._tone_evidence.get(t, 0.0) + e
@@ -329,26 +338,43 @@ class AcchServoEnv(gym.Env):
         still frames), then the episode's tone correction. The ideal camera's is the render."""
         still = self.camera.model_copy(update={"read_noise": 0.0, "shot_noise_e": 0.0, "motion_blur_px": 0.0})
         image = camera_image(goal_rgb, still, _STILL_RNG)
-        return image if self._tone_lut is None else self._tone_lut[image]
+        return image if self._tone_lut is None else cv2.LUT(image, self._tone_lut)
 
     def _goal_of(self, object_roll_deg: float, gripper_roll_deg: float, episode: bool = False) -> np.ndarray:
         """The goal image's features: ``episode``, the reference this episode's camera records,
         labelled with the episode's colour correction (``reference_of``; a reference read with a
         correction of its own strays where the top's colours are not the side's: a white top);
-        else the render, labelled with a correction read from it alone."""
+        else the render, labelled with a correction read from it alone. Kept for the next time
+        where the reference is the render itself (an ideal camera, no tone curve to undo)."""
         key = (round(object_roll_deg % 360.0, 6), round(gripper_roll_deg % 360.0, 6))
-        if not episode and key in self._goal_features:
-            return self._goal_features[key]
+        if episode:
+            kept = self.camera_is_ideal() and self._tone_lut is None
+            feature_key = (key, None if self._gains is None else self._gains.tobytes())
+            if kept and feature_key in self._episode_goal_features:
+                return self._episode_goal_features[feature_key]
+            features = self.goal_features(self.reference_of(self._goal_image_of(key)), self._gains)
+            if kept:
+                if len(self._episode_goal_features) >= 720:
+                    self._episode_goal_features.clear()
+                self._episode_goal_features[feature_key] = features
+            return features
+        if key not in self._goal_features:
+            if len(self._goal_features) >= 720:
+                self._goal_features.clear()
+            self._goal_features[key] = self.goal_features(self._goal_image_of(key))
+        return self._goal_features[key]
+
+    def _goal_image_of(self, key: tuple[float, float]) -> np.ndarray:
+        """The goal image at (object roll, gripper roll), the latest ``GOAL_IMAGES_KEPT`` kept."""
         if key not in self._goal_images:
             if len(self._goal_images) >= GOAL_IMAGES_KEPT:
                 self._goal_images.pop(next(iter(self._goal_images)))
             self._goal_images[key] = self.goal_image(*key)
-        if episode:
-            return self.goal_features(self.reference_of(self._goal_images[key]), self._gains)
-        if len(self._goal_features) >= 720:
-            self._goal_features.clear()
-        self._goal_features[key] = self.goal_features(self._goal_images[key])
-        return self._goal_features[key]
+        return self._goal_images[key]
+
+    def camera_is_ideal(self) -> bool:
+        """No image effect (a mount off the axis moves the camera, but is no effect on the image)."""
+        return all(getattr(self.camera, k) == v for k, v in CAMERA_NEUTRAL.items() if not k.startswith("mount"))
 
     def derived_tolerance(self) -> float:
         """The goal check's tolerance for this object: 2.5 deg (half a roll step), unless the

@@ -24,9 +24,11 @@ camera from ranges, for training under random cameras (``--camera-randomize``).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import cv2
+import numba
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -89,39 +91,97 @@ def _motion_kernel(length_px: float, angle_rad: float) -> np.ndarray:
     return kernel / kernel.sum()
 
 
+@functools.lru_cache(maxsize=16)
+def _vignette(height: int, width: int, strength: float) -> np.ndarray:
+    """The lens fall-off ``1 - v r^2`` (r: 1 at the image's corner), float32 (h, w)."""
+    yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
+    r2 = ((xx - (width - 1) / 2) ** 2 + (yy - (height - 1) / 2) ** 2) / (((width - 1) / 2) ** 2 + ((height - 1) / 2) ** 2)
+    return np.ascontiguousarray(1.0 - strength * r2)
+
+
+_NO_ARRAY = np.zeros((1, 1), np.float32)
+
+
+@numba.njit(cache=True, nogil=True)
+def _sensor(src, scale, vignette, exposure, full_well, shot, read_sigma, read, gains, out):  # pragma: no cover
+    """Exposure, shot and read noise and white balance of every pixel, in the order ``apply``
+    lists, each clipped to 0..1 as a sensor's well and its converter clip: ``src`` (h, 3w,
+    uint8 or float32) times ``scale`` (1/255 for 8-bit) and, when it is (h, 3w), ``vignette``;
+    ``shot`` and ``read`` (h, 3w standard normals each; 1 x 1: none) scaled to the pixel's shot
+    noise and to ``read_sigma``; ``gains``: each column's white-balance gain. Row by row, each
+    step over the row's values in turn, so the compiler vectorises every one; in float32, step
+    for step as numpy computed it, so the images are the ones it gave."""
+    h, n = src.shape[0], src.shape[1]
+    vignetted, shot_noisy, read_noisy = vignette.shape[0] == h, shot.shape[0] == h, read.shape[0] == h
+    zero, one = np.float32(0.0), np.float32(1.0)
+    for y in range(h):
+        row, o = src[y], out[y]
+        for j in range(n):
+            o[j] = np.float32(row[j]) * scale
+        if vignetted:
+            v = vignette[y]
+            for j in range(n):
+                o[j] = o[j] * v[j]
+        for j in range(n):
+            o[j] = min(max(o[j] * exposure, zero), one)
+        if shot_noisy:
+            z = shot[y]
+            for j in range(n):
+                o[j] = o[j] + z[j] * np.sqrt(o[j] / full_well)
+        if read_noisy:
+            z = read[y]
+            for j in range(n):
+                o[j] = o[j] + z[j] * read_sigma
+        for j in range(n):
+            o[j] = min(max(o[j] * gains[j], zero), one)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _to_8bit(values, out):  # pragma: no cover - jitted
+    """``rint(255 v)`` clipped to 0..255, as uint8."""
+    flat, o = values.ravel(), out.ravel()
+    for i in range(flat.shape[0]):
+        o[i] = np.uint8(min(max(np.rint(flat[i] * np.float32(255.0)), np.float32(0.0)), np.float32(255.0)))
+    return out
+
+
 def apply(rgb: np.ndarray, settings: CameraSettings, rng: np.random.Generator) -> np.ndarray:
     """The image ``settings`` would deliver for the rendered ``rgb`` (uint8 RGB), with its noise
-    drawn from ``rng``; the render itself when the camera is ideal."""
+    drawn from ``rng``; the render itself when the camera is ideal. The lens (vignetting,
+    defocus, motion blur) on a float image when it blurs, then the sensor's exposure, noise and
+    white balance in one compiled pass (``_sensor``), the tone curve, and JPEG."""
     s = settings
     if all(getattr(s, k) == NEUTRAL[k] for k in NEUTRAL if not k.startswith("mount")):
         return rgb
-    img = rgb.astype(np.float32) / 255.0
-    h, w = img.shape[:2]
-    if s.vignetting:
-        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-        r2 = ((xx - (w - 1) / 2) ** 2 + (yy - (h - 1) / 2) ** 2) / (((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2)
-        img *= (1.0 - s.vignetting * r2)[..., None]
-    if s.defocus_px:
-        img = cv2.GaussianBlur(img, (0, 0), s.defocus_px, borderType=cv2.BORDER_REFLECT)
-    if s.motion_blur_px >= 1.0:
-        img = cv2.filter2D(img, -1, _motion_kernel(s.motion_blur_px, rng.uniform(0, math.pi)),
-                           borderType=cv2.BORDER_REFLECT)
-    if s.exposure != 1.0:
-        img = img * s.exposure
-    img = np.clip(img, 0.0, 1.0)
-    if s.shot_noise_e:   # Poisson, as its Gaussian limit (variance = mean electrons; exact enough past ~20 e-)
-        img = img + rng.standard_normal(img.shape, np.float32) * np.sqrt(img / s.shot_noise_e)
-    if s.read_noise:
-        img = img + rng.standard_normal(img.shape, np.float32) * np.float32(s.read_noise / 255.0)
-    if s.white_balance != (1.0, 1.0):
-        img = img * np.array([s.white_balance[0], 1.0, s.white_balance[1]], np.float32)
-    img = np.clip(img, 0.0, 1.0)
+    h, w = rgb.shape[:2]
+    vignette = _vignette(h, w, float(s.vignetting)) if s.vignetting else _NO_ARRAY
+    src, scale = rgb, np.float32(1.0 / 255.0)
+    if s.defocus_px or s.motion_blur_px >= 1.0:      # the lens blurs the light before it meets the sensor
+        src, scale = rgb.astype(np.float32) / 255.0, np.float32(1.0)
+        if s.vignetting:
+            src *= vignette[..., None]
+            vignette = _NO_ARRAY
+        if s.defocus_px:
+            src = cv2.GaussianBlur(src, (0, 0), s.defocus_px, borderType=cv2.BORDER_REFLECT)
+        if s.motion_blur_px >= 1.0:
+            src = cv2.filter2D(src, -1, _motion_kernel(s.motion_blur_px, rng.uniform(0, math.pi)),
+                               borderType=cv2.BORDER_REFLECT)
+    # Poisson shot noise as its Gaussian limit (exact enough past ~20 e-), then read noise
+    shot = rng.standard_normal((h, 3 * w), np.float32) if s.shot_noise_e else _NO_ARRAY
+    read = rng.standard_normal((h, 3 * w), np.float32) if s.read_noise else _NO_ARRAY
+    if vignette is not _NO_ARRAY:
+        vignette = np.repeat(vignette, 3, axis=1)
+    gains = np.tile(np.array([s.white_balance[0], 1.0, s.white_balance[1]], np.float32), w)
+    values = _sensor(np.ascontiguousarray(src).reshape(h, 3 * w), scale, vignette, np.float32(s.exposure),
+                     np.float32(s.shot_noise_e or 1.0), shot, np.float32(s.read_noise / 255.0), read, gains,
+                     np.empty((h, 3 * w), np.float32))
     if s.gamma != 1.0:
-        img = img ** (1.0 / s.gamma)
-    out = np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8)
+        np.power(values, np.float32(1.0 / s.gamma), out=values)
+    out = _to_8bit(values, np.empty((h, w, 3), np.uint8))
     if s.jpeg_quality:
-        ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(s.jpeg_quality)])
-        out = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(out, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(s.jpeg_quality)])
+        out = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
     return out
 
 

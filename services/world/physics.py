@@ -295,16 +295,20 @@ class KatanaPhysics:
         body_pos, body_rot = self.data.xpos[self._gripper_id], self.data.xmat[self._gripper_id].reshape(3, 3)
         pos = body_pos + body_rot @ self._cam_nominal[0]
         xmat = body_rot @ self._cam_rot_nominal.reshape(3, 3)  # columns: camera x, y, z in world
-        cam_x, back = xmat[:, 0], xmat[:, 2]  # back: from the pack towards the camera
-        elevation = math.degrees(math.atan2(back[2], math.hypot(back[0], back[1])))
-        ref = np.array([math.sin(self.pan_nominal_rad), -math.cos(self.pan_nominal_rad), 0.0])
-        ref = ref - ref.dot(back) * back
-        ref /= np.linalg.norm(ref)
-        roll = math.degrees(math.atan2(np.cross(ref, cam_x).dot(back), ref.dot(cam_x))) % 360.0
-        to_pack = self.object_centre() - pos
-        along = to_pack.dot(-back)
-        off_axis = float(np.linalg.norm(to_pack + along * back))
-        return AchievedPose(elevation, roll, off_axis, float(np.linalg.norm(to_pack)))
+        (x0, _, b0), (x1, _, b1), (x2, _, b2) = xmat.tolist()
+        # back (the camera's z): from the pack towards the camera; cam_x: the image's x axis
+        elevation = math.degrees(math.atan2(b2, math.hypot(b0, b1)))
+        r0, r1 = math.sin(self.pan_nominal_rad), -math.cos(self.pan_nominal_rad)
+        along_ref = r0 * b0 + r1 * b1
+        r0, r1, r2 = r0 - along_ref * b0, r1 - along_ref * b1, -along_ref * b2
+        norm = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+        r0, r1, r2 = r0 / norm, r1 / norm, r2 / norm
+        cross = ((r1 * x2 - r2 * x1) * b0 + (r2 * x0 - r0 * x2) * b1 + (r0 * x1 - r1 * x0) * b2)
+        roll = math.degrees(math.atan2(cross, r0 * x0 + r1 * x1 + r2 * x2)) % 360.0
+        t0, t1, t2 = (self.object_centre() - pos).tolist()
+        along = -(t0 * b0 + t1 * b1 + t2 * b2)
+        off_axis = math.sqrt((t0 + along * b0) ** 2 + (t1 + along * b1) ** 2 + (t2 + along * b2) ** 2)
+        return AchievedPose(elevation, roll, off_axis, math.sqrt(t0 * t0 + t1 * t1 + t2 * t2))
 
     # -- rendering ----------------------------------------------------------------------
     def set_light(self, light=DEFAULT_LIGHT) -> None:
