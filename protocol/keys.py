@@ -88,6 +88,14 @@ def parse_transitions(key: str) -> str | None:
     return None
 
 
+def parse_episodes(key: str) -> str | None:
+    """The actor id an episodes key names, or None if it is not one."""
+    parts = str(key).split("/")
+    if len(parts) == 4 and parts[0] == ROOT and parts[2] == "episodes" and _CHUNK.match(parts[3]):
+        return parts[3]
+    return None
+
+
 def parse_alive(key: str) -> tuple[str, str] | None:
     """(role, id) of a liveliness key, or None if it is not one."""
     parts = str(key).split("/")

@@ -68,7 +68,7 @@ REASONS = ("too_large", "msgpack", "not_a_map", "schema_version", "wrong_kind", 
            "palette_mismatch", "task_mismatch", "wrong_actor", "seq_jump", "too_many_actors", "not_the_learner",
            # who sent it (protocol/signing.py) and when (incarnations, versions, stamps)
            "unsigned", "unknown_signer", "wrong_signer", "bad_signature", "stale_incarnation", "replayed",
-           "conflicting_version", "ahead")
+           "conflicting_version", "ahead", "future", "stale")
 
 # pydantic's own error types -> reasons
 _PYDANTIC_REASONS = {"finite_number": "non_finite", "missing": "type", "extra_forbidden": "type",
@@ -94,6 +94,42 @@ def newer_incarnation(candidate: str, than: str) -> bool:
         except ValueError:
             pass
     return True
+
+
+MAX_CLOCK_SKEW_S = 60.0   # a stamp or incarnation this far ahead of the receiver's clock is refused ("future")
+MAX_STATUS_AGE_S = 60.0   # a status stamped this long before the receiver's clock is old news ("stale"; the
+                          # same minute either way: hosts' clocks may differ, statuses come twice a second)
+
+
+def incarnation_time(incarnation: str) -> float | None:
+    """When an incarnation made by ``new_incarnation`` started (s since the epoch), else None."""
+    if len(incarnation) == 20:
+        try:
+            return int(incarnation[:16], 16) / 1e9
+        except ValueError:
+            pass
+    return None
+
+
+def from_the_future(stamp: float | None, now: float | None = None) -> bool:
+    """Is ``stamp`` (s since the epoch) more than ``MAX_CLOCK_SKEW_S`` past this machine's clock?
+    Nothing real comes from there: a sender that claims it is locking the genuine one out."""
+    return stamp is not None and stamp > (time.time() if now is None else now) + MAX_CLOCK_SKEW_S
+
+
+def not_news(stamp: float, latest: float | None, now: float | None = None,
+             max_age: float | None = MAX_STATUS_AGE_S) -> str | None:
+    """Why a stamped status is not the news a reader should take (``future``, ``replayed``: not
+    newer than the one it holds, ``stale``: older than ``max_age`` by this machine's clock, as a
+    status replayed to a reader that just joined would be), or None: take it."""
+    now = time.time() if now is None else now
+    if from_the_future(stamp, now):
+        return "future"
+    if latest is not None and stamp <= latest:
+        return "replayed"
+    if max_age is not None and stamp < now - max_age:
+        return "stale"
+    return None
 
 
 class ProtocolError(ValueError):

@@ -9,7 +9,10 @@ A new learner incarnation is adopted only from a full snapshot. Versions advance
 steps: a full snapshot of the same incarnation more than ``MAX_VERSIONS_PER_S`` a second ahead
 of the last version taken is refused (``offer`` returns None, ``refusal`` says why), as is a
 delta that does not advance by exactly one, and a part that differs from one of the same
-version and part already taken (``conflicting_version``: a learner never sends two).
+version and part already taken (``conflicting_version``: a learner never sends two). A full
+snapshot older than what the learner's latest signed status announced (``announce``) is a replay
+(``replayed``): a router that repeats an old table to a replica joining late cannot make it the
+replica's first.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ class QTableReplica:
         self._taken_at = time.monotonic()
         self._seen: dict[tuple, bytes] = {}     # (incarnation, version, base, part) -> digest
         self.refusal: str | None = None         # why the last refused message was refused
+        self._announced: dict[str, int] = {}    # learner incarnation -> the version its latest status announced
 
     @staticmethod
     def _digest(message: QTableSnapshot) -> bytes:
@@ -53,10 +57,19 @@ class QTableReplica:
             return True
         return message.version - self.version <= MAX_VERSIONS_PER_S * (time.monotonic() - self._taken_at + 1.0)
 
+    def announce(self, incarnation: str, version: int) -> None:
+        """The learner ``incarnation`` has broadcast ``version`` (its signed status says so)."""
+        if len(self._announced) >= MAX_PENDING and incarnation not in self._announced:
+            del self._announced[next(iter(self._announced))]
+        self._announced[incarnation] = max(version, self._announced.get(incarnation, 0))
+
     def offer(self, message: QTableSnapshot) -> bool | None:
         """Take one message; True when the table moved to a newer version, None when refused."""
         if not self.sane(message):
             self.refusal = "out_of_range"      # a version no learner could have reached yet
+            return None
+        if message.full and message.version < self._announced.get(message.learner_incarnation, 0):
+            self.refusal = "replayed"          # that learner has broadcast a newer table since
             return None
         part = (message.learner_incarnation, message.version, message.base_version, message.part)
         digest = self._digest(message)

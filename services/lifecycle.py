@@ -5,34 +5,53 @@ from __future__ import annotations
 
 import faulthandler
 import os
+import select
 import signal
 import sys
+import threading
+import time
 from typing import Callable
 
 PARENT_ENV = "ACCH_SERVO_PARENT_PID"   # set by processes.start: the pid a child must not outlive
 # a service still running this long after its stop signal is stuck (a clean stop, checkpoint
 # included, takes about a second): it writes every thread's stack to its log and exits
 STOP_GRACE_S = 60.0
+PARENT_POLL_S = 0.2      # where there is no pidfd: how often a child looks for its parent
 
 
 def die_with_parent() -> None:
-    """When started by ``processes.start`` (``train``, the tests, the benches): receive SIGTERM
-    the moment that parent dies, even by SIGKILL (Linux's parent-death signal), so no service
-    outlives the command that started it; the service then stops as on any SIGTERM."""
+    """When started by ``processes.start`` (``train``, the tests, the benches, a program that
+    embeds the project): receive SIGTERM the moment that parent *process* dies, even by SIGKILL,
+    so no service outlives the command that started it; the service then stops as on any SIGTERM.
+
+    Not Linux's parent-death signal (``PR_SET_PDEATHSIG``): it fires when the *thread* that
+    started the child ends, so a service started from a short-lived thread stopped at once. A
+    daemon thread here waits on a pidfd of the parent (``os.pidfd_open``: readable when the
+    process exits), or, where there is none, watches for this process being handed to another
+    parent."""
     parent = os.environ.pop(PARENT_ENV, None)     # for this process only: not for what it starts
     if not parent or not parent.isdigit():
         return
-    if os.getppid() != int(parent):
-        if not _alive(int(parent)):                 # it died before this process got here
+    pid = int(parent)
+    if os.getppid() != pid:
+        if not _alive(pid):                 # it died before this process got here
             os.kill(os.getpid(), signal.SIGTERM)
         return      # started through something else (a shell, a tool): that one's death is not the parent's
     try:
-        import ctypes
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGTERM, 0, 0, 0)      # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        return                                       # not Linux: the parent's own stop path remains
-    if os.getppid() != int(parent):                 # the parent died between the check and the line above
+        handle = os.pidfd_open(pid)
+    except (AttributeError, OSError):
+        handle = None
+
+    def wait_for_parent() -> None:
+        if handle is not None:
+            select.select([handle], [], [])          # returns once the parent has exited
+        else:
+            while os.getppid() == pid:
+                time.sleep(PARENT_POLL_S)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=wait_for_parent, name="die-with-parent", daemon=True).start()
+    if os.getppid() != pid:                 # the parent died before the watch began
         os.kill(os.getpid(), signal.SIGTERM)
 
 

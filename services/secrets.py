@@ -9,10 +9,14 @@
 * ``<name>.cred``, a random password per zenoh user (the parties, ``viewer`` for read-only
   clients such as ``acch-servo sub``, ``get``, ``watch`` and train's own session, and
   ``router``), and ``users.txt``, the router's dictionary of them;
-* ``access-control.json5``, the router's rules: only the learner may publish Q-tables,
-  codebooks and its status, answer their queries or hold a learner token; only the monitor its
-  status; only actor ``<id>`` on ``transitions/<id>`` and ``episodes/<id>`` (and its token); the
-  viewer nothing at all.
+* ``access-control.json5``, the router's rules, deny by default: each login may send exactly
+  what its part needs and nothing else (a put, token, queryable or query on any other key, a
+  wildcard included, is dropped at the router). The learner publishes the Q-table, the codebook
+  and its status, answers queries on the first two and holds a learner token; the monitor
+  publishes its status and holds its token; actor ``<id>`` publishes on ``transitions/<id>``
+  and ``episodes/<id>`` and holds ``alive/actor/<id>``; each subscribes to and asks for what it
+  reads; the viewer only subscribes and asks (``watch``, ``sub``, ``get``). Every login
+  receives only the run's own messages.
 
 Every file but ``trust.json`` and the rules is mode 0600, and is refused when looser. A service
 given ``--secrets FOLDER`` logs in as itself, signs as itself and takes only messages its
@@ -48,34 +52,70 @@ def _write_private(path: Path, text: str) -> None:
         handle.write(text)
 
 
-def access_control(run_id: str, actor_ids: list[str]) -> dict:
-    """The router's access-control block for a run with these actors (see the module docstring)."""
+# what a session may send into the router, by message kind (zenoh's access-control names)
+PUBLISH = ["put", "delete"]
+RECEIVE = ["put", "delete", "reply", "query", "liveliness_token", "liveliness_query", "declare_subscriber",
+           "declare_queryable", "declare_liveliness_subscriber"]
+
+
+def _allow(rule_id: str, messages: list[str], key_exprs: list[str], flows=("ingress",)) -> dict:
+    return {"id": rule_id, "permission": "allow", "flows": list(flows), "messages": messages,
+            "key_exprs": key_exprs}
+
+
+def _login_rules(run_id: str, actor_ids: list[str]) -> dict[str, list[dict]]:
+    """Each login's allowed messages into the router, on exactly its own keys (see the module
+    docstring): what it publishes, the tokens and queryables it declares, what it subscribes
+    to and asks for. Nothing else: no other key, no wildcard it does not use, nothing of
+    another run."""
     run = keys.run_prefix(run_id)
-    parties = ["learner", "monitor", *[actor_name(a) for a in actor_ids]]
-    users = [*parties, VIEWER]
-    rules = [{"id": "learner_outputs", "permission": "deny", "flows": ["ingress"],
-              "messages": ["put", "delete", "declare_queryable", "reply", "liveliness_token"],
-              "key_exprs": [f"{run}/qtable", f"{run}/codebook", f"{run}/learner/status", f"{run}/alive/learner/*"]},
-             {"id": "monitor_outputs", "permission": "deny", "flows": ["ingress"],
-              "messages": ["put", "delete", "liveliness_token"],
-              "key_exprs": [f"{run}/monitor/status", f"{run}/alive/monitor/*"]},
-             {"id": "viewer_outputs", "permission": "deny", "flows": ["ingress"],
-              "messages": ["put", "delete", "declare_queryable", "reply", "liveliness_token"],
-              "key_exprs": ["**"]}]
-    subjects = [{"id": "not_learner", "usernames": [u for u in users if u != "learner"]},
-                {"id": "not_monitor", "usernames": [u for u in users if u != "monitor"]},
-                {"id": "viewer", "usernames": [VIEWER]}]
-    policies = [{"rules": ["learner_outputs"], "subjects": ["not_learner"]},
-                {"rules": ["monitor_outputs"], "subjects": ["not_monitor"]},
-                {"rules": ["viewer_outputs"], "subjects": ["viewer"]}]
+    learner_keys = [keys.qtable(run_id), keys.codebook(run_id)]
+    rules = {
+        "learner": [
+            _allow("learner_publishes", PUBLISH, [*learner_keys, keys.learner_status(run_id)]),
+            _allow("learner_answers", ["declare_queryable", "reply"], learner_keys),
+            _allow("learner_token", ["liveliness_token"], [f"{run}/alive/learner/*"]),
+            _allow("learner_reads", ["declare_subscriber"], [keys.all_transitions(run_id)]),
+            _allow("learner_sees_actors", ["declare_liveliness_subscriber", "liveliness_query"],
+                   [keys.alive_role(run_id, "actor")])],
+        "monitor": [
+            _allow("monitor_publishes", PUBLISH, [keys.monitor_status(run_id)]),
+            _allow("monitor_token", ["liveliness_token"], [keys.alive(run_id, "monitor", "0")]),
+            _allow("monitor_reads", ["declare_subscriber"],
+                   [keys.all_episodes(run_id), keys.qtable(run_id), keys.learner_status(run_id)]),
+            _allow("monitor_asks", ["query"], [keys.qtable(run_id)]),
+            _allow("monitor_sees_everyone", ["declare_liveliness_subscriber", "liveliness_query"],
+                   [keys.all_alive(run_id)])],
+        VIEWER: [
+            _allow("viewer_reads", ["declare_subscriber", "query"], [f"{run}/**"]),
+            _allow("viewer_sees_everyone", ["declare_liveliness_subscriber", "liveliness_query"],
+                   [keys.all_alive(run_id)])],
+    }
     for k, actor in enumerate(actor_ids):
-        rules.append({"id": f"actor_{k}_outputs", "permission": "deny", "flows": ["ingress"],
-                      "messages": ["put", "delete", "liveliness_token"],
-                      "key_exprs": [keys.transitions(run_id, actor), keys.episodes(run_id, actor),
-                                    keys.alive(run_id, "actor", actor)]})
-        subjects.append({"id": f"not_actor_{k}", "usernames": [u for u in users if u != actor_name(actor)]})
-        policies.append({"rules": [f"actor_{k}_outputs"], "subjects": [f"not_actor_{k}"]})
-    return {"enabled": True, "default_permission": "allow", "rules": rules, "subjects": subjects,
+        rules[actor_name(actor)] = [
+            _allow(f"actor_{k}_publishes", PUBLISH, [keys.transitions(run_id, actor), keys.episodes(run_id, actor)]),
+            _allow(f"actor_{k}_token", ["liveliness_token"], [keys.alive(run_id, "actor", actor)]),
+            _allow(f"actor_{k}_reads", ["declare_subscriber"], [*learner_keys, keys.learner_status(run_id)]),
+            _allow(f"actor_{k}_asks", ["query"], learner_keys),
+            _allow(f"actor_{k}_sees", ["declare_liveliness_subscriber", "liveliness_query"],
+                   [keys.alive_role(run_id, "learner"), keys.alive_role(run_id, "actor")])]
+    return rules
+
+
+def access_control(run_id: str, actor_ids: list[str]) -> dict:
+    """The router's access-control block for a run with these actors: deny by default; each
+    login may send only what ``_login_rules`` allows it, and receive only the run's own
+    messages (which it could only have asked for within those rules)."""
+    run = keys.run_prefix(run_id)
+    per_login = _login_rules(run_id, actor_ids)
+    rules = [_allow("receive_the_run", RECEIVE, [f"{run}/**"], flows=("egress",))]
+    subjects = [{"id": "everyone", "usernames": list(per_login)}]
+    policies = [{"rules": ["receive_the_run"], "subjects": ["everyone"]}]
+    for login, allowed in per_login.items():
+        rules += allowed
+        subjects.append({"id": f"login_{len(subjects)}", "usernames": [login]})
+        policies.append({"rules": [rule["id"] for rule in allowed], "subjects": [subjects[-1]["id"]]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 
 

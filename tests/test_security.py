@@ -112,7 +112,9 @@ def test_secrets_are_made_private_and_every_bad_one_is_one_sentence(tmp_path):
     private = [p for p in folder.iterdir() if p.suffix in (".key", ".cred") or p.name == secrets.USERS]
     assert len(private) == 4 + 6 + 1 and all(p.stat().st_mode & 0o077 == 0 for p in private)
     rules = json.loads((folder / secrets.ACCESS_CONTROL).read_text())
-    assert {r["id"] for r in rules["rules"]} >= {"learner_outputs", "actor_0_outputs", "actor_1_outputs"}
+    assert rules["default_permission"] == "deny"                  # each login allowed its own part, no more
+    publishes = {r["id"]: r["key_exprs"] for r in rules["rules"] if r["id"].endswith("_publishes")}
+    assert publishes["actor_1_publishes"] == [keys.transitions("r", "1"), keys.episodes("r", "1")]
     identity = secrets.Identity.load(folder, "actor.1", signs=True)
     assert identity.signer.name == "actor.1" and identity.usrpwd["user"] == "actor.1"
     assert secrets.Identity.load(folder, "viewer", signs=False).signer is None
@@ -283,37 +285,115 @@ def test_forged_tables_codebooks_and_statuses_are_refused_by_every_replica(tmp_p
     assert "unsigned" in late[-1]["rejected"]
 
 
-@pytest.mark.timeout(300)
-def test_the_routers_logins_and_rules_let_each_service_publish_only_its_own_keys(tmp_path, endpoint):
-    """A router with a run's secrets: a client without a login cannot connect; actor 1, logged
-    in, reaches nobody on actor 0's keys nor on the learner's, only on its own; the read-only
-    viewer publishes nothing."""
+# what each login may do, by kind, on which of the run's keys (the viewer: anything of the run)
+ACL_RUN = "t-acl"
+ACL_KEYS = {  # name -> key of run t-acl (actors 0 and 1), exact and wildcard, and two outside it
+    "qtable": keys.qtable(ACL_RUN), "codebook": keys.codebook(ACL_RUN), "learner status": keys.learner_status(ACL_RUN),
+    "monitor status": keys.monitor_status(ACL_RUN), "transitions 0": keys.transitions(ACL_RUN, "0"),
+    "transitions 1": keys.transitions(ACL_RUN, "1"), "episodes 0": keys.episodes(ACL_RUN, "0"),
+    "episodes 1": keys.episodes(ACL_RUN, "1"), "learner token": keys.alive(ACL_RUN, "learner", "L"),
+    "monitor token": keys.alive(ACL_RUN, "monitor", "0"), "actor 0 token": keys.alive(ACL_RUN, "actor", "0"),
+    "actor 1 token": keys.alive(ACL_RUN, "actor", "1"), "ghost token": keys.alive(ACL_RUN, "actor", "ghost"),
+    "transitions *": keys.all_transitions(ACL_RUN), "episodes *": keys.all_episodes(ACL_RUN),
+    "learner *": f"{keys.run_prefix(ACL_RUN)}/learner/*", "actor tokens *": keys.alive_role(ACL_RUN, "actor"),
+    "learner tokens *": keys.alive_role(ACL_RUN, "learner"), "tokens **": keys.all_alive(ACL_RUN),
+    "run **": f"{keys.run_prefix(ACL_RUN)}/**", "**": "**", "another run": keys.qtable("t-acl-other"),
+}
+# each login's part: the key expressions it may use for each kind (a key they include, too)
+ACL_ALLOWED = {
+    "learner": {"put": {"qtable", "codebook", "learner status"}, "token": {"learner tokens *"},
+                "queryable": {"qtable", "codebook"}, "subscribe": {"transitions *"}, "query": set()},
+    "monitor": {"put": {"monitor status"}, "token": {"monitor token"}, "queryable": set(),
+                "subscribe": {"episodes *", "qtable", "learner status"}, "query": {"qtable"}},
+    "actor.0": {"put": {"transitions 0", "episodes 0"}, "token": {"actor 0 token"}, "queryable": set(),
+                "subscribe": {"qtable", "codebook", "learner status"}, "query": {"qtable", "codebook"}},
+    "viewer": {"put": set(), "token": set(), "queryable": set(), "subscribe": {"run **"}, "query": {"run **"}},
+}
+
+
+def acl_allows(login: str, kind: str, key: str) -> bool:
+    """Does ``login``'s part include ``key`` for ``kind`` (zenoh's inclusion of key expressions)?"""
     import zenoh
-    run = "t-sec-acl"
-    folder = secrets.make(tmp_path / "s", run, ["0", "1"])
-    got = []
-    with service("router", "-l", endpoint, "--secrets", folder, log_path=tmp_path / "router.log") as rt:
+    return any(zenoh.KeyExpr(ACL_KEYS[name]).includes(zenoh.KeyExpr(key)) for name in ACL_ALLOWED[login][kind])
+ACL_LABELS = {"put": "Put", "token": "(Declare/Undeclare )?Liveliness Token", "queryable": "Declare(/Undeclare)? Queryable",
+              "subscribe": "Declare(/Undeclare)? Subscriber", "query": "Query"}
+
+
+def _act(session, kind: str, key: str, held: list) -> None:
+    """One login's attempt of ``kind`` on ``key``."""
+    if kind == "put":
+        session.put(key, b"attempt")
+    elif kind == "token":
+        held.append(session.liveliness().declare_token(key))
+    elif kind == "queryable":
+        held.append(session.declare_queryable(key, lambda query: query.reply(query.key_expr, b"answer")))
+    elif kind == "subscribe":
+        held.append(session.declare_subscriber(key, lambda sample: None))
+    else:
+        list(session.get(key, timeout=0.3))
+
+
+@pytest.mark.timeout(300)
+def test_the_router_denies_each_login_everything_but_its_own_keys(tmp_path, endpoint):
+    """Deny by default: every login (the learner, the monitor, an actor, the viewer) tries every
+    kind of message (put, liveliness token, queryable, query, subscription) on every key kind of
+    the run, exact and wildcard, on ``**`` and on another run's; the router's own decision for
+    each (its access log) is "authorized" exactly where that login's part needs it, and a
+    subscriber allowed everything of the run receives only the allowed puts and tokens (actor 0's
+    token for a ghost actor, a put on ``transitions/*``: refused at the router). A client without
+    a login cannot connect."""
+    import re
+
+    folder = secrets.make(tmp_path / "s", ACL_RUN, ["0", "1"])
+    log = tmp_path / "router.log"
+    seen, tokens = [], []
+    with service("router", "-l", endpoint, "--secrets", folder, "--log-access", log_path=log) as rt:
         from services.processes import port_open
         wait_for(lambda: port_open(endpoint) or rt.poll() is not None, 15, message="the router")
         with pytest.raises(Exception):
             client(endpoint).close()
-        learner, actor1, viewer = (client(endpoint, folder, user) for user in ("learner", "actor.1", "viewer"))
+        observer = client(endpoint, folder, "viewer")
+        sessions = {login: client(endpoint, folder, login) for login in ACL_ALLOWED}
+        held = []
         try:
-            sub = learner.declare_subscriber(f"{keys.run_prefix(run)}/**", lambda s: got.append(str(s.key_expr)))
-            time.sleep(0.5)
-            for key in (keys.transitions(run, "0"), keys.episodes(run, "0"), keys.qtable(run),
-                        keys.codebook(run), keys.monitor_status(run)):
-                actor1.put(key, b"forged")
-                viewer.put(key, b"forged")
-            viewer.put(keys.transitions(run, "1"), b"forged")
-            actor1.put(keys.transitions(run, "1"), b"its own")
-            wait_for(lambda: keys.transitions(run, "1") in got, 15, message="actor 1's own put")
-            time.sleep(0.5)
-            sub.undeclare()
+            run = f"{keys.run_prefix(ACL_RUN)}/**"
+            held += [observer.declare_subscriber(run, lambda s: seen.append(str(s.key_expr))),
+                     observer.liveliness().declare_subscriber(keys.all_alive(ACL_RUN),
+                                                              lambda s: tokens.append(str(s.key_expr)))]
+            expected = {}
+            for login, session in sessions.items():
+                for kind in ACL_LABELS:
+                    for name, key in ACL_KEYS.items():
+                        _act(session, kind, key, held)
+                        expected[(str(session.zid()), kind, key)] = acl_allows(login, kind, key)
+
+            def decisions() -> dict:
+                text = re.sub(r"\x1b\[[0-9;]*m", "", log.read_text(errors="replace"))
+                found = {}
+                for (zid, kind, key) in expected:
+                    match = re.search(rf"{zid}\b.* is (un)?authorized to {ACL_LABELS[kind]} \(ingress\) on {re.escape(key)}$",
+                                      text, re.M)
+                    if match:
+                        found[(zid, kind, key)] = match.group(1) is None
+                return found
+            wait_for(lambda: len(decisions()) == len(expected), 60, interval=0.2, message="the router's every decision")
+            got = decisions()
+            wrong = [f"{login} {kind} on {key}: router {'allowed' if got[(str(s.zid()), kind, key)] else 'refused'}"
+                     for login, s in sessions.items() for (zid, kind, key), allowed in expected.items()
+                     if zid == str(s.zid()) and got[(zid, kind, key)] != allowed]
+            assert not wrong, "\n".join(wrong)
+            # what reached a subscriber allowed all of the run: the allowed puts and tokens, no more
+            sessions["actor.0"].put(keys.transitions(ACL_RUN, "0"), b"last")       # after everything else
+            wait_for(lambda: seen.count(keys.transitions(ACL_RUN, "0")) >= 2, 15, message="actor 0's last put")
+            allowed_puts = {key for login in ACL_ALLOWED for key in ACL_KEYS.values() if acl_allows(login, "put", key)}
+            assert set(seen) == allowed_puts, set(seen) ^ allowed_puts
+            assert keys.alive(ACL_RUN, "actor", "ghost") not in tokens
+            assert set(tokens) <= {key for login in ACL_ALLOWED for key in ACL_KEYS.values() if acl_allows(login, "token", key)}
         finally:
-            for s in (learner, actor1, viewer):
+            for entity in held:
+                entity.undeclare()
+            for s in (*sessions.values(), observer):
                 s.close()
-    assert got == [keys.transitions(run, "1")], got
 
 
 def test_train_makes_its_runs_secrets(short_run):

@@ -130,3 +130,40 @@ def test_a_killed_pytest_leaves_no_service(tmp_path):
     inner.kill()
     inner.wait(timeout=30)
     wait_for(lambda: not _alive(router), 90, message="the router gone after pytest's SIGKILL")
+
+
+EMBEDDING_PROGRAM = """
+import sys, threading, time
+from services import processes
+started = []
+def start():                        # a short-lived thread starts the service, sees it up, then ends
+    started.append(processes.start(["router", "-l", sys.argv[1]]))
+    processes.wait_for(lambda: processes.port_open(sys.argv[1]), 60, message="the router")
+worker = threading.Thread(target=start)
+worker.start()
+worker.join()
+print(started[0].pid, flush=True)   # the thread that forked the router is gone now
+time.sleep(600)
+"""
+
+
+def test_a_service_started_from_a_short_lived_thread_lives_until_its_process_dies(tmp_path):
+    """The child dies with its parent *process*, not with the thread that started it (Linux's
+    parent-death signal fires on the thread's end, which stopped such a service at once)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    program = subprocess.Popen([sys.executable, "-c", EMBEDDING_PROGRAM, endpoint], cwd=ROOT,
+                               stdout=subprocess.PIPE, text=True)
+    try:
+        child = int(program.stdout.readline())
+        wait_for(lambda: port_open(endpoint) or not _alive(child), 60, message="the router listening")
+        # a stop signal reaches a service at once; a service that lives on for 3 s got none
+        for _ in range(30):
+            assert _alive(child), "the service stopped when the thread that started it ended"
+            time.sleep(0.1)
+        assert port_open(endpoint)
+        program.kill()                       # the embedding program dies: its service goes too
+        program.wait(30)
+        wait_for(lambda: not _alive(child), 60, message="the service stopping with its parent process")
+    finally:
+        if program.poll() is None:
+            program.kill()

@@ -32,8 +32,8 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from protocol.messages import (MAX_ACTORS, MAX_SEQ_JUMP, N_ACTIONS, LearnerCounters, ProtocolError,
-                               TransitionBatch, newer_incarnation)
+from protocol.messages import (MAX_ACTORS, MAX_CLOCK_SKEW_S, MAX_SEQ_JUMP, N_ACTIONS, LearnerCounters, ProtocolError,
+                               TransitionBatch, from_the_future, incarnation_time, newer_incarnation)
 from services.acch import DEFAULT_STATE_BUDGET, DEFAULT_STATE_METRIC, DEFAULT_STATE_THRESHOLD, Codebook
 from services.acch.codebook import METRICS
 from services.failpoints import failpoint
@@ -213,6 +213,11 @@ class TabularLearner:
             problem = self.hindsight.unfit_width(batch.final_views.shape[1])
             if problem:
                 raise ProtocolError("bins", problem)
+        if from_the_future(incarnation_time(batch.incarnation)):
+            # an incarnation the actor cannot have started yet: following it would refuse the
+            # genuine actor's every batch as older (stale_incarnation)
+            raise ProtocolError("future", f"actor {batch.actor_id}'s incarnation {batch.incarnation} starts more "
+                                f"than {MAX_CLOCK_SKEW_S:g} s after this learner's clock")
         known = self.expected_seq.get(batch.actor_id)
         if known is None and len(self.expected_seq) >= MAX_ACTORS:
             raise ProtocolError("too_many_actors", f"this learner keeps {MAX_ACTORS} actors apart already")

@@ -31,7 +31,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from protocol import keys
 from protocol.messages import (EpisodeSummary, LearnerStatus, MonitorStatus, QTableSnapshot,
-                               count, decode_counted)
+                               count, decode_counted, not_news)
 from protocol.qtable import QTableReplica, from_followed_learner
 from services.config import add_field_flag, picked
 from services.errors import UsageError, from_validation
@@ -82,12 +82,20 @@ class Monitor:
         self.errors: dict[str, str] = {}   # service -> the error it stopped on
         self.last_episode_at: dict[str, float] = {}   # actor -> its latest summary's stamp
 
-    def on_episode(self, payload: bytes) -> EpisodeSummary | None:
+    def on_episode(self, payload: bytes, key: str | None = None) -> EpisodeSummary | None:
+        """An actor's episode summary, taken only from that actor's own key (``wrong_actor``
+        otherwise: an actor's valid signature vouches for its key, not for the actor the
+        summary names), only once and in order (``replayed``), and never stamped ahead of this
+        clock (``future``: it would make every genuine summary look old)."""
         summary = decode_counted(payload, EpisodeSummary, self.run_id, self.rejected)
         if summary is None:
             return None
-        if summary.wall_time <= self.last_episode_at.get(summary.actor_id, 0.0):
-            count(self.rejected, "replayed")     # an actor's summaries are stamped one after another
+        if key is not None and keys.parse_episodes(key) != summary.actor_id:
+            count(self.rejected, "wrong_actor")
+            return None
+        reason = not_news(summary.wall_time, self.last_episode_at.get(summary.actor_id), max_age=None)
+        if reason:
+            count(self.rejected, reason)     # an actor's summaries are stamped one after another
             return None
         self.last_episode_at[summary.actor_id] = summary.wall_time
         self.episodes.append(summary)
@@ -115,13 +123,22 @@ class Monitor:
             self.dq_history.append((time.time(), dq))
 
     def on_learner(self, payload: bytes) -> None:
+        """The learner's status, when it is news (``not_news``): its version is then the least a
+        full table of that learner may carry (a replayed old table is refused, ``replayed``)."""
         status = decode_counted(payload, LearnerStatus, self.run_id, self.rejected)
-        if status is not None and self.learner is not None and status.wall_time < self.learner.wall_time:
-            count(self.rejected, "replayed")
-        elif status is not None:
-            self.learner = status
-            if status.error:
-                self.errors["learner"] = status.error
+        if status is None:
+            return
+        reason = not_news(status.wall_time, self.learner.wall_time if self.learner is not None else None)
+        if reason:
+            count(self.rejected, reason)
+            return
+        self.learner = status
+        self.table.announce(status.learner_incarnation, status.version)
+        if status.error:
+            self.errors["learner"] = status.error
+
+    def learner_alive(self) -> bool:
+        return any(name.startswith("learner/") for name in self.alive)
 
     def on_alive(self, key: str, kind: str) -> None:
         parsed = keys.parse_alive(key)
@@ -274,7 +291,7 @@ def serve(session, monitor: Monitor, login, logs: Logs, stopped) -> None:
     print(f"monitor: run {run_id}, publishing {keys.monitor_status(run_id)}", flush=True)
 
     def on_episode(item: Item) -> None:
-        summary = monitor.on_episode(item.payload)
+        summary = monitor.on_episode(item.payload, item.key)
         if summary is not None:
             logs.episode(summary)
 
@@ -282,14 +299,18 @@ def serve(session, monitor: Monitor, login, logs: Logs, stopped) -> None:
                 "learner": lambda item: monitor.on_learner(item.payload),
                 "alive": lambda item: monitor.on_alive(item.key, item.kind)}
     last = 0.0
+
+    def catch_up() -> None:
+        for payload in query_payloads(session, keys.qtable(run_id), 2.0, login.verifier, monitor.rejected):
+            monitor.on_qtable(payload)
+
     try:
         while not stopped():
             inbox.dispatch(handlers, 0.05)
             if time.time() - last < 0.5:
                 continue
-            if monitor.table.behind:     # a broadcast was lost (or a new learner): its full table
-                for payload in query_payloads(session, keys.qtable(run_id), 2.0, login.verifier, monitor.rejected):
-                    monitor.on_qtable(payload)
+            if monitor.table.behind or (monitor.table.incarnation is None and monitor.learner_alive()):
+                catch_up()      # joining (the learner's queryable before any broadcast), a lost broadcast, a new learner
             status = monitor.status()
             put(publisher, status, login.signer)
             logs.status(status)

@@ -1,7 +1,10 @@
 """``acch-servo watch``: the live status of a running system, from any machine that reaches it.
 
 Subscribes to ``acchservo/<run>/monitor/status`` and redraws a small terminal view on every
-status (twice a second); ``--once`` prints the first status and exits. Ctrl-C to leave.
+status (twice a second); ``--once`` prints the first status and exits. Ctrl-C to leave. A status
+is shown only when it is news: newer than the one shown, not stamped ahead of this clock nor a
+minute before it (``protocol.messages.not_news``): a router replaying an old status cannot pass
+it off as the run's; what it refused, and what the monitor refused, are on the last lines.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ import sys
 import time
 
 from protocol import keys
-from protocol.messages import MonitorStatus, ProtocolError, decode
+from protocol.messages import MonitorStatus, ProtocolError, count, decode, not_news
 from services.errors import UsageError
 from services.session import add_session_arguments, attachment_of, authentic, identity, open_session
 
@@ -24,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_session_arguments(parser)
 
 
-def render(status: MonitorStatus) -> str:
+def render(status: MonitorStatus, refused: dict[str, int] | None = None) -> str:
     pct = lambda v: "-" if v is None else f"{v:.0%}"  # noqa: E731
     deg = lambda v: "-" if v is None else f"{v:.2f} deg"  # noqa: E731
     lag = status.policy_lag
@@ -44,6 +47,10 @@ def render(status: MonitorStatus) -> str:
     for actor, figures in sorted(status.per_actor.items()):
         lines.append(f"  actor {actor}: {figures['episodes']:.0f} episodes, "
                      f"{figures['env_steps_per_s']:.0f} steps/s, {figures['episodes_per_s']:.2f} episodes/s")
+    counted = lambda reasons: ", ".join(f"{k} {v}" for k, v in sorted(reasons.items())) or "none"  # noqa: E731
+    lines.append(f"refused by the monitor: {counted(status.rejected)}")
+    if refused is not None:
+        lines.append(f"refused by this watch: {counted(refused)}")
     return "\n".join(lines)
 
 
@@ -56,13 +63,15 @@ def run(args: argparse.Namespace) -> int:
 
     def on_status(sample) -> None:
         payload = sample.payload.to_bytes()
-        if not authentic(login.verifier, str(sample.key_expr), payload, attachment_of(sample), None):
+        if not authentic(login.verifier, str(sample.key_expr), payload, attachment_of(sample), refused):
             return      # with --secrets: a status the monitor did not sign
         try:
             inbox.put_nowait(payload)
         except queue.Full:
             pass
     tty = sys.stdout.isatty() and not args.once
+    refused: dict[str, int] = {}
+    shown = None                # the stamp of the status shown last
     with open_session(args, "watch", login=login) as session:
         sub = session.declare_subscriber(keys.monitor_status(args.run_id), on_status)
         try:
@@ -77,10 +86,15 @@ def run(args: argparse.Namespace) -> int:
                     continue
                 try:
                     status = decode(payload, MonitorStatus, run_id=args.run_id)
-                except ProtocolError:
+                except ProtocolError as exc:
+                    count(refused, exc.reason)
                     continue
-                last = time.time()
-                text = render(status)
+                reason = not_news(status.wall_time, shown)
+                if reason:
+                    count(refused, reason)
+                    continue
+                shown, last = status.wall_time, time.time()
+                text = render(status, refused)
                 print(("\033[H\033[2J" + text) if tty else text + "\n", flush=True)
                 if args.once:
                     return 0

@@ -2,7 +2,8 @@
 
 Listens on ``tcp/127.0.0.1:7447`` unless ``-l`` says otherwise; runs until SIGTERM/SIGINT. With
 ``--secrets FOLDER`` (``services/secrets.py``) it admits only the run's users, each allowed to
-publish only what its role sends.
+send exactly what its role sends and nothing else (deny by default); ``--log-access`` logs every
+access decision it takes.
 """
 
 from __future__ import annotations
@@ -18,10 +19,16 @@ from services.secrets import router_auth
 from services.session import add_session_arguments, open_session
 
 
+ACCESS_LOG = "zenoh::net::routing::interceptor::access_control"   # the module whose trace lines --log-access keeps
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--access-control", type=Path, default=None, metavar="FILE",
                         help="a zenoh access_control block (JSON5), e.g. deploy/zenoh/access-control.json5: "
                              "which user may publish on which keys")
+    parser.add_argument("--log-access", action="store_true",
+                        help="log every access decision the router takes, zenoh's own lines: '... Username(actor.0) "
+                             "... is unauthorized to Put (ingress) on acchservo/RUN/qtable' (for debugging the rules)")
     add_session_arguments(parser, default_mode="router")
 
 
@@ -39,6 +46,12 @@ def run(args: argparse.Namespace) -> int:
         if not args.access_control.is_file():
             raise UsageError(f"--access-control {args.access_control} does not exist")
         extra["access_control"] = args.access_control.read_text()
+    if args.log_access:
+        import os
+
+        import zenoh
+        os.environ["RUST_LOG"] = f"error,{ACCESS_LOG}=trace"
+        zenoh.init_log_from_env_or("error")
     with open_session(args, "router", extra) as session:
         if args.secrets is None:
             print("router: warning: no --secrets: any process that reaches this router may connect and publish "

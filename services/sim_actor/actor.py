@@ -21,7 +21,8 @@ import zlib
 import numpy as np
 
 from protocol import keys
-from protocol.messages import N_ACTIONS, EpisodeSummary, LearnerStatus, decode_counted, encode, new_incarnation
+from protocol.messages import (N_ACTIONS, EpisodeSummary, LearnerStatus, count, decode_counted, encode,
+                               new_incarnation, not_news)
 from protocol.signing import Signer, Verifier
 from services.acch import Codebook
 from services.lifecycle import stop_on_signals
@@ -78,6 +79,7 @@ class Actor:
         self.outbox: Outbox | None = None   # set by run(): what it sent, until a learner checkpoint holds it
         self.first_episode = 0              # the id of its first episode (after a predecessor's, on disk)
         self._learner_seen = None           # (learner incarnation, expected row, since when) of the last status
+        self._status_at: float | None = None   # the stamp of the last learner status taken
         self._floors: dict[str, int] = {}   # learner incarnation -> states of its latest checkpoint
         self._batch_lineage = ""            # the learner whose state ids the batch being filled holds
         Codebook.compile_search(self.replica.codebook.n_bins)   # now, not in the first step
@@ -115,7 +117,15 @@ class Actor:
     def on_learner_status(self, payload: bytes) -> None:
         """The learner's status: drop what its checkpoint holds; send again what it lacks."""
         status = decode_counted(payload, LearnerStatus, self.run_id, self.replica.rejected)
-        if status is None or self.outbox is None:
+        if status is None:
+            return
+        reason = not_news(status.wall_time, self._status_at)
+        if reason:
+            count(self.replica.rejected, reason)     # a replayed status would resend or ack the wrong rows
+            return
+        self._status_at = status.wall_time
+        self.replica.table.announce(status.learner_incarnation, status.version)
+        if self.outbox is None:
             return
         me, incarnation = self.config.actor_id, self.batches.incarnation
         self._floors[status.learner_incarnation] = status.checkpoint_states

@@ -3,7 +3,10 @@
 Messages of the project are decoded and printed whole, arrays summarised (dtype, shape, min,
 max, mean, and the values when there are at most ``SMALL`` of them; ``--full`` prints every
 value); any other payload is shown as its size and encoding (and the text, if it is UTF-8). With
-``--secrets`` they log in as the run's read-only viewer and say who signed each sample.
+``--secrets`` they log in as the run's read-only viewer and say who signed each sample, and a
+signed sample that is not news is shown ``refused`` by why (``Freshness``): a status or summary
+no newer than the last on its key, stamped ahead of this clock or a minute before it; a table or
+codebook older than what the learner's latest status announced.
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ import math
 
 import numpy as np
 
-from protocol.messages import ProtocolError, decode
+from protocol.messages import MAX_STATUS_AGE_S, ProtocolError, decode, not_news
 from services.session import add_session_arguments
 
 SMALL = 16
@@ -46,11 +49,41 @@ def _plain(value, full: bool):
     return value
 
 
+class Freshness:
+    """What a reader has taken so far, to tell news from a replay: the latest stamp of each key's
+    statuses and summaries, and what the learner's latest status announced (its version, its
+    states)."""
+
+    def __init__(self):
+        self.stamps: dict[str, float] = {}
+        self.announced: tuple[str, int, int] | None = None   # (learner incarnation, version, states)
+
+    def verdict(self, key: str, message) -> str | None:
+        """Why ``message`` (signed, on ``key``) is not news, or None; takes it when it is."""
+        if message.kind in ("learner_status", "monitor_status", "episode"):
+            reason = not_news(message.wall_time, self.stamps.get(key),
+                              max_age=None if message.kind == "episode" else MAX_STATUS_AGE_S)
+            if reason is None:
+                self.stamps[key] = message.wall_time
+                if message.kind == "learner_status":
+                    self.announce(message)
+            return reason
+        if self.announced is not None and message.learner_incarnation == self.announced[0]:
+            if message.kind == "qtable" and message.full and message.version < self.announced[1]:
+                return "replayed"
+            if message.kind == "codebook" and message.total < self.announced[2]:
+                return "replayed"
+        return None
+
+    def announce(self, status) -> None:
+        self.announced = (status.learner_incarnation, status.version, status.n_states)
+
+
 def describe(key: str, payload: bytes, encoding: str, full: bool = False, verifier=None,
-             attachment: bytes | None = None) -> dict:
+             attachment: bytes | None = None, freshness: Freshness | None = None) -> dict:
     """One sample as a JSON-ready dict: the decoded message, or what can be said of the bytes;
     with a ``verifier`` (``--secrets``), who signed it (``signed_by``) or why the run's keys do
-    not vouch for it (``refused``)."""
+    not vouch for it (``refused``), a replay included (``freshness``)."""
     line = {"key": key, "encoding": encoding, "size": len(payload)}
     if verifier is not None:
         try:
@@ -68,6 +101,11 @@ def describe(key: str, payload: bytes, encoding: str, full: bool = False, verifi
         return line
     line["kind"] = message.kind
     line["message"] = _plain({name: getattr(message, name) for name in type(message).model_fields}, full)
+    if "signed_by" in line and freshness is not None:
+        reason = freshness.verdict(key, message)
+        if reason:
+            del line["signed_by"]
+            line["refused"] = reason
     return line
 
 

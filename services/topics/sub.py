@@ -11,7 +11,7 @@ from services.errors import UsageError
 from services.lifecycle import stop_on_signals
 from services.session import attachment_of, identity, open_session
 
-from . import add_common_arguments, describe, print_line
+from . import Freshness, add_common_arguments, describe, print_line
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,6 +27,7 @@ def run(args: argparse.Namespace) -> int:
     samples: queue.Queue = queue.Queue(maxsize=10_000)
     deadline = time.time() + args.timeout if args.timeout else float("inf")
     seen = 0
+    freshness = Freshness()
     login = identity(args, "sub")
     with open_session(args, "sub", login=login) as session:
         try:
@@ -40,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
                     key, payload, encoding, attachment = samples.get(timeout=0.1)
                 except queue.Empty:
                     continue
-                print_line(describe(key, payload, encoding, args.full, login.verifier, attachment))
+                print_line(describe(key, payload, encoding, args.full, login.verifier, attachment, freshness))
                 seen += 1
         finally:
             subscriber.undeclare()

@@ -10,7 +10,7 @@ import sys
 import time
 
 from protocol import keys
-from protocol.messages import EpisodeSummary, LearnerStatus, MonitorStatus, decode_counted
+from protocol.messages import EpisodeSummary, LearnerStatus, MonitorStatus, count, decode_counted, not_news
 from services.errors import ServiceError
 from services.session import Inbox, Item, identity, open_session, session_args
 
@@ -84,22 +84,42 @@ class Supervisor:
         self.episodes: dict[str, int] = {}    # actor id -> its episodes so far (a restarted actor runs the rest)
         self.steps: dict[str, int] = {}
         self.rejected: dict[str, int] = {}
+        self.last_episode_at: dict[str, float] = {}   # actor id -> its latest summary's stamp
         self.handlers = {"monitor": self._status("monitor", MonitorStatus),
                          "learner": self._status("learner", LearnerStatus), "episode": self._on_episode}
 
     def _on_episode(self, item: Item) -> None:
+        """A summary counts for the actor whose key and signature it came with (``wrong_actor``
+        otherwise), once, in order, never stamped ahead of this clock."""
         summary = decode_counted(item.payload, EpisodeSummary, self.run_id, self.rejected)
-        if summary is not None:
-            actor = summary.actor_id
-            self.sent[actor] = max(self.sent.get(actor, 0), summary.transitions_sent)
-            self.episodes[actor] = self.episodes.get(actor, 0) + 1
-            self.steps[actor] = self.steps.get(actor, 0) + summary.steps
+        if summary is None:
+            return
+        if keys.parse_episodes(item.key) != summary.actor_id:
+            count(self.rejected, "wrong_actor")
+            return
+        reason = not_news(summary.wall_time, self.last_episode_at.get(summary.actor_id), max_age=None)
+        if reason:
+            count(self.rejected, reason)
+            return
+        actor = summary.actor_id
+        self.last_episode_at[actor] = summary.wall_time
+        self.sent[actor] = max(self.sent.get(actor, 0), summary.transitions_sent)
+        self.episodes[actor] = self.episodes.get(actor, 0) + 1
+        self.steps[actor] = self.steps.get(actor, 0) + summary.steps
 
     def _status(self, kind: str, cls):
+        """The latest status of ``kind``: only one newer than the one held (``not_news``), so a
+        replayed status of a minute before is not taken for the run's progress."""
         def on_status(item: Item) -> None:
             message = decode_counted(item.payload, cls, self.run_id, self.rejected)
-            if message is not None:
-                self.latest[kind] = message
+            if message is None:
+                return
+            held = self.latest[kind]
+            reason = not_news(message.wall_time, held.wall_time if held is not None else None)
+            if reason:
+                count(self.rejected, reason)
+                return
+            self.latest[kind] = message
         return on_status
 
     def run(self, minutes: float | None, stop_on_convergence: bool, progress: Progress) -> MonitorStatus | None:
