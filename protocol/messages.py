@@ -230,6 +230,9 @@ class TransitionBatch(Message):
     # the angular harmonic the codebook reads rotations from on this object (1: the first; an
     # object whose top repeats a quarter turn on reads from the 2nd, services/acch/codebook.py)
     state_harmonic: int = Field(1, ge=1, le=MAX_STATE_HARMONIC)
+    # the task: the paper's (the object at its place) or "precise" (the object anywhere near it,
+    # another cell: services/env/precise.py)
+    task: Literal["paper", "precise"] = "paper"
     first_seq: int = Field(ge=0, le=MAX_INT - MAX_BATCH)
     episode_id: Array
     step: Array

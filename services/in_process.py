@@ -65,11 +65,12 @@ def train_steps(actor, steps: int, seed: int) -> int:
 
 
 def evaluation_env(actor, **settings):
-    """An env of ``actor``'s object that labels images as it does (its smoothing and tone correction), for
-    evaluating what it trained: another view would match other states."""
-    from services.env.view import VIEW_FLAGS
+    """An env of ``actor``'s object and task that labels images as it does (its smoothing and tone
+    correction), for evaluating what it trained: another view or cell would match other states."""
     from services.env.acch_servo import AcchServoEnv
+    from services.env.view import VIEW_FLAGS
     settings.setdefault("object", actor.env.object)
+    settings.setdefault("task", actor.env.task)
     return AcchServoEnv(**{name: getattr(actor.config, name) for name in VIEW_FLAGS}, **settings)
 
 

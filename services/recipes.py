@@ -5,8 +5,10 @@ learner's and the actors' own defaults and compose.
 (quality on the 360 rolls and on held-out rolls, robustness to light, few trials, training
 time; robustness to a real camera; docs, ``bench/repeatability.py`` and ``bench/reality.py``):
 hindsight, 20,000 env steps under a random light and a random camera each episode, each image
-smoothed (sigma 1.5 px) and its tone curve undone before labelling. The others keep the
-budgets, exploration and light they were measured with, and the ideal camera.
+smoothed (sigma 1.5 px) and its tone curve undone before labelling, on the precise task (the
+object anywhere near its place, the grasp pose to a fraction of a roll step). The others keep
+the budgets, exploration and light they were measured with, the ideal camera and the paper's
+task (the reproduction's).
 
 No imports from the services: every service may read this table.
 """
@@ -30,6 +32,8 @@ class Recipe:
     camera_randomize: str | None = None  # a CameraRandomizer preset (real), or None: the ideal camera
     smoothing_px: float = 0.0           # the view: Gaussian blur before labelling (sigma, px) ...
     tone_correction: bool = False       # ... and the tone curve read from each episode's first image
+    task: str = "paper"                 # the paper's task, or "precise": the object anywhere, the grasp pose
+                                        # to a fraction of a roll step (services/env/precise.py)
 
     def view(self) -> dict:
         """How this recipe's images become labels (``--smoothing-px``, ``--tone-correction``)."""
@@ -43,7 +47,7 @@ RECIPES = {
     # few trials and every light: run-to-run figures in bench/repeatability.py
     # and a real camera: bench/reality.py
     "hindsight": Recipe(epsilon_episodes=50, steps=20_000, light_randomize=TRAINING_LIGHTS,
-                        camera_randomize="real", smoothing_px=1.5, tone_correction=True),
+                        camera_randomize="real", smoothing_px=1.5, tone_correction=True, task="precise"),
     # dyna about 7.5 minutes with 2 actors on 2 cores, q and mc about 10
     "dyna": Recipe(epsilon_episodes=200, episodes=5000),
     "q": Recipe(epsilon_episodes=1000, episodes=10_000),

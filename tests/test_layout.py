@@ -15,17 +15,19 @@ ALLOWED = {
     "protocol": set(),
     "services.acch": {"protocol"},
     "services.task": {"protocol", "services.acch"},
+    "services.servo": set(),            # images and frames in, commands out: no simulator, no service
     "services.world": {"protocol", "services.acch", "services.shared"},
-    "services.env": {"protocol", "services.acch", "services.task", "services.world", "services.shared"},
-    "services.sim_actor": {"protocol", "services.acch", "services.task", "services.world", "services.env",
-                           "services.shared"},
+    "services.env": {"protocol", "services.acch", "services.task", "services.world", "services.servo",
+                     "services.shared"},
+    "services.sim_actor": {"protocol", "services.acch", "services.task", "services.world", "services.servo",
+                           "services.env", "services.shared"},
     "services.learner": {"protocol", "services.acch", "services.task", "services.shared"},
     "services.router": {"protocol", "services.shared"},
     "services.topics": {"protocol", "services.shared"},
     "services.monitor": {"protocol", "services.acch", "services.task", "services.shared"},
     # the wiring of `acch-servo eval`: the world and the env, never the actor service
-    "services.evaluation": {"protocol", "services.acch", "services.task", "services.world", "services.env",
-                            "services.learner", "services.shared"},
+    "services.evaluation": {"protocol", "services.acch", "services.task", "services.world", "services.servo",
+                            "services.env", "services.learner", "services.shared"},
 }
 SHARED = {p.stem for p in (ROOT / "services").glob("*.py")} - {"__init__", "train", "in_process", "cli"}
 

@@ -75,6 +75,8 @@ from services.world.camera import apply as camera_image
 from services.world.light import DEFAULT_LIGHT
 from services.world.palette_cache import install_constancy_table, scene_palette
 from services.world.physics import KatanaPhysics
+from .precise import PreciseServo
+from .tasks import TASKS
 from .view import view_digest
 from services.task import (DEFAULT_GOAL_TOLERANCE_DEG, DEFAULT_JOINT_NOISE_DEG, DEFAULT_MAX_STEPS,  # noqa: F401
                    GOAL_ELEVATION_DEG, GoalCheck, Rewards, roll_error_deg)
@@ -103,7 +105,10 @@ class AcchServoEnv(gym.Env):
                  n_colors: int = 20, n_angle_bins: int = 10, radius: float = DEFAULT_RADIUS,
                  light=DEFAULT_LIGHT, color_constancy: str = DEFAULT_CONSTANCY,
                  camera: CameraSettings | dict | None = None, placement_offset_mm=(0.0, 0.0),
-                 smoothing_px: float = 0.0, tone_correction: bool = False):
+                 smoothing_px: float = 0.0, tone_correction: bool = False, task: str = "paper",
+                 placement_radius_mm: float | None = None):
+        if task not in TASKS:
+            raise ValueError(f"task must be one of {', '.join(TASKS)}, got {task!r}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if not (math.isfinite(joint_noise_deg) and joint_noise_deg >= 0):
@@ -119,7 +124,8 @@ class AcchServoEnv(gym.Env):
         self.goal_check = GoalCheck(tolerance_deg=DEFAULT_GOAL_TOLERANCE_DEG)
         self.rewards = rewards or Rewards()
         self.n_colors, self.n_angle_bins, self.radius = n_colors, n_angle_bins, radius
-        self.physics = KatanaPhysics(camera_distance_m=camera_distance_m, object=object)
+        self.task = task
+        self.physics = KatanaPhysics(camera_distance_m=camera_distance_m, object=object, anywhere=task == "precise")
         self.object = self.physics.object
         self.palette, self.palette_path = scene_palette(self.physics, n_colors)
         self.mask = disk_mask(self.physics.image_size)
@@ -134,6 +140,8 @@ class AcchServoEnv(gym.Env):
         if goal_tolerance_deg is None:
             goal_tolerance_deg = self.derived_tolerance()
         self.goal_check = GoalCheck(tolerance_deg=float(goal_tolerance_deg))
+        self.servo = PreciseServo(self) if task == "precise" else None
+        self.placement_radius_mm = self._placement_radius(placement_radius_mm)
         n_bins = acch_length(n_colors, n_angle_bins)
         self.observation_space = gym.spaces.Box(0.0, 1.0, shape=(n_bins,), dtype=np.float32)
         self.action_space = gym.spaces.Discrete(N_ACTIONS)
@@ -144,6 +152,18 @@ class AcchServoEnv(gym.Env):
         self.elevation_deg = 0.0  # commanded
         self.roll_deg = 0.0       # commanded
         self.steps = 0
+
+    def _placement_radius(self, given: float | None) -> float:
+        """How far from its place the object stands at random each episode (mm): the precise
+        task's whole disk by default (``given``: at most that); the paper's task: 0 (the object
+        at ``set_placement``'s offset)."""
+        room = self.servo.radius_mm if self.servo is not None else 0.0
+        if given is None:
+            return room
+        if not (isinstance(given, (int, float, np.integer, np.floating)) and math.isfinite(given) and 0 <= given <= room):
+            raise ValueError(f"placement_radius_mm must be a number of mm in 0..{room:g} (the arm's room to aim "
+                             f"around {self.object.name}'s place{'' if room else ' in the paper task: none'}), got {given!r}")
+        return float(given)
 
     @property
     def view_digest(self) -> str:
@@ -170,9 +190,11 @@ class AcchServoEnv(gym.Env):
         self.physics.set_mount(self.camera.mount_tilt_deg, self.camera.mount_offset_mm)
 
     def set_placement(self, offset_mm=(0.0, 0.0)) -> None:
-        """Stand the pack ``offset_mm`` (x, y, mm) off its nominal place; the arm still aims at
-        the nominal centre."""
+        """Stand the pack ``offset_mm`` (x, y, mm) off its nominal place. The paper's task: the
+        arm still aims at the nominal centre. The precise task: where the object stands in the
+        episodes that draw none (``placement_radius_mm`` 0), the arm aiming where it sees it."""
         self.physics.set_placement(offset_mm)
+        self.placement_offset_mm = self.physics.placement_offset_mm
 
     def labels(self, rgb: np.ndarray, gains: np.ndarray | None = None) -> np.ndarray:
         """Palette labels of an image after colour constancy (``gains``: a correction already
@@ -194,6 +216,7 @@ class AcchServoEnv(gym.Env):
         return self._state(self.labels(rgb, gains))
 
     def _state(self, labels: np.ndarray) -> np.ndarray:
+        self._labels = labels
         return acch(labels, self.n_colors, self.n_angle_bins, self.radius, self.mask)
 
     def goal_features(self, rgb: np.ndarray, gains: np.ndarray | None = None) -> np.ndarray:
@@ -228,8 +251,20 @@ class AcchServoEnv(gym.Env):
                 coherence(mine, goal, n, bins, period))
 
     def _move(self) -> np.ndarray:
-        self.physics.move_to(self.elevation_deg, self.roll_deg, self.joint_noise_deg, self.np_random)
-        return self.perceive(camera_image(self.physics.render(), self.camera, self.np_random))
+        """Command the pose (where the servo aims, in the precise task), see, and the state;
+        the precise task's servo centres from what it saw."""
+        self._command_and_see()
+        obs = self.perceive(self._image)
+        if self.servo is not None:
+            self.servo.centre(self._labels)
+        return obs
+
+    def _command_and_see(self) -> np.ndarray:
+        """Command the pose, with its joint noise, and the camera's image of it (not yet read)."""
+        aim = (0.0, 0.0) if self.servo is None else self.servo.aim_mm
+        self.physics.move_to(self.elevation_deg, self.roll_deg, self.joint_noise_deg, self.np_random, aim_mm=aim)
+        self._image = camera_image(self.physics.render(), self.camera, self.np_random)
+        return self._image
 
     def set_view(self, smoothing_px: float = 0.0, tone_correction: bool = False) -> None:
         """How images become labels from now on: a Gaussian blur of ``smoothing_px`` before
@@ -438,9 +473,10 @@ class AcchServoEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         options = dict(options or {})
-        unknown = set(options) - {"object_roll_deg"}
+        known = {"object_roll_deg", "placement_offset_mm"}
+        unknown = set(options) - known
         if unknown:
-            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; the one option is 'object_roll_deg'")
+            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; the options are {', '.join(sorted(known))}")
         roll = options.get("object_roll_deg")
         if roll is None:
             roll = float(self.np_random.uniform(0.0, 360.0))
@@ -452,6 +488,10 @@ class AcchServoEnv(gym.Env):
             raise ValueError(f"object_roll_deg must be a finite number of degrees, got {roll!r}")
         self.object_roll_deg = roll % 360.0
         self.physics.set_object_roll(self.object_roll_deg)
+        if self.servo is not None:
+            self._place(options.get("placement_offset_mm"))
+        elif options.get("placement_offset_mm") is not None:
+            self.set_placement(options["placement_offset_mm"])     # the paper's task: the arm aims at the place
         self._started = True
         self.elevation_deg, self.roll_deg, self.steps = 0.0, 0.0, 0
         self.new_view()
@@ -478,11 +518,41 @@ class AcchServoEnv(gym.Env):
             comparison = self.goal_comparison(self._image, self.object_roll_deg)
             outcome = "goal" if self.goal_check.is_goal(comparison[0], comparison[2]) else "crash"
             reward = self.rewards.goal if outcome == "goal" else self.rewards.crash
+            if self.servo is not None:           # the precise task: the last fraction of a step, from the image
+                self.servo.fine(self._image)
         truncated = not terminated and self.steps >= self.max_steps
         if truncated:
             outcome = "timeout"
         reward -= self.rewards.step_cost
         return obs, float(reward), terminated, truncated, self._info(outcome, comparison)
+
+    def _place(self, given) -> None:
+        """The precise task: the object where ``given`` puts it (x, y mm from its place; within
+        the arm's room), else anywhere within ``placement_radius_mm``, drawn from the episode's
+        generator; the arm's aim back at the object's place."""
+        if given is not None:
+            try:
+                dx, dy = (float(v) for v in given)
+            except (TypeError, ValueError):
+                raise ValueError(f"placement_offset_mm must be x, y in mm, got {given!r}") from None
+            room = self.servo.radius_mm
+            if not (math.isfinite(dx) and math.isfinite(dy) and math.hypot(dx, dy) <= room + 1e-9):
+                raise ValueError(f"placement_offset_mm {dx:g},{dy:g} lies {math.hypot(dx, dy):.1f} mm from "
+                                 f"{self.object.name}'s place, beyond the {room:g} mm the arm can aim within")
+            offset = (dx, dy)
+        elif self.placement_radius_mm > 0:
+            offset = self.servo.draw_placement(self.np_random)
+            r = math.hypot(*offset)
+            if r > self.placement_radius_mm:
+                offset = tuple(v * self.placement_radius_mm / r for v in offset)
+        else:
+            offset = self.placement_offset_mm       # none drawn: where set_placement put it
+        self.physics.set_placement(offset)
+        self.servo.reset()
+
+    def read_as_the_episode(self, image: np.ndarray) -> np.ndarray:
+        """A camera image as this episode reads its images: with its tone curve undone."""
+        return image if self._tone_lut is None else cv2.LUT(image, self._tone_lut)
 
     def render(self):
         if self.render_mode == "rgb_array":
@@ -509,4 +579,9 @@ class AcchServoEnv(gym.Env):
             "goal_coherence": None if comparison is None else comparison[2],
             "outcome": outcome,
             "steps": self.steps,
+            **({} if self.servo is None else {
+                "position_error_mm": self.physics.grasp_offset_m() * 1000.0,   # truth, for the evaluation
+                "placement_offset_mm": self.physics.placement_offset_mm,
+                "aim_mm": tuple(float(v) for v in self.servo.aim_mm),
+                "fine_steps": self.servo.fine_steps, "aligned": self.servo.aligned}),
         }

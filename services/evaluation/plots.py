@@ -1,4 +1,5 @@
-"""The evaluation's figures: roll errors (paper Figs. 4, 6) and Q of action 3 (Figs. 5, 7)."""
+"""The evaluation's figures: roll errors (paper Figs. 4, 6), Q of action 3 (Figs. 5, 7) and, in the
+precise task, every episode's final pose error (roll against position)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,9 @@ from pathlib import Path
 import numpy as np
 
 from services.plotting import pyplot as _pyplot
+from services.plotting import save
+
+from .grasp import CONVERGED
 
 
 def roll_errors(results: list[dict], mean_error: float, path: Path) -> Path:
@@ -31,13 +35,34 @@ def roll_errors(results: list[dict], mean_error: float, path: Path) -> Path:
     return path
 
 
+def grasp_errors(results: list[dict], path: Path) -> Path:
+    """The final pose of every episode as a point: its roll error against its position error, the
+    converged regions (within 1 deg and 5 mm, within 1 deg and 1 cm) drawn as boxes."""
+    plt = _pyplot()
+    position = np.array([r["position_error_mm"] for r in results])
+    roll = np.array([r["error_deg"] for r in results])
+    fig, ax = plt.subplots(figsize=(5.6, 4.2), dpi=100)
+    for (name, deg, mm), colour in zip(CONVERGED, ("tab:green", "tab:olive")):
+        share = np.mean((roll <= deg) & (position <= mm))
+        ax.add_patch(plt.Rectangle((0, 0), mm, deg, fill=False, ec=colour, lw=1.2, ls="--",
+                                   label=f"within {deg:g} deg and {mm:g} mm: {share:.0%}"))
+    ax.scatter(position, roll, s=9, color="tab:blue", alpha=0.7, zorder=2)
+    ax.set_xlabel("position error (mm, the gripper axis from the grasp centre)")
+    ax.set_ylabel("roll error (deg)")
+    ax.set_xlim(0, max(11.0, float(position.max()) * 1.05))
+    ax.set_ylim(0, max(1.2, float(roll.max()) * 1.05))
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title(f"Final pose error of {len(results)} episodes")
+    return save(fig, path)
+
+
 def q_grid(policy, object_roll_deg: float = 50.0, step_deg: float = 5.0,
            action: int = 2, task_object=None) -> tuple[np.ndarray, np.ndarray]:
     """(Q of ``action``, the matched state) at every (elevation, gripper roll) of 0..90 x 0..90,
     noise-free renders; rows are elevations, columns gripper rolls."""
     from services.env.acch_servo import AcchServoEnv
 
-    env = AcchServoEnv(object=task_object, joint_noise_deg=0.0)
+    env = AcchServoEnv(object=task_object, joint_noise_deg=0.0, task=policy.trained.task)
     physics = env.physics
     physics.set_object_roll(object_roll_deg)
     angles = np.arange(0.0, 90.0 + 1e-9, step_deg)

@@ -33,9 +33,13 @@ class GreedyPolicy:
         return self.q[self.state(acch)]
 
 
-def rollout(env, policy: GreedyPolicy, roll: float, seed: int) -> dict:
-    """One greedy episode from elevation 0, roll 0; its end as a dict (eval.json's rows)."""
-    obs, info = env.reset(seed=seed, options={"object_roll_deg": roll})
+def rollout(env, policy: GreedyPolicy, roll: float, seed: int, placement_offset_mm=None) -> dict:
+    """One greedy episode from elevation 0, roll 0 (the object at ``placement_offset_mm``, when
+    given); its end as a dict (eval.json's rows)."""
+    options = {"object_roll_deg": roll}
+    if placement_offset_mm is not None:
+        options["placement_offset_mm"] = placement_offset_mm
+    obs, info = env.reset(seed=seed, options=options)
     steps, in_place = 0, InPlace()
     while True:
         rise = must_rise(steps, env.max_steps, info["commanded_elevation_deg"])
@@ -45,7 +49,11 @@ def rollout(env, policy: GreedyPolicy, roll: float, seed: int) -> dict:
         steps += 1
         if terminated or truncated:
             break
+    fine = info.get("fine_steps", 0)
     return {"object_roll_deg": roll, "final_roll_deg": info["gripper_roll_deg"],
             "final_elevation_deg": info["gripper_elevation_deg"], "error_deg": info["roll_error_deg"],
-            "error_360_deg": info["roll_error_360_deg"], "outcome": info["outcome"], "steps": steps,
-            "turning_deg": env.roll_error(0.0, roll)[0]}   # how far the goal is from the start's roll
+            "error_360_deg": info["roll_error_360_deg"], "outcome": info["outcome"], "steps": steps + fine,
+            "turning_deg": env.roll_error(0.0, roll)[0],   # how far the goal is from the start's roll
+            # where the gripper's axis passes the grasp centre (either task: the paper's aims at the place)
+            "position_error_mm": env.physics.grasp_offset_m() * 1000.0, "fine_steps": fine,
+            "placement_offset_mm": list(env.physics.placement_offset_mm)}

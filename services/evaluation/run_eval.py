@@ -21,11 +21,13 @@ from pydantic import ValidationError
 
 from services.errors import UsageError, from_validation
 from services.events import EventLog
+from services.evaluation.grasp import pose_figures, pose_line
 from services.acch.constancy import DEFAULT_METHOD, METHODS
 from services.world.camera import IDEAL as IDEAL_CAMERA
 from services.world.camera import CameraSettings, check_placement, describe
 from services.world.camera import add_arguments as camera_flags
 from services.world.camera import from_args as camera_from_args
+from services.env.tasks import check_placement_radius
 from services.env.view import VIEW_FLAGS, ViewSettings
 from services.env.view import add_view_arguments as view_flags
 from services.world.light import DEFAULT_LIGHT, parse_light
@@ -72,11 +74,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the object on the turntable, which must be the checkpoint's (default: the one "
                              "the checkpoint records)")
     view_flags(parser, defaults="the checkpoint's own, found from its run's train.json or the recipes")
+    parser.add_argument("--placement-radius-mm", type=float, default=None, metavar="MM",
+                        help="the precise task: each episode's object anywhere this near its place, drawn from the "
+                             "episode's seed (default: the arm's whole room around it, 40 mm for every built-in "
+                             "object); --placement-offset-mm X,Y puts it at one place instead")
     camera_flags(parser)
 
 
 def _init(checkpoint_path: str, noise_deg: float, light, color_constancy: str, camera: dict, placement,
-          view: dict, task_object) -> None:
+          view: dict, task_object, task: dict) -> None:
     from services.env.acch_servo import AcchServoEnv
 
     from .policy import GreedyPolicy
@@ -84,7 +90,7 @@ def _init(checkpoint_path: str, noise_deg: float, light, color_constancy: str, c
     _worker["policy"] = GreedyPolicy.load(Path(checkpoint_path))
     _worker["env"] = AcchServoEnv(object=task_object, joint_noise_deg=noise_deg, light=light,
                                   color_constancy=color_constancy,
-                                  camera=camera, placement_offset_mm=placement, **view)
+                                  camera=camera, placement_offset_mm=placement, **view, **task)
 
 
 def _episode(job: tuple[int, float, int]) -> dict:
@@ -102,13 +108,15 @@ def episode_seeds(seed: int, n: int) -> list[int]:
 def evaluate(checkpoint_path: Path, rolls: list[float], workers: int, noise_deg: float, seed: int,
              progress=None, light=DEFAULT_LIGHT, color_constancy: str = DEFAULT_METHOD,
              camera: CameraSettings = IDEAL_CAMERA, placement=(0.0, 0.0), view: dict | None = None,
-             task_object=None) -> list[dict]:
+             task_object=None, task: dict | None = None) -> list[dict]:
+    """Every roll's greedy episode, in ``workers`` processes; ``task``: the env's task settings
+    (``task``, ``placement_radius_mm``; default the paper's)."""
     jobs = [(i, r, s) for i, (r, s) in enumerate(zip(rolls, episode_seeds(seed, len(rolls))))]
     results = []
     ctx = mp.get_context("spawn")   # GL contexts do not survive fork
     with ctx.Pool(workers, initializer=_init,
                   initargs=(str(checkpoint_path), noise_deg, tuple(light), color_constancy,
-                            camera.model_dump(), tuple(placement), view or {}, task_object)) as pool:
+                            camera.model_dump(), tuple(placement), view or {}, task_object, task or {})) as pool:
         for result in pool.imap_unordered(_episode, jobs, chunksize=4):
             results.append(result)
             if progress:
@@ -141,6 +149,7 @@ def summarise(results: list[dict]) -> dict:
         "reached_top_rate": float(np.mean([r["outcome"] in ("goal", "crash") for r in results])),
         "mean_steps": float(np.mean([r["steps"] for r in results])),
         "by_turning": by_turning(results),
+        **pose_figures(results),
     }
 
 
@@ -231,39 +240,64 @@ def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:3
                         noise_deg: float = DEFAULT_JOINT_NOISE_DEG, seed: int = 0, figures: bool = True,
                         light=DEFAULT_LIGHT, color_constancy: str = DEFAULT_METHOD,
                         camera: CameraSettings = IDEAL_CAMERA, placement=(0.0, 0.0),
-                        view: dict | None = None, task_object=None) -> dict:
+                        view: dict | None = None, task_object=None, placement_radius_mm: float | None = None) -> dict:
     """The whole evaluation (``acch-servo eval``, and the end of ``acch-servo train``): the greedy
     controller over the rolls, ``OUT/eval.json`` and the figures; returns the report. ``view``:
     the image smoothing and tone correction (None, or a None in it: the checkpoint's own,
     ``checkpoint_view``). ``task_object``: the object (``--object``; None: the checkpoint's own,
-    ``checkpoint_object``)."""
+    ``checkpoint_object``). The task is the checkpoint's; in the precise one each episode's object
+    stands at ``placement`` when given, else anywhere within ``placement_radius_mm`` (default the
+    arm's whole room), drawn from the episode's seed."""
     rolls = parse_rolls(rolls_spec)
     light, placement = _check_settings(workers, noise_deg, light, placement, color_constancy)
     policy, task_object, view, palette = _controller(checkpoint_path, task_object, view, noise_deg)
+    task = _task_of(policy, task_object, placement, placement_radius_mm)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UsageError(f"--out {out} cannot be created: {exc.strerror}") from None
     started = time.time()
     results = evaluate(checkpoint_path, rolls, workers, noise_deg, seed, _progress_bar(started), light,
-                       color_constancy, camera, placement, view, task_object)
-    report = {**summarise(results),
+                       color_constancy, camera, placement, view, task_object, task)
+    report = {**summarise(results), "task": task["task"],
               "config": {"rolls": rolls_spec, "workers": workers, "noise_deg": noise_deg,
                          "seed": seed, "max_steps": DEFAULT_MAX_STEPS, "palette": palette,
                          "object": {"name": task_object.name, "digest": task_object.digest,
                                     "symmetry_deg": task_object.symmetry_deg, "source": task_object.source},
                          "light": list(light), "color_constancy": color_constancy,
-                         "camera": camera.changed(), "placement_offset_mm": list(placement), **view},
+                         "camera": camera.changed(), "placement_offset_mm": list(placement), **view, **task},
               "checkpoint": {"path": str(checkpoint_path), "version": policy.meta.get("version"),
                              "n_states": int(len(policy.q)), "settings": policy.meta.get("settings"),
                              "counters": policy.meta.get("counters"), "palette": policy.trained.palette,
                              "step_cost": policy.meta.get("step_cost")},
               "wall_time_s": time.time() - started,
-              "per_roll": [{k: r[k] for k in ("object_roll_deg", "final_roll_deg", "error_deg",
-                                              "error_360_deg", "outcome", "steps")} for r in results]}
+              "per_roll": [{k: r[k] for k in ("object_roll_deg", "final_roll_deg", "error_deg", "error_360_deg",
+                                              "outcome", "steps", "position_error_mm", "fine_steps",
+                                              "placement_offset_mm") if k in r} for r in results]}
     (out / "eval.json").write_text(json.dumps(report, indent=1))
     report["figures"] = _figures(report, results, policy, task_object, out, figures)
     return report
+
+
+def _task_of(policy, task_object, placement, radius_mm: float | None) -> dict:
+    """The env's task settings for the checkpoint's task: the precise task's placements (one
+    place given: it; else drawn within ``radius_mm``, one sentence when beyond the arm's room)."""
+    task = policy.trained.task
+    check_placement_radius(radius_mm, task_object, task)
+    if task != "precise":
+        return {"task": task}
+    if tuple(placement) != (0.0, 0.0):
+        if radius_mm:
+            raise UsageError("give --placement-offset-mm (one place) or --placement-radius-mm (anywhere within), not both")
+        from services.world.cell import placement_layout
+        from services.world.physics import arm
+        room = placement_layout(task_object, arm()).placement_radius_m * 1000.0
+        if math.hypot(*placement) > room + 1e-9:
+            raise UsageError(f"--placement-offset-mm {placement[0]:g},{placement[1]:g} lies "
+                             f"{math.hypot(*placement):.1f} mm from {task_object.name}'s place, beyond the {room:g} mm "
+                             f"the arm can aim within; give a place within {room:g} mm")
+        radius_mm = 0.0
+    return {"task": task, "placement_radius_mm": radius_mm}
 
 
 def _check_settings(workers: int, noise_deg: float, light, placement, color_constancy: str):
@@ -297,7 +331,7 @@ def _controller(checkpoint_path: Path, task_object, view: dict | None, noise_deg
     except ValidationError as exc:
         raise from_validation(exc) from None
     task_object = checkpoint_object(policy, checkpoint_path, task_object)
-    env = AcchServoEnv(object=task_object, joint_noise_deg=noise_deg)
+    env = AcchServoEnv(object=task_object, joint_noise_deg=noise_deg, task=policy.trained.task)
     try:
         view = checkpoint_view(policy, env.palette.digest, checkpoint_path, view)
         env.set_view(**view)
@@ -324,12 +358,15 @@ def _figures(report: dict, results: list[dict], policy, task_object, out: Path, 
     """The headline figures for TensorBoard, and (``figures``) the paper's two plots."""
     events = EventLog(out)
     events.scalars(0, {f"eval/{name}": report[name] for name in (
-        "mean_error_deg", "median_error_deg", "p95_error_deg", "max_error_deg", "success_rate", "reached_top_rate")})
+        "mean_error_deg", "median_error_deg", "p95_error_deg", "max_error_deg", "success_rate", "reached_top_rate",
+        "mean_position_mm", "p95_position_mm", "max_position_mm") if name in report})
     written = []
     if figures:
         from . import plots
         written = [plots.roll_errors(results, report["mean_error_deg"], out / "roll_errors.png"),
                    plots.q_values_action3(policy, out / "q_values_action3.png", task_object=task_object)]
+        if report["task"] == "precise":
+            written.append(plots.grasp_errors(results, out / "grasp_errors.png"))
         for figure in written:
             events.image(f"eval/{figure.stem}", figure)
     events.close()
@@ -349,7 +386,7 @@ def summary_line(report: dict, out: Path) -> str:
             f"mean steps {report['mean_steps']:.1f}; by turning from the start "
             + ", ".join(f"{k} deg {v['mean_error_deg']:.2f}" for k, v in report["by_turning"].items()
                         if v["mean_error_deg"] is not None)
-            + f"; {verdict(report)}; wrote {out / 'eval.json'}"
+            + pose_line(report) + f"; {verdict(report)}; wrote {out / 'eval.json'}"
             + (f" and {', '.join(str(f.name) for f in report['figures'])}" if report["figures"] else ""))
 
 
@@ -358,6 +395,6 @@ def run(args: argparse.Namespace) -> int:
     view = {name: getattr(args, name) for name in VIEW_FLAGS}
     report = evaluate_checkpoint(args.checkpoint, args.out, args.rolls, args.workers, args.noise_deg, args.seed,
                                  not args.no_figures, args.light, args.color_constancy, camera, placement, view,
-                                 args.object)
+                                 args.object, args.placement_radius_mm)
     print(summary_line(report, args.out))
     return 0

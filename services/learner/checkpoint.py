@@ -108,6 +108,14 @@ class Trained:
         found = self.meta.get("object")
         return found if isinstance(found, dict) and found.get("digest") else None
 
+    @property
+    def task(self) -> str:
+        """The task it was trained on: "paper" (the object at its place; every checkpoint from
+        before the task was chosen) or "precise" (the object anywhere near it)."""
+        found = self.meta.get("object")
+        task = found.get("task") if isinstance(found, dict) else None
+        return task if task in ("paper", "precise") else "paper"
+
 
 def load_trained(path: Path) -> Trained:
     """A checkpoint's codebook and Q-table; CheckpointError (one sentence) when it cannot be used."""

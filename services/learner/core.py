@@ -169,7 +169,8 @@ class TabularLearner:
         self.palette, self.step_cost = batch.palette, batch.step_cost
         if self.task_object is None:
             self._take_object({"digest": batch.object_digest, "name": batch.object_name,
-                               "symmetry_deg": batch.symmetry_deg, "state_harmonic": batch.state_harmonic})
+                               "symmetry_deg": batch.symmetry_deg, "state_harmonic": batch.state_harmonic,
+                               "task": batch.task})
         new_ids: dict[int, int] = {}
         states = self._resolve(batch, batch.state[skip:], new_ids)
         next_states = self._resolve(batch, batch.next_state[skip:], new_ids)
@@ -194,15 +195,15 @@ class TabularLearner:
         number expected next from this actor)."""
         if batch.new_acchs.shape[0] and batch.new_acchs.shape[1] != self.codebook.n_bins:
             raise ProtocolError("bins", f"ACCHs of {batch.new_acchs.shape[1]} bins, expected {self.codebook.n_bins}")
-        theirs = (batch.object_digest, batch.symmetry_deg, batch.state_harmonic)
+        theirs = (batch.object_digest, batch.symmetry_deg, batch.state_harmonic, batch.task)
         ours = self.task_object and (self.task_object["digest"], self.task_object["symmetry_deg"],
-                                     self.task_object["state_harmonic"])
+                                     self.task_object["state_harmonic"], self.task_object["task"])
         if ours and theirs != ours:
             raise ProtocolError("task_mismatch", f"transitions of object {batch.object_name or '(unnamed)'} "
                                 f"({batch.object_digest or 'not said'}, symmetry {batch.symmetry_deg:g} deg, "
-                                f"codebook harmonic {batch.state_harmonic}), this learner's are of "
+                                f"codebook harmonic {batch.state_harmonic}, task {batch.task}), this learner's are of "
                                 f"{self.task_object['name'] or '(unnamed)'} ({self.task_object['digest'] or 'not said'}, "
-                                f"symmetry {ours[1]:g} deg, codebook harmonic {ours[2]})")
+                                f"symmetry {ours[1]:g} deg, codebook harmonic {ours[2]}, task {ours[3]})")
         if self.palette is not None and batch.palette != self.palette:
             raise ProtocolError("palette_mismatch", f"ACCHs labelled with palette {batch.palette!r}, "
                                 f"this learner's are {self.palette!r}")
@@ -363,7 +364,8 @@ class TabularLearner:
         harmonic its top carries (``AcchServoEnv.state_harmonic``; 1 where not said)."""
         self.task_object = {"digest": str(task_object.get("digest", "")), "name": str(task_object.get("name", "")),
                             "symmetry_deg": float(task_object.get("symmetry_deg", 180.0)),
-                            "state_harmonic": int(task_object.get("state_harmonic", 1))}
+                            "state_harmonic": int(task_object.get("state_harmonic", 1)),
+                            "task": str(task_object.get("task", "paper"))}
         book = self.codebook
         book.set_rule(book.metric, book.threshold, book.budget, self.task_object["state_harmonic"])
         if self.hindsight is not None:

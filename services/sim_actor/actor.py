@@ -56,7 +56,8 @@ class Actor:
         self.env = env or AcchServoEnv(object=config.object, joint_noise_deg=config.joint_noise_deg,
                                        rewards=Rewards(step_cost=config.step_cost), camera=config.camera,
                                        placement_offset_mm=config.placement_offset_mm,
-                                       smoothing_px=config.smoothing_px, tone_correction=config.tone_correction)
+                                       smoothing_px=config.smoothing_px, tone_correction=config.tone_correction,
+                                       task=config.task, placement_radius_mm=config.placement_radius_mm)
         self.shard = Shard(config.actor_id, config.actor_index, config.n_actors)
         stream = config.actor_index if config.actor_index is not None else zlib.crc32(config.actor_id.encode())
         self.rng = np.random.default_rng([config.seed, stream])
@@ -67,7 +68,8 @@ class Actor:
         self.batches = BatchBuilder(run_id, config.actor_id, new_incarnation(),
                                     self.env.view_digest, self.env.rewards.step_cost,
                                     task_object={"object_digest": obj.digest, "object_name": obj.name[:64],
-                                                 "symmetry_deg": obj.symmetry_deg, "state_harmonic": harmonic})
+                                                 "symmetry_deg": obj.symmetry_deg, "state_harmonic": harmonic,
+                                                 "task": self.env.task})
         self.transitions_sent = 0
         self.episodes_done = 0
         self.steps_done = 0       # env steps taken (the --steps budget counts them)

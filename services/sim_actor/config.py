@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import argparse
 import uuid
+from typing import Literal
 
 from pydantic import ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from protocol import keys
 from services.config import add_field_flag, picked
 from services.errors import from_validation
-from services.recipes import DEFAULT_ALGO, EPSILON_EPISODES_BY_ALGO, unless_off
+from services.recipes import DEFAULT_ALGO, EPSILON_EPISODES_BY_ALGO, RECIPES, unless_off
 from services.session import add_session_arguments
 
+from services.env.tasks import TaskSettings, check_placement_radius
 from services.env.view import ViewSettings
 from services.world.builtin_objects import BUILT_IN
 from services.world.camera import IDEAL as IDEAL_CAMERA
@@ -27,13 +29,17 @@ from services.task import DEFAULT_JOINT_NOISE_DEG, DEFAULT_STEP_COST
 # Exploration by learning rule (services/recipes.py): the one-step rules need more of it than
 # the planning ones. train passes it to every actor; an actor alone takes the default rule's.
 
-FLAGS = ("object", "episodes", "steps", "light_randomize", "camera_randomize", "smoothing_px", "tone_correction", "seed", "epsilon_start", "epsilon_end", "epsilon_episodes", "batch_size", "outbox_mb", "outbox_dir",
-         "joint_noise_deg", "step_cost")
+FLAGS = ("object", "task", "placement_radius_mm", "episodes", "steps", "light_randomize", "camera_randomize",
+         "smoothing_px", "tone_correction", "seed", "epsilon_start", "epsilon_end", "epsilon_episodes", "batch_size",
+         "outbox_mb", "outbox_dir", "joint_noise_deg", "step_cost")
 
 
-class ActorConfig(ViewSettings):
-    """An actor's settings; the view's (``smoothing_px``, ``tone_correction``) from ``ViewSettings``."""
+class ActorConfig(ViewSettings, TaskSettings):
+    """An actor's settings; the view's (``smoothing_px``, ``tone_correction``) from ``ViewSettings``,
+    the task's from ``TaskSettings`` (the default recipe's task unless told)."""
     model_config = ConfigDict(extra="forbid")
+    task: Literal["paper", "precise"] = Field(RECIPES[DEFAULT_ALGO].task,
+                                              description=TaskSettings.model_fields["task"].description)
     actor_index: int | None = Field(0, ge=0)   # None: auto (see shard.py)
     n_actors: int = Field(1, ge=1)
     actor_id: str = "0"
@@ -80,6 +86,11 @@ class ActorConfig(ViewSettings):
     def _object(cls, value: str) -> str:
         checked_object(value)      # ObjectError: one sentence, before anything starts
         return value
+
+    @model_validator(mode="after")
+    def _room(self) -> "ActorConfig":
+        check_placement_radius(self.placement_radius_mm, checked_object(self.object), self.task)
+        return self
 
     @field_validator("light_randomize", "camera_randomize")
     @classmethod

@@ -98,9 +98,11 @@ def start_services(run_plan: TrainPlan, args, services: Services) -> list[str]:
 def actor_argv(run_plan: TrainPlan, args, k: int) -> list[str]:
     """Actor ``k``'s command line: its share of the budget, the recipe's light, camera and view."""
     argv = ["actor", "--actor-index", str(k), "--actors", str(args.actors), "--seed", str(args.seed),
-            "--object", run_plan.object_flag, "--step-cost", str(run_plan.step_cost),
+            "--object", run_plan.object_flag, "--task", run_plan.task, "--step-cost", str(run_plan.step_cost),
             "--epsilon-episodes", str(run_plan.recipe.epsilon_episodes),
             "--outbox-dir", str(run_plan.out / "outbox"), *run_plan.session_flags, *args.actor_arg]
+    if run_plan.placement_radius_mm is not None:
+        argv += ["--placement-radius-mm", f"{run_plan.placement_radius_mm:g}"]
     for flag, share in (("--episodes", run_plan.episode_shares[k]), ("--steps", run_plan.step_shares[k])):
         if share is not None:
             argv += [flag, str(share)]

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from services.config import add_field_flag
+from services.env.tasks import add_task_arguments
 from services.env.view import add_view_arguments as view_flags
 from services.learner.core import LearnerSettings
 from services.recipes import RECIPES
@@ -21,6 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"the object on the turntable: a built-in one ({', '.join(BUILT_IN)}) or a folder "
                              f"holding object.json (README: bring your own object; default {DEFAULT_OBJECT})")
     add_field_flag(parser, LearnerSettings, "algo")
+    add_task_arguments(parser, defaults="the algo's recipe: " + ", ".join(f"{r.task} for {a}" for a, r in RECIPES.items()))
     parser.add_argument("--step-cost", type=float, default=None,
                         help="the task's cost per step, subtracted from every reward the actors "
                              "publish (default 0.03 for hindsight and dyna, 0 for q and mc: the paper's rewards)")

@@ -20,6 +20,7 @@ from pydantic import ValidationError
 
 from protocol import keys
 from services import secrets
+from services.env.tasks import check_placement_radius
 from services.env.view import VIEW_FLAGS, ViewSettings
 from services.errors import UsageError, from_validation
 from services.learner import checkpoint
@@ -49,6 +50,8 @@ class TrainPlan:
     camera: CameraSettings
     placement: tuple[float, float]
     view: dict
+    task: str                        # "paper" or "precise" (services/env/tasks.py)
+    placement_radius_mm: float | None   # the precise task's disk (None: the arm's whole room)
     episodes: int | None
     steps: int | None
     episode_shares: list             # each actor's share of the budget (None: no such budget)
@@ -85,12 +88,15 @@ def plan(args: argparse.Namespace) -> TrainPlan:
     recipe = RECIPES[args.algo]
     camera, placement = camera_from_args(args)
     task_object = checked_object(args.object)      # ObjectError: one sentence, before anything starts
+    task = recipe.task if args.task is None else args.task
+    check_placement_radius(args.placement_radius_mm, task_object, task)
     episodes, steps = _budget_of(args, recipe)
     return TrainPlan(
         run_id=_run_id(args), out=Path(), endpoint=_free_endpoint(args.listen), recipe=recipe,
         task_object=task_object,
         object_flag=args.object if task_object.source == "built-in" else str(Path(args.object).resolve()),
-        step_cost=_step_cost(args), camera=camera, placement=placement, view=_view(args, recipe),
+        step_cost=_step_cost(args), camera=camera, placement=placement, view=_view(args, recipe), task=task,
+        placement_radius_mm=args.placement_radius_mm,
         light_randomize=randomizer("--light-randomize", args.light_randomize, recipe.light_randomize,
                                    LightRandomizer),
         camera_randomize=randomizer("--camera-randomize", args.camera_randomize, recipe.camera_randomize,
@@ -190,7 +196,7 @@ def defaults_taken(args) -> list[str]:
     taken = []
     if args.episodes is None and args.steps is None and args.minutes is None:
         taken.append("budget")
-    for name in ("light_randomize", "camera_randomize", "smoothing_px", "tone_correction"):
+    for name in ("light_randomize", "camera_randomize", "smoothing_px", "tone_correction", "task"):
         if getattr(args, name) is None:
             taken.append(name)
     return taken
@@ -204,7 +210,8 @@ def record(run: TrainPlan, args) -> None:
         "episodes": run.episodes, "steps": run.steps, "light_randomize": run.light_randomize,
         "epsilon_episodes": run.recipe.epsilon_episodes, "from_recipe": defaults_taken(args),
         "default_algo": DEFAULT_ALGO, "camera_randomize": run.camera_randomize, "camera": run.camera.changed(),
-        "placement_offset_mm": list(run.placement), **run.view,
+        "placement_offset_mm": list(run.placement), **run.view, "task": run.task,
+        "placement_radius_mm": run.placement_radius_mm,
         "minutes": args.minutes, "seed": args.seed, "router": run.endpoint,
         "secrets": str(run.secrets_dir) if run.secrets_dir else None,
         "learner_args": args.learner_arg, "actor_args": args.actor_arg, "started": time.time()}, indent=2))
@@ -219,12 +226,22 @@ def announce(run: TrainPlan, args) -> None:
     if view["smoothing_px"] or view["tone_correction"]:
         cell += (f", images smoothed {view['smoothing_px']:g} px" if view["smoothing_px"] else ", images") + \
             (" and tone-corrected" if view["tone_correction"] else "")
-    print(f"train: run {run.run_id}, {args.actors} actors, object {run.task_object.describe()}, algo {args.algo}"
-          f"{default}, budget {budget_text(run.episodes, run.steps, args.minutes)}, light {light}, camera {cell}, "
-          f"router {run.endpoint}, out {run.out}", flush=True)
+    print(f"train: run {run.run_id}, {args.actors} actors, object {run.task_object.describe()}, {task_text(run)}, "
+          f"algo {args.algo}{default}, budget {budget_text(run.episodes, run.steps, args.minutes)}, light {light}, "
+          f"camera {cell}, router {run.endpoint}, out {run.out}", flush=True)
     if run.secrets_dir:
         print(f"train: the router admits only this run's services, and each signs what it sends; to look in, "
               f"give watch, sub and get --secrets {run.secrets_dir}", flush=True)
+
+
+def task_text(run: TrainPlan) -> str:
+    if run.task == "paper":
+        return "task paper (the object at its place)"
+    from services.world.cell import placement_layout
+    from services.world.physics import arm
+    radius = run.placement_radius_mm
+    room = placement_layout(run.task_object, arm()).placement_radius_m * 1000
+    return f"task precise (the object anywhere within {room if radius is None else radius:g} mm of its place)"
 
 
 def budget_text(episodes, steps, minutes) -> str:

@@ -6,8 +6,10 @@ framing: at elevation 90 the top face's farthest point from the axis is ``VIEW_F
 distance from the camera (the pack's corners just reach the rim of the camera's disk of view),
 and the camera stays ``CLEARANCE_M`` outside the object's bounding sphere on the way up.
 
-The arm must reach that pose at every elevation. The object's centre stands at the pack's
-place when it can (0.31 m in front of the arm, 0.11 m below its base); otherwise at the place
+The arm must reach that pose at every elevation. In the task where the object may stand anywhere
+near its place (``placement_layout``), the arm must reach it while aiming at any point within
+``PLACEMENT_RADIUS_M`` of the place; that cell's place and distance are chosen for the room.
+Otherwise the object's centre stands at the pack's place when it can (0.31 m in front of the arm, 0.11 m below its base); otherwise at the place
 nearest to it, on a turntable raised or lowered to carry it, where the inverse kinematics
 solves every elevation with room to spare (``REACH_MARGIN``). An object whose framing no place
 allows is too large for this arm (``ObjectError``, one sentence).
@@ -31,6 +33,9 @@ CLEARANCE_M = 0.03
 PACK_TOP_RADIUS_M = math.hypot(0.0475, 0.0325)
 VIEW_FILL = PACK_TOP_RADIUS_M / (0.20 - 0.0975)   # the milk pack at 0.20 m: its corners at the view's rim
 SEARCH_X_M = np.round(np.arange(0.15, 0.45001, 0.005), 4)
+PLACEMENT_RADIUS_M = 0.04               # the task with the object anywhere: within 40 mm of its place
+MIN_PLACEMENT_RADIUS_M = 0.03           # ... at least 30 mm, where the arm's reach allows no more
+NEAREST_FRAMING = 0.85                  # ... the camera then as near as 0.85 of the framing distance
 SEARCH_Z_M = np.round(np.arange(-0.26, 0.10001, 0.005), 4)
 
 
@@ -49,6 +54,7 @@ class Layout:
     centre_z: float           # its height
     camera_distance_m: float
     turntable_top_z: float    # where the object's base stands
+    placement_radius_m: float = 0.0   # the object may stand anywhere this near its place (the arm aims there)
 
 
 def planar_ik(arm: Arm, rho: float, z: float, distance: float, elevation_deg: float):
@@ -77,6 +83,65 @@ def framing_distance(obj: SceneObject) -> float:
     """The camera distance that frames ``obj`` as the milk pack is framed (module docstring)."""
     framed = obj.half_height_m + obj.top_radius_m / VIEW_FILL
     return round(max(framed, obj.bounding_radius_m + CLEARANCE_M), 3)
+
+
+def _cos_elbows(arm: Arm, rho: np.ndarray, z: np.ndarray, distance: float, elevations_deg: np.ndarray) -> np.ndarray:
+    """``planar_ik``'s cos(elbow) for every (rho, z) pair (rows) at every elevation (columns)."""
+    e = np.radians(elevations_deg)[None, :]
+    reach = distance + arm.wrist_to_camera_m
+    dx = rho[:, None] - reach * np.cos(e)
+    dz = z[:, None] + reach * np.sin(e) - arm.shoulder_z
+    l1, l2 = arm.upper_arm_m, arm.forearm_m
+    return (dx * dx + dz * dz - l1 * l1 - l2 * l2) / (2 * l1 * l2)
+
+
+def _room(arm: Arm, z: float, distance: float) -> tuple[float, float]:
+    """(the place x, the room r) at height ``z``: the most room for aim points around a place
+    (every rho in x - r .. x + r reaches every elevation with ``REACH_MARGIN`` to spare), up to
+    ``PLACEMENT_RADIUS_M`` (1 mm steps), at the place nearest the pack's that has it."""
+    rho = np.round(np.arange(0.10, 0.50, 0.001), 4)
+    ok = (np.abs(_cos_elbows(arm, rho, np.full_like(rho, z), distance, np.arange(0, 91))) <= REACH_MARGIN).all(axis=1)
+    if not ok.any():
+        return NOMINAL_CENTRE_M[0], 0.0
+    edges = np.flatnonzero(np.diff(np.r_[0, ok.astype(np.int8), 0]))
+    stretches = [(float(rho[a]), float(rho[b - 1])) for a, b in zip(edges[::2], edges[1::2])]
+    lo, hi = max(stretches, key=lambda s: s[1] - s[0])
+    room = min(PLACEMENT_RADIUS_M, math.floor((hi - lo) / 2 * 1000 + 1e-9) / 1000)
+    x = min(max(NOMINAL_CENTRE_M[0], lo + room), hi - room)     # the room, as near the pack's place as it goes
+    return round(x, 3), room
+
+
+@functools.lru_cache(maxsize=64)
+def placement_layout(obj: SceneObject, arm: Arm) -> Layout:
+    """The cell of the task where the object may stand anywhere near its place: the place and
+    camera distance that leave the arm room to aim at every point within ``PLACEMENT_RADIUS_M``
+    (40 mm) of it at every elevation. The camera looks from the object's framing distance (or as
+    near as ``NEAREST_FRAMING`` of it, where the arm needs it: the cereal box); the place is the
+    one nearest the pack's with room for the whole disk, else the one with the most room (at
+    least ``MIN_PLACEMENT_RADIUS_M``; ObjectError otherwise)."""
+    h = obj.half_height_m
+    framing = framing_distance(obj)
+    lowest = TURNTABLE_BOTTOM_Z + TURNTABLE_MIN_THICKNESS_M + h
+    best = None          # (room, layout) of the most room seen
+    x0, z0 = NOMINAL_CENTRE_M
+    for distance in np.round(np.arange(framing, max(obj.bounding_radius_m + CLEARANCE_M, NEAREST_FRAMING * framing)
+                                       - 1e-9, -0.005), 3):
+        fitting = []
+        for z in SEARCH_Z_M[SEARCH_Z_M >= lowest]:
+            x, room = _room(arm, float(z), float(distance))
+            if best is None or room > best[0]:
+                best = (room, Layout(float(x), float(z), float(distance), round(float(z) - h, 6), room))
+            if room >= PLACEMENT_RADIUS_M:
+                fitting.append((float(z), float(x)))
+        if fitting:
+            z, x = min(fitting, key=lambda p: (p[1] - x0) ** 2 + (p[0] - z0) ** 2)
+            return Layout(x, z, float(distance), round(z - h, 6), PLACEMENT_RADIUS_M)
+    if best is None or best[0] < MIN_PLACEMENT_RADIUS_M:
+        room = 0.0 if best is None else best[0]
+        raise ObjectError(f"{obj.describe()} leaves the arm room to aim within {room * 1000:.0f} mm of its place "
+                          f"at most, fewer than the {MIN_PLACEMENT_RADIUS_M * 1000:.0f} mm the task with the object "
+                          f"anywhere needs; scale it down (size_m, or box_m for a box) or use --task paper")
+    return best[1]
 
 
 @functools.lru_cache(maxsize=64)

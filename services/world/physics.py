@@ -27,7 +27,7 @@ import numpy as np
 from services.errors import UsageError
 
 from .catalog import resolve
-from .cell import NOMINAL_CENTRE_M, TURNTABLE_BOTTOM_Z, Arm, Layout, layout, planar_ik
+from .cell import NOMINAL_CENTRE_M, TURNTABLE_BOTTOM_Z, Arm, Layout, layout, placement_layout, planar_ik
 from .light import DEFAULT_LIGHT, check_light
 from .objects import SceneObject
 
@@ -156,9 +156,12 @@ class KatanaPhysics:
     """
 
     def __init__(self, camera_distance_m: float | None = None, image_size: int = IMAGE_SIZE,
-                 object=None):
+                 object=None, anywhere: bool = False):
         self.object = resolve(object)
-        self.layout = cell_layout(self.object, camera_distance_m)
+        # anywhere: the cell where the object may stand within the layout's placement radius of
+        # its place, and the arm aims wherever it is (cell.placement_layout)
+        self.layout = placement_layout(self.object, arm()) if anywhere else cell_layout(self.object, camera_distance_m)
+        self.anywhere = bool(anywhere)
         self.model = load_model(self.object, self.layout)
         self.data = mujoco.MjData(self.model)
         self.image_size = int(image_size)
@@ -184,6 +187,8 @@ class KatanaPhysics:
         self.camera_distance_m = self.layout.camera_distance_m
         self.pan_nominal_rad = math.atan2(self.pack_centre[1] - self.shoulder[1],
                                           self.pack_centre[0] - self.shoulder[0])
+        self.top_z = float(self.pack_centre[2] + self.object.half_height_m)   # the object's top, at its place
+        self._object_geom = self.model.geom("pack").id
         self._renderer = None
         self._base_light = (self.model.light_diffuse.copy(), self.model.light_ambient.copy())
         self.light = DEFAULT_LIGHT
@@ -194,31 +199,40 @@ class KatanaPhysics:
             self.inverse_kinematics(elevation, 0.0)
 
     # -- kinematics ---------------------------------------------------------------------
-    def inverse_kinematics(self, gripper_elevation_deg: float, gripper_roll_deg: float) -> np.ndarray:
-        """Joint angles (rad; pan, lift1..3, wrist_roll) putting the camera at the pose.
+    def inverse_kinematics(self, gripper_elevation_deg: float, gripper_roll_deg: float,
+                           aim_mm=(0.0, 0.0)) -> np.ndarray:
+        """Joint angles (rad; pan, lift1..3, wrist_roll) putting the camera at the pose, looking
+        at the point ``aim_mm`` (x, y on the table, mm) from the object's place, at its centre's
+        height.
 
-        Analytic: the pan faces the pack; the pitch chain is a planar 2-link problem for the
+        Analytic: the pan faces the point; the pitch chain is a planar 2-link problem for the
         wrist-pitch joint, whose gripper must point along the optical axis (the three lift
-        angles sum to the elevation); the wrist roll is the gripper roll. Elbow up.
+        angles sum to the elevation); the wrist roll is the gripper roll, less the part of the
+        pan's turn that turns the camera about its own axis (its sine of the elevation: all of
+        it from straight above), so a gripper roll turns the view alike wherever the arm aims.
+        Elbow up.
         """
-        rho_o = math.hypot(self.pack_centre[0] - self.shoulder[0], self.pack_centre[1] - self.shoulder[1])
-        shoulder, elbow, wrist, _ = planar_ik(self.arm, rho_o, self.pack_centre[2], self.camera_distance_m,
+        ax, ay = (float(v) / 1000.0 for v in aim_mm)
+        x, y = self.pack_centre[0] + ax - self.shoulder[0], self.pack_centre[1] + ay - self.shoulder[1]
+        shoulder, elbow, wrist, _ = planar_ik(self.arm, math.hypot(x, y), self.pack_centre[2], self.camera_distance_m,
                                               gripper_elevation_deg)
         if shoulder is None:
             raise ValueError(f"pose elevation {gripper_elevation_deg:g} deg at camera distance "
-                             f"{self.camera_distance_m:g} m is out of the arm's reach")
-        return np.array([self.pan_nominal_rad, shoulder, elbow, wrist,
-                         math.radians(gripper_roll_deg)], dtype=np.float64)
+                             f"{self.camera_distance_m:g} m, aiming {math.hypot(ax, ay) * 1000:.1f} mm off the "
+                             f"object's place, is out of the arm's reach")
+        pan = math.atan2(y, x)
+        roll = math.radians(gripper_roll_deg) - (pan - self.pan_nominal_rad) * math.sin(math.radians(gripper_elevation_deg))
+        return np.array([pan, shoulder, elbow, wrist, roll], dtype=np.float64)
 
     def joints(self) -> np.ndarray:
         """The joint angles (rad) as they stand: pan, lift1..3, wrist_roll."""
         return self.data.qpos[self._joint_qpos].copy()
 
     def move_to(self, gripper_elevation_deg: float, gripper_roll_deg: float, joint_noise_deg: float = 0.0,
-                rng: np.random.Generator | None = None) -> np.ndarray:
-        """Command a pose: its joint angles, each with Gaussian noise of sigma ``joint_noise_deg``
-        (drawn from ``rng``), applied; returns the joint angles set (rad)."""
-        joints = self.inverse_kinematics(gripper_elevation_deg, gripper_roll_deg)
+                rng: np.random.Generator | None = None, aim_mm=(0.0, 0.0)) -> np.ndarray:
+        """Command a pose (looking at ``aim_mm``): its joint angles, each with Gaussian noise of
+        sigma ``joint_noise_deg`` (drawn from ``rng``), applied; returns the joint angles set (rad)."""
+        joints = self.inverse_kinematics(gripper_elevation_deg, gripper_roll_deg, aim_mm)
         if joint_noise_deg > 0:
             joints = joints + rng.normal(0.0, math.radians(joint_noise_deg), joints.shape)
         self.set_joints(joints)
@@ -256,10 +270,24 @@ class KatanaPhysics:
             self.data.qpos[self._roll_qpos] = roll
             self.set_joints(joints)
 
+    @contextlib.contextmanager
+    def recording_cell(self):
+        """The object at its place for a moment, the camera on the mount it has (a cell records
+        its goal image with its own camera); afterwards the arm, the object's roll and the
+        placement are back as they were."""
+        joints, roll, placement = self.joints(), float(self.data.qpos[self._roll_qpos]), self.placement_offset_mm
+        self.set_placement((0.0, 0.0))
+        try:
+            yield self
+        finally:
+            self.set_placement(placement)
+            self.data.qpos[self._roll_qpos] = roll
+            self.set_joints(joints)
+
     # -- the cell as it really stands --------------------------------------------------
     def set_placement(self, offset_mm=(0.0, 0.0)) -> None:
         """Put the pack (and the turntable's centre with it) ``offset_mm`` (x, y on the table, mm)
-        off its nominal place; the kinematics still aim at the nominal centre."""
+        off its nominal place; the arm aims where it is told (``aim_mm``), not at the object."""
         dx, dy = (float(v) for v in offset_mm)
         if not (math.isfinite(dx) and math.isfinite(dy) and math.hypot(dx, dy) <= 100.0):
             raise ValueError(f"the placement offset must be x,y in mm within 100 mm, got {offset_mm}")
@@ -287,6 +315,36 @@ class KatanaPhysics:
     def object_centre(self) -> np.ndarray:
         """Where the object's centre stands now (the turntable moved by a placement offset)."""
         return self.data.xpos[self._turntable_id] + self._centre_above
+
+    def camera_frame(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Where the gripper's camera looks from, by forward kinematics of the joints as the arm
+        reads them (its own encoders; no object in it): (position, image right, image up,
+        forward), world frame. The camera's mount in the gripper is not in it: the arm knows its
+        own joints, not how its camera was screwed on."""
+        body_pos, body_rot = self.data.xpos[self._gripper_id], self.data.xmat[self._gripper_id].reshape(3, 3)
+        xmat = body_rot @ self._cam_rot_nominal.reshape(3, 3)
+        return body_pos + body_rot @ self._cam_nominal[0], xmat[:, 0], xmat[:, 1], -xmat[:, 2]
+
+    def grasp_offset_m(self) -> float:
+        """Truth, for the evaluation: how far the gripper's axis passes from the object's grasp
+        centre (the middle of its top, where a grasp from above closes), in the table plane at
+        that height: where the object really stands."""
+        pos, _, _, forward = self.camera_frame()
+        top = self.object_centre() + np.array([0.0, 0.0, self.object.half_height_m])
+        if abs(forward[2]) < 1e-6:
+            return float("inf")
+        hit = pos + (top[2] - pos[2]) / forward[2] * forward
+        return float(math.hypot(hit[0] - top[0], hit[1] - top[1]))
+
+    def render_empty(self) -> np.ndarray:
+        """The view as it stands with the object taken away: what a cell records of its empty
+        turntable to tell the object from its background."""
+        rgba = self.model.geom_rgba[self._object_geom].copy()
+        self.model.geom_rgba[self._object_geom] = (0.0, 0.0, 0.0, 0.0)
+        try:
+            return self.render()
+        finally:
+            self.model.geom_rgba[self._object_geom] = rgba
 
     def achieved_pose(self) -> AchievedPose:
         """Forward kinematics: elevation, roll and off-axis error of the gripper's nominal camera

@@ -1,0 +1,151 @@
+"""The task with the object anywhere (``AcchServoPrecise-v0``): what it adds to the paper's.
+
+The object stands anywhere within the cell's placement radius of its place (40 mm for every
+built-in object; ``services/world/cell.py``), at any roll; nothing of where it stands reaches the
+controller but its images. Two servo loops, both from the images and the arm's own joint
+readings (``services.servo``), run below the learned controller:
+
+* **Centring**, at every frame of the approach: the object's pixels (the colours the empty cell
+  does not show) have their middle somewhere in the view; the camera aims at the point that
+  middle shows next (the arm can aim: pan and reach), so every view is the object in the middle,
+  the views the controller learned from.
+* **The fine phase**, at the top: the view is aligned with the goal image the cell recorded
+  (its own camera, the object at its place, the grasp pose; ``services.servo.alignment``); the
+  turn read (at most a roll step) and the grasp centre seen are the next command, until the view
+  says the pose is within ``FINE_ROLL_DEG`` and ``FINE_OFFSET_MM`` of the goal, at most
+  ``FINE_TRIES`` commands. Each command draws its own joint noise: correcting until the image
+  says the pose is right goes below one command's noise, at the cost of the commands it takes.
+
+The learned approach's reward is the paper task's (the goal check of its last view at the top),
+so the same rules learn it; the errors an episode reports are those after the fine phase.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from services.acch import rotation_deg
+from services.servo.alignment import align
+from services.servo.centring import Background, object_offset, ray_on_plane, seen_point
+from services.task import GOAL_ELEVATION_DEG
+from services.task.actions import ROLL_STEP_DEG
+
+FINE_TRIES = 4           # the most commands of the fine phase
+FINE_ROLL_DEG = 0.5      # ... which stops once the view is turned at most this much against the goal
+FINE_OFFSET_MM = 2.5     # ... and the grasp centre this near the gripper's axis
+EMPTY_VIEWS = [(e, r) for e in (0.0, 30.0, 60.0, 90.0) for r in (0.0, 90.0)]   # the empty cell, recorded
+_BACKGROUNDS: dict[tuple, Background] = {}
+
+
+class PreciseServo:
+    """The task's additions to an ``AcchServoEnv`` (see the module docstring)."""
+
+    def __init__(self, env):
+        self.env = env
+        physics = env.physics
+        self.radius_mm = physics.layout.placement_radius_m * 1000.0
+        self.focal_px = (physics.image_size / 2.0) / math.tan(math.radians(float(physics.model.cam_fovy[physics._cam_id])) / 2.0)
+        self.aim_mm = np.zeros(2)
+        self.background = self._background()
+        self.fine_steps = 0
+        self.aligned = False
+        self._goal: tuple | None = None          # (what it was recorded under, the goal image)
+
+    def _background(self) -> Background:
+        """The empty cell's labels, recorded once per object and view (its turntable and beyond,
+        through the ideal camera under the scene's light)."""
+        env = self.env
+        key = (env.object.digest, env.view_digest)
+        if key not in _BACKGROUNDS:
+            views = []
+            with env.physics.nominal_cell(scene_light=True) as physics:
+                for elevation, roll in EMPTY_VIEWS:
+                    physics.move_to(elevation, roll)
+                    views.append(env.labels(physics.render_empty()))
+            _BACKGROUNDS[key] = Background.learn(views, env.mask, env.n_colors)
+        return _BACKGROUNDS[key]
+
+    # -- an episode -------------------------------------------------------------------------
+    def draw_placement(self, rng: np.random.Generator, given=None) -> tuple[float, float]:
+        """Where the object stands this episode: ``given`` (mm, x, y), or uniform in the disk."""
+        if given is not None:
+            return tuple(float(v) for v in given)
+        r, a = self.radius_mm * math.sqrt(rng.random()), rng.uniform(0.0, 2.0 * math.pi)
+        return float(r * math.cos(a)), float(r * math.sin(a))
+
+    def reset(self) -> None:
+        self.aim_mm = np.zeros(2)          # the arm looks at the object's place first
+        self.fine_steps, self.aligned = 0, False
+
+    def centre(self, labels: np.ndarray) -> None:
+        """After each frame: aim next where the object's middle is seen (unchanged when it is not)."""
+        found = object_offset(labels, self.env.mask, self.background)
+        if found is None:
+            return
+        physics = self.env.physics
+        point = seen_point(physics.camera_frame(), found[0], found[1], self.focal_px, physics.camera_distance_m)
+        self.aim_mm = self._aim_of(point)
+
+    def _aim_of(self, point: np.ndarray) -> np.ndarray:
+        """The aim (mm from the object's place) at a table point, kept within the arm's room."""
+        physics = self.env.physics
+        aim = (point[:2] - physics.pack_centre[:2]) * 1000.0
+        reach = float(np.hypot(*aim))
+        return aim if reach <= self.radius_mm else aim * (self.radius_mm / reach)
+
+    # -- the fine phase -----------------------------------------------------------------------
+    def goal_image(self) -> np.ndarray:
+        """The goal image as this cell records it: its camera (mount and all) at the grasp pose of
+        the object at its place and roll 0, noise-free, through the camera's lens and stream, as
+        the episode reads its images (``AcchServoEnv.reference_of``)."""
+        env = self.env
+        under = (env.camera, env.light, None if env._tone_lut is None else env._tone_lut.tobytes())
+        if self._goal is None or self._goal[0] != under:
+            with env.physics.recording_cell() as physics:
+                physics.set_object_roll(0.0)
+                physics.move_to(GOAL_ELEVATION_DEG, env.goal_rolls(0.0)[0])
+                self._goal = (under, env.reference_of(physics.render()))
+        return self._goal[1]
+
+    def fine(self, image: np.ndarray) -> np.ndarray:
+        """The fine phase from the approach's last view at the top: returns the last view."""
+        env = self.env
+        goal = self.goal_image()
+        period = env.object.symmetry_deg
+        turned = self._residual(image, goal, period)
+        for _ in range(FINE_TRIES):
+            if turned is None:
+                return image
+            rotation, offset_mm, target = turned
+            if abs(rotation) <= FINE_ROLL_DEG and offset_mm <= FINE_OFFSET_MM:
+                self.aligned = True
+                return image
+            roll = env.physics.achieved_pose().gripper_roll_deg - float(np.clip(rotation, -ROLL_STEP_DEG, ROLL_STEP_DEG))
+            env.roll_deg, self.aim_mm = roll % 360.0, self._aim_of(target)
+            image = env.read_as_the_episode(env._command_and_see())
+            self.fine_steps += 1
+            turned = self._residual(image, goal, period)
+        self.aligned = turned is not None and abs(turned[0]) <= FINE_ROLL_DEG and turned[1] <= FINE_OFFSET_MM
+        return image
+
+    def _residual(self, image: np.ndarray, goal: np.ndarray, period: float):
+        """(turn against the nearest grasp, deg; the grasp centre's distance from the axis, mm;
+        the grasp centre, world) as this view shows them; None when it does not align."""
+        env = self.env
+        check = env.goal_check
+        start = rotation_deg(env.goal_features(image, env._gains), env.goal_features(goal, env._gains),
+                             env.n_colors, check.n_angle_bins)
+        starts = [((start + k * period + 180.0) % 360.0) - 180.0 for k in range(int(round(360.0 / period)))]
+        found = align(image, goal, env.mask, starts)
+        if found is None:
+            return None
+        physics = env.physics
+        frame = physics.camera_frame()
+        target = ray_on_plane(frame, *found.offset_px, self.focal_px, physics.top_z)
+        axis = ray_on_plane(frame, 0.0, 0.0, self.focal_px, physics.top_z)
+        if target is None or axis is None:
+            return None
+        rotation = ((found.rotation_deg + period / 2.0) % period) - period / 2.0
+        return rotation, float(np.hypot(*(target - axis)[:2]) * 1000.0), target

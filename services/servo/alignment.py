@@ -1,0 +1,109 @@
+"""How the view at the top is turned and shifted against the goal image the cell recorded.
+
+At the top the camera looks straight down at the object's top, a flat face the directional light
+shades alike at every roll: the view at the goal pose, wherever the object stands and however it
+is turned, is the recorded goal image turned by the gripper's roll error and shifted by its
+centring error. ``align`` finds that turn and shift to a small fraction of a pixel and of a degree
+by maximising the enhanced correlation coefficient between the two grey images (OpenCV's
+``findTransformECC``, a Euclidean warp; invariant to the light's brightness and the camera's
+contrast), over the camera's disk:
+
+* the start turns: the ACCH's rotation read (``services.acch.rotation_deg``, good to a few
+  degrees but blind to a half turn) and each turn by the grasp's symmetry after it, ranked by the
+  grey images' correlation at a quarter of the resolution;
+* the best of them aligned at half the resolution, then at the full one.
+
+The warp maps the goal's pixels to this view's: ``rotation_deg`` is how far the view is turned
+against the goal (the gripper's roll beyond the goal's, positive counter-clockwise), and
+``offset_px`` where the goal's centre, the grasp centre, lies in this view.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+SMOOTHING_PX = 1.0      # the grey images are smoothed this much first (noise, JPEG blocks)
+ITERATIONS = (30, 20)   # ECC's iterations at half and at full resolution
+EPSILON = 1e-4          # ... and the change in the correlation that ends them
+MIN_SCORE = 0.5         # a correlation below this is no alignment (another face, the object out of view)
+
+
+@dataclass(frozen=True)
+class Alignment:
+    rotation_deg: float                 # the view turned against the goal image
+    offset_px: tuple[float, float]      # where the goal's centre lies in this view (right, down of the centre)
+    score: float                        # the correlation reached (1: the same image)
+
+
+def grey(image: np.ndarray) -> np.ndarray:
+    """The image as ECC reads it: grey, float32, smoothed ``SMOOTHING_PX``."""
+    gray = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
+    return cv2.GaussianBlur(gray, (0, 0), SMOOTHING_PX).astype(np.float32)
+
+
+def _warp(rotation_deg: float, centre: float, scale: float = 1.0) -> np.ndarray:
+    """The warp turning the goal by ``rotation_deg`` about the image's centre (at ``scale``)."""
+    a = math.radians(rotation_deg)
+    c = centre * scale
+    rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]], np.float32)
+    return np.hstack([rot, (np.array([c, c], np.float32) - rot @ np.array([c, c], np.float32))[:, None]])
+
+
+def _correlation(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    x, y = a[mask] - a[mask].mean(), b[mask] - b[mask].mean()
+    norm = float(np.sqrt((x * x).sum() * (y * y).sum()))
+    return float((x * y).sum() / norm) if norm > 0 else 0.0
+
+
+def _rank(view: np.ndarray, goal: np.ndarray, mask: np.ndarray, starts_deg) -> list[float]:
+    """The start turns, best first, by correlation at a quarter of the resolution."""
+    size = view.shape[1] // 4
+    small_view, small_goal = (cv2.resize(x, (size, size), interpolation=cv2.INTER_AREA) for x in (view, goal))
+    small_mask = cv2.resize(mask.astype(np.uint8), (size, size), interpolation=cv2.INTER_NEAREST).astype(bool)
+    centre = (size - 1) / 2.0
+    scored = []
+    for start in starts_deg:
+        turned = cv2.warpAffine(small_goal, _warp(start, centre), (size, size), flags=cv2.INTER_LINEAR)
+        # warpAffine maps destination to source through the inverse: the goal turned by start
+        scored.append((_correlation(small_view, turned, small_mask), start))
+    return [start for _, start in sorted(scored, reverse=True)]
+
+
+def _ecc(view: np.ndarray, goal: np.ndarray, mask: np.ndarray, warp: np.ndarray, iterations: int):
+    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, iterations, EPSILON)
+    try:
+        return cv2.findTransformECC(goal, view, warp.copy(), cv2.MOTION_EUCLIDEAN, criteria,
+                                    mask.astype(np.uint8), 3)
+    except cv2.error:            # it did not converge
+        return None
+
+
+def align(image: np.ndarray, goal: np.ndarray, mask: np.ndarray, starts_deg=(0.0,)) -> Alignment | None:
+    """The turn and shift of ``image`` against ``goal`` (both RGB uint8 of one size) over
+    ``mask`` (bool), from the best of ``starts_deg``; None when they do not align. The goal is
+    turned by the start first and ECC finds the rest from no turn (OpenCV's Euclidean ECC meets
+    NaN from a start near a half turn)."""
+    view, reference = grey(image), grey(goal)
+    size = view.shape[1]
+    centre = (size - 1) / 2.0
+    start = _rank(view, reference, mask, starts_deg)[0]
+    turned = cv2.warpAffine(reference, _warp(start, centre), (size, size), flags=cv2.INTER_LINEAR)
+    half = size // 2
+    half_view, half_goal = (cv2.resize(x, (half, half), interpolation=cv2.INTER_AREA) for x in (view, turned))
+    half_mask = cv2.resize(mask.astype(np.uint8), (half, half), interpolation=cv2.INTER_NEAREST).astype(bool)
+    coarse = _ecc(half_view, half_goal, half_mask, _warp(0.0, (half - 1) / 2.0), ITERATIONS[0])
+    if coarse is None:
+        return None
+    warp = coarse[1].copy()
+    warp[:, 2] = warp[:, 2] * (size / half) + (size / half - 1) / 2 * (1 - warp[:, :2].sum(axis=1))   # pixel centres
+    fine = _ecc(view, turned, mask, warp, ITERATIONS[1])
+    if fine is None or fine[0] < MIN_SCORE:
+        return None
+    score, warp = fine
+    u, v = warp @ np.array([centre, centre, 1.0]) - centre      # the goal's centre: the start's turn keeps it
+    rotation = start + math.degrees(math.atan2(warp[1, 0], warp[0, 0]))
+    return Alignment(((rotation + 180.0) % 360.0) - 180.0, (float(u), float(v)), float(score))

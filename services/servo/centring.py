@@ -1,0 +1,62 @@
+"""Where the object is in the view: the pixels whose colours the empty cell does not show.
+
+A cell records its empty turntable once (``Background.learn``: the palette labels its views show
+over the camera's disk); in any later view, the object is every pixel of another label. Its
+middle's offset from the image centre (``object_offset``) and the arm's own camera frame give the
+table point it lies at (``seen_point``): the controller aims there next.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+MIN_SHARE = 0.002       # a label of the empty cell: at least this share of its views' pixels
+MIN_OBJECT_PIXELS = 60  # fewer object pixels than this: the object is not in view
+
+
+@dataclass(frozen=True)
+class Background:
+    """The palette labels of the empty cell (a boolean per label)."""
+    labels: np.ndarray
+
+    @classmethod
+    def learn(cls, label_images, mask: np.ndarray, n_colors: int, min_share: float = MIN_SHARE) -> "Background":
+        """The labels that cover at least ``min_share`` of the empty cell's views (within ``mask``)."""
+        counts = np.zeros(n_colors, np.int64)
+        total = 0
+        for labels in label_images:
+            inside = labels[mask]
+            counts += np.bincount(inside, minlength=n_colors)[:n_colors]
+            total += inside.size
+        return cls(counts >= max(1, min_share * total))
+
+
+def object_offset(labels: np.ndarray, mask: np.ndarray, background: Background) -> tuple[float, float, int] | None:
+    """(u, v, n): how far right and down of the image centre the object's pixels' middle lies
+    (px), and how many there are; None when too few are in view."""
+    inside = mask & ~background.labels[labels]
+    ys, xs = np.nonzero(inside)
+    if len(xs) < MIN_OBJECT_PIXELS:
+        return None
+    centre_y, centre_x = (labels.shape[0] - 1) / 2.0, (labels.shape[1] - 1) / 2.0
+    return float(xs.mean() - centre_x), float(ys.mean() - centre_y), int(len(xs))
+
+
+def seen_point(camera_frame, u: float, v: float, focal_px: float, distance_m: float) -> np.ndarray:
+    """The point (world, m) that the image point (u, v) px right and down of the centre shows
+    ``distance_m`` along the camera's axis: the camera's position, its axis and its image axes
+    (``camera_frame``: position, right, up, forward) from the arm's own joints."""
+    position, right, up, forward = camera_frame
+    return position + distance_m * (forward + (u * right - v * up) / focal_px)
+
+
+def ray_on_plane(camera_frame, u: float, v: float, focal_px: float, z: float) -> np.ndarray | None:
+    """Where the ray through the image point (u, v) meets the horizontal plane at height ``z``
+    (world, m); None for a ray that does not (a camera looking level)."""
+    position, right, up, forward = camera_frame
+    ray = forward + (u * right - v * up) / focal_px
+    if ray[2] > -1e-6:
+        return None
+    return position + (z - position[2]) / ray[2] * ray

@@ -1,0 +1,131 @@
+"""The precise task (``AcchServoPrecise-v0``): the object anywhere within the arm's room around its
+place, centred from the image on the way up, the grasp pose to a fraction of a roll step at the
+top; the pose figures the field reports; the flags' errors. The paper's task keeps its contract."""
+
+import math
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import services.env  # noqa: F401  (registers the two envs)
+from conftest import ROOT
+from services.env.acch_servo import AcchServoEnv
+from services.evaluation.grasp import pose_figures
+
+
+def rise_at(env, roll_deg: float):
+    """An approach a perfect coarse controller would make: turn to ``roll_deg`` (a grid roll),
+    then rise straight to the top; the last step's info."""
+    while True:
+        d = ((roll_deg - env.roll_deg + 90.0) % 180.0) - 90.0
+        action = 0 if d > 2.5 else (1 if d < -2.5 else 2)
+        _, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            return info
+
+
+@pytest.fixture(scope="module")
+def precise():
+    env = AcchServoEnv(task="precise", joint_noise_deg=0.0)
+    yield env
+    env.close()
+
+
+def test_the_two_tasks_have_their_own_ids_and_the_papers_keeps_its_contract():
+    paper, anywhere = gym.make("AcchServo-v0"), gym.make("AcchServoPrecise-v0")
+    _, info = paper.reset(seed=0, options={"object_roll_deg": 10.0})
+    assert paper.unwrapped.task == "paper" and "position_error_mm" not in info
+    assert paper.unwrapped.physics.layout.placement_radius_m == 0.0
+    _, info = anywhere.reset(seed=0)
+    assert anywhere.unwrapped.task == "precise" and anywhere.unwrapped.placement_radius_mm == 40.0
+    assert math.hypot(*info["placement_offset_mm"]) <= 40.0 and "position_error_mm" in info
+    paper.close()
+    anywhere.close()
+
+
+@pytest.mark.parametrize("offset", [(30.0, 0.0), (0.0, -30.0), (-21.2, 21.2)])
+def test_the_arm_centres_on_an_object_30_mm_off_its_place_from_the_image(precise, offset):
+    """Seeded, noise-free: the object 30 mm off; after the approach the arm aims within a few mm
+    of where it stands, from the images alone (its aim starts at the object's place)."""
+    _, info = precise.reset(seed=3, options={"object_roll_deg": 40.0, "placement_offset_mm": offset})
+    assert info["placement_offset_mm"] == offset
+    info = rise_at(precise, 40.0)
+    assert math.dist(info["aim_mm"], offset) < 1.5, (info["aim_mm"], offset)
+    assert info["position_error_mm"] < 1.5 and info["aligned"]
+
+
+@pytest.mark.parametrize("object_roll", [32.5, 123.7, 271.2])
+def test_the_fine_phase_turns_the_fraction_of_a_roll_step_the_grid_leaves(precise, object_roll):
+    """Object rolls between the grid's steps: the approach ends at the nearest grid roll (up to
+    2.5 deg off); the fine phase, reading the view against the goal image, ends within a tenth of
+    a degree and a millimetre (no joint noise), in a command or two."""
+    precise.reset(seed=5, options={"object_roll_deg": object_roll, "placement_offset_mm": (12.0, -9.0)})
+    info = rise_at(precise, round(object_roll / 5.0) * 5.0)
+    assert info["roll_error_deg"] < 0.15 and info["position_error_mm"] < 1.0, info
+    assert 1 <= info["fine_steps"] <= 2 and info["aligned"]
+
+
+def test_with_joint_noise_the_fine_phase_corrects_until_the_image_says_the_pose_is_right():
+    """Each command draws its own joint noise; the fine phase stops when the view is within
+    0.5 deg and 2.5 mm of the goal: every episode that says it is aligned ends near it."""
+    env = AcchServoEnv(task="precise")
+    rows = []
+    for seed in range(6):
+        env.reset(seed=seed, options={"object_roll_deg": 17.0 + 53.0 * seed})
+        info = rise_at(env, round((17.0 + 53.0 * seed) / 5.0) * 5.0)
+        rows.append(info)
+    env.close()
+    aligned = [r for r in rows if r["aligned"]]
+    assert aligned and all(r["roll_error_deg"] < 1.0 and r["position_error_mm"] < 4.0 for r in aligned), rows
+    assert all(r["fine_steps"] <= 4 for r in rows)
+
+
+def test_the_pose_figures_of_known_final_poses():
+    rows = [{"error_deg": 0.2, "position_error_mm": 1.0}, {"error_deg": 0.9, "position_error_mm": 6.0},
+            {"error_deg": 1.5, "position_error_mm": 2.0}, {"error_deg": 0.5, "position_error_mm": 12.0}]
+    figures = pose_figures(rows)
+    assert figures["converged"] == {"1deg_5mm": 0.25, "1deg_10mm": 0.5}
+    assert figures["max_position_mm"] == 12.0 and figures["mean_position_mm"] == pytest.approx(5.25)
+
+
+def test_the_position_error_of_a_known_pose(precise):
+    """Straight above, aimed exactly at the object 20 mm off its place: 0 mm; aimed 5 mm beside
+    it: 5 mm."""
+    physics = precise.physics
+    physics.set_placement((20.0, 0.0))
+    physics.move_to(90.0, 0.0, aim_mm=(20.0, 0.0))
+    assert physics.grasp_offset_m() * 1000 < 0.01
+    physics.move_to(90.0, 0.0, aim_mm=(20.0, 5.0))
+    assert physics.grasp_offset_m() * 1000 == pytest.approx(5.0, abs=0.05)
+
+
+@pytest.mark.parametrize("kwargs,message", [
+    ({"task": "precise", "placement_radius_mm": 55.0}, "placement_radius_mm must be a number of mm in 0..40"),
+    ({"task": "precise", "placement_radius_mm": float("nan")}, "placement_radius_mm"),
+    ({"task": "paper", "placement_radius_mm": 10.0}, "in the paper task: none"),
+    ({"task": "sideways"}, "task must be one of paper, precise"),
+])
+def test_the_envs_bad_settings_are_one_sentence(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        AcchServoEnv(**kwargs)
+
+
+def test_a_placement_beyond_the_arms_room_is_refused_by_the_env(precise):
+    with pytest.raises(ValueError, match="beyond the 40 mm the arm can aim within"):
+        precise.reset(seed=0, options={"placement_offset_mm": (35.0, 30.0)})
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["train", "--placement-radius-mm", "55"], "--placement-radius-mm 55 is beyond the 40 mm the arm can aim within"),
+    (["train", "--placement-radius-mm", "wide"], "--placement-radius-mm: invalid"),
+    (["train", "--task", "paper", "--placement-radius-mm", "10"], "is for --task precise"),
+    (["train", "--task", "sideways"], "--task: invalid choice"),
+    (["actor", "--placement-radius-mm", "-3"], "--placement-radius-mm"),
+])
+def test_the_flags_bad_values_are_one_sentence(argv, message, tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "services.cli", *argv], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
