@@ -40,7 +40,7 @@ def record_episodes(env, policy, n: int, rng) -> list[list[np.ndarray]]:
     from services.evaluation.policy import rollout
     frames: list[np.ndarray] = []
     perceive = env.perceive
-    env.perceive = lambda image: (frames.append(image), perceive(image))[1]
+    env.perceive = lambda image: (frames.append((image, env.elevation_deg)), perceive(image))[1]
     episodes = []
     for i in range(n):
         frames.clear()
@@ -109,7 +109,7 @@ def main() -> int:
         task_object = checkpoint_object(policy, args.checkpoint)    # the object it was trained on
     except (CheckpointError, UsageError) as exc:
         parser.error(str(exc))
-    env = AcchServoEnv(object=task_object)
+    env = AcchServoEnv(object=task_object, task=policy.trained.task)
     env.set_view(**checkpoint_view(policy, env.palette.digest, args.checkpoint))
     try:
         check_palette(policy, env)
@@ -123,8 +123,9 @@ def main() -> int:
           if args.states > trained_states else f"control rate: the codebook holds {trained_states} states already",
           file=sys.stderr, flush=True)
     fill_codebook(env, policy.codebook, args.states, rng)
-    policy.q = np.concatenate([policy.q, np.zeros((policy.codebook.size - policy.q.shape[0], policy.q.shape[1]),
-                                                  policy.q.dtype)]) if policy.codebook.size > policy.q.shape[0] else policy.q
+    rows = policy.codebook.n_rows
+    policy.q = np.concatenate([policy.q, np.zeros((rows - policy.q.shape[0], policy.q.shape[1]),
+                                                  policy.q.dtype)]) if rows > policy.q.shape[0] else policy.q
     env.set_camera(camera)
     env.set_placement(placement)
     episodes = record_episodes(env, policy, args.episodes, rng)
@@ -137,15 +138,15 @@ def main() -> int:
     for frames in episodes:
         env.new_view()
         in_place = InPlace()
-        for step, image in enumerate(frames):
+        for step, (image, elevation) in enumerate(frames):
             t0 = time.perf_counter()
             obs = env.perceive(image)
-            action = policy.action(obs, in_place)
+            action = policy.action(obs, in_place, elevation_deg=elevation)
             t1 = time.perf_counter()
             in_place = in_place.after(action)
             (first if step == 0 else later).append((t1 - t0) * 1e3)
         env.new_view()
-        for image in frames:       # the stages of the same frames
+        for image, elevation in frames:       # the stages of the same frames
             t0 = time.perf_counter()
             env.perceive(image)
             gains, corrected = env._gains, env._image
@@ -156,7 +157,8 @@ def main() -> int:
             t3 = time.perf_counter()
             state = policy.state(state_acch)
             t4 = time.perf_counter()
-            greedy_action(policy.q[state], InPlace(), False, no_rise_into_crash=True)   # as policy.action
+            greedy_action(policy.q[policy.codebook.row(state, elevation)], InPlace(), False,
+                          no_rise_into_crash=True)   # as policy.action
             t5 = time.perf_counter()
             for name, dt in zip(stage_ms, (t1 - t0 - (t3 - t1), t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
                 stage_ms[name].append(dt * 1e3)

@@ -46,7 +46,7 @@ def evaluate_policy(env, policy, rolls: list[float], seed: int) -> dict:
     from services.evaluation.run_eval import episode_seeds, summarise
 
     ends = [rollout(env, policy, r, s) for r, s in zip(rolls, episode_seeds(seed, len(rolls)))]
-    figures = summarise(ends)
+    figures = {**summarise(ends), "task": getattr(env, "task", "paper")}    # whose targets it is held to
     figures["worst_rolls"] = [e["object_roll_deg"] for e in sorted(ends, key=lambda e: -e["error_deg"])[:5]]
     return figures
 

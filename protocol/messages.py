@@ -39,6 +39,8 @@ MAX_BATCH = 4096
 MAX_NEW_ACCHS = 200                   # new ACCHs a transition batch may carry (200 x 8400 B = 1.7 MB)
 MAX_FINAL_VIEWS = 64                  # final views a transition batch may carry (64 x 30 KB = 1.9 MB)
 MAX_STATES = 1_000_000                # the largest codebook the learner accepts
+MAX_ELEVATION_DEG = 90                # the arm's commanded elevation lies in 0..90
+MAX_ELEVATION_BANDS = 19              # a state that knows it: 0, 5, ..., 90
 MAX_STATE_HARMONIC = 4                # the codebook's rotation read (of 10 angle bins; the 5th reads every bin alike)
 MAX_PARTS = 4096
 MAX_INT = 2**62                       # counters and versions stay far inside int64 and msgpack
@@ -216,6 +218,11 @@ class TransitionBatch(Message):
     ``final_views``: for each terminated row, in order, the finer ACCH of its final image (the
     goal check's: 36 angle bins), from which ``--algo hindsight`` reads how far the arm ended
     from the goal roll; none (0 rows) or one per terminated row.
+
+    ``elevation_deg`` and ``next_elevation_deg``: the arm's commanded elevation (whole deg) at each
+    row's state and next state, what a learner whose states know the elevation files them under
+    (services/acch/codebook.py); none (0 rows: the learner follows each episode's rises itself)
+    or one per row.
     """
     kind: Literal["transitions"] = "transitions"
     actor_id: str = Field(pattern=CHUNK_PATTERN)
@@ -245,6 +252,8 @@ class TransitionBatch(Message):
     policy_version: Array
     new_acchs: Array
     final_views: Array = Field(default_factory=lambda: np.zeros((0, 0), np.float32))
+    elevation_deg: Array = Field(default_factory=lambda: np.zeros(0, np.int16))
+    next_elevation_deg: Array = Field(default_factory=lambda: np.zeros(0, np.int16))
     # the first row the actor can still send again (its outbox's oldest): rows before it that
     # the learner never applied are lost, and it counts them as gaps
     oldest_kept: int = Field(0, ge=0, le=MAX_INT)
@@ -286,6 +295,13 @@ class TransitionBatch(Message):
         _finite("final_views", views)
         _histograms("final_views", views)
         _within("action", self.action, 0, N_ACTIONS - 1)
+        for name in ("elevation_deg", "next_elevation_deg"):
+            column = getattr(self, name)
+            if column.shape not in ((0,), (n,)) or column.shape != self.elevation_deg.shape:
+                raise reject("shape", f"column {name} has shape {column.shape}, expected (0,) or ({n},), as elevation_deg")
+            if column.dtype.kind not in "iu":
+                raise reject("type", f"column {name} must hold integers")
+            _within(name, column, 0, MAX_ELEVATION_DEG)
         m = self.new_acchs.shape[0]
         for name in ("state", "next_state"):
             _within(name, getattr(self, name), -m, MAX_STATES - 1)   # -(k + 1): row k of new_acchs
@@ -385,6 +401,9 @@ class CodebookUpdate(Message):
     threshold: float = Field(gt=0, le=100)             # which replicas follow
     budget: int = Field(ge=1, le=MAX_STATES)
     harmonic: int = Field(1, ge=1, le=MAX_STATE_HARMONIC)
+    # 1: a state is a stored ACCH; more: a stored ACCH at one of that many commanded elevations
+    # (services/acch/codebook.py), so Q-table row = id * elevations + the elevation's band
+    elevations: int = Field(1, ge=1, le=MAX_ELEVATION_BANDS)
 
     @model_validator(mode="after")
     def _check(self) -> "CodebookUpdate":

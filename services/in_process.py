@@ -19,7 +19,7 @@ def connect(learner, actor) -> None:
     the learner plans at the same points every time: a seed gives the same Q-table, bit for bit."""
     replica, book = actor.replica, learner.codebook
     actor.batches.flush_seconds = None
-    replica.codebook.set_rule(book.metric, book.threshold, book.budget, replica.codebook.harmonic)
+    replica.codebook.set_rule(book.metric, book.threshold, book.budget, replica.codebook.harmonic, book.elevations)
     replica.learner_incarnation = replica.table.incarnation = "in-process"
 
     def publish(payload: bytes) -> None:

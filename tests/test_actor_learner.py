@@ -36,7 +36,8 @@ def test_short_train_with_two_actors(short_run):
     for actor, eps in by_actor.items():
         assert applied[actor] == max(e["transitions_sent"] for e in eps)
     assert meta["counters"]["gaps"] == 0 and meta["counters"]["duplicates"] == 0
-    assert arrays["q"].shape == (arrays["codebook"].shape[0], 5) and arrays["codebook"].shape[1] == 2100
+    # a row per state and commanded elevation (the default's states know it: services/acch/codebook.py)
+    assert arrays["q"].shape == (arrays["codebook"].shape[0] * 19, 5) and arrays["codebook"].shape[1] == 2100
     # actors cover different rolls: actor k takes roll mod 2 == k
     for actor, eps in by_actor.items():
         assert all(int(e["object_roll_deg"]) % 2 == int(actor) for e in eps)
@@ -277,11 +278,13 @@ def test_eval_writes_report_and_figures(short_run, tmp_path):
         assert field in report
     assert [r["object_roll_deg"] for r in report["per_roll"]] == [0, 45, 90, 135, 180, 225, 270, 315]
     for r in report["per_roll"]:
-        assert set(r) == {"object_roll_deg", "final_roll_deg", "error_deg", "error_360_deg", "outcome", "steps"}
-        assert 0 <= r["error_deg"] <= 90 and 0 <= r["error_360_deg"] <= 180
+        assert set(r) == {"object_roll_deg", "final_roll_deg", "error_deg", "error_360_deg", "outcome", "steps",
+                          "position_error_mm", "placement_offset_mm", "fine_steps"}
+        assert 0 <= r["error_deg"] <= 90 and 0 <= r["error_360_deg"] <= 180 and r["position_error_mm"] >= 0
         assert r["outcome"] in ("goal", "crash", "timeout") and r["steps"] >= 1
     assert report["mean_error_deg"] == pytest.approx(np.mean([r["error_deg"] for r in report["per_roll"]]))
     assert cv2.imread(str(out / "roll_errors.png")).shape == (360, 800, 3)
+    assert cv2.imread(str(out / "grasp_errors.png")) is not None
     assert cv2.imread(str(out / "q_values_action3.png")).shape == (460, 560, 3)
     assert cv2.imread(str(short_run / "learning_curve.png")).shape == (550, 800, 3)
 

@@ -239,7 +239,7 @@ def test_train_stops_at_its_step_budget_exactly(tmp_path):
     settings = json.loads((out / "train.json").read_text())
     assert settings["light_randomize"] == "0.35:1.6:1.8" and settings["camera_randomize"] == "real"
     assert settings["smoothing_px"] == 1.5 and settings["tone_correction"] is True
-    assert settings["from_recipe"] == ["light_randomize", "camera_randomize", "smoothing_px", "tone_correction"]
+    assert settings["from_recipe"] == ["light_randomize", "camera_randomize", "smoothing_px", "tone_correction", "task"]
     log = (out / "logs" / "actor-0.log").read_text()
     assert "light randomised 0.35:1.6:1.8" in log and "camera randomised real" in log
 
@@ -268,7 +268,7 @@ def test_the_camera_and_the_view_can_be_turned_off(tmp_path):
     assert "camera ideal, router" in first, first
     settings = json.loads((out / "train.json").read_text())
     assert settings["camera_randomize"] is None and settings["smoothing_px"] == 0 and not settings["tone_correction"]
-    assert settings["from_recipe"] == ["light_randomize"]
+    assert settings["from_recipe"] == ["light_randomize", "task"]
     (out / "train.json").unlink()          # eval finds the view without it, from the digest
     ev = subprocess.run([sys.executable, "-m", "services.cli", "eval", "--checkpoint", str(out / "checkpoint.msgpack"),
                          "--out", str(tmp_path / "e"), "--rolls", "0:360:90", "--no-figures"],

@@ -88,13 +88,14 @@ def test_render_writes_the_view_under_a_light(tmp_path):
 def trained_under_one_light(tmp_path_factory):
     """A controller trained in process under the scene's light alone and the ideal camera, raw
     images (so colour constancy is what carries it to other lights), 1,500 env steps of the
-    default rule, seed 0: bit-reproducible, so the figures below are this code's every time."""
+    default rule on the paper's task (its episodes end on the 5-deg grid, so two that end alike end
+    exactly alike), seed 0: bit-reproducible, so the figures below are this code's every time."""
     from services.in_process import connected_actor, train_steps
     from services.learner import checkpoint
     from services.learner.core import LearnerSettings, TabularLearner
     learner = TabularLearner(LearnerSettings(seed=0))
     actor = connected_actor(learner, "t-one-light", 0, light_randomize=None, camera_randomize=None,
-                            smoothing_px=0.0, tone_correction=False)
+                            smoothing_px=0.0, tone_correction=False, task="paper")   # ends on the paper's grid
     train_steps(actor, 1500, 0)
     actor.env.close()
     arrays, meta = learner.state_dict()

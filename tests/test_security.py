@@ -247,8 +247,14 @@ def test_forged_tables_codebooks_and_statuses_are_refused_by_every_replica(tmp_p
                                                  metric="cross_l1_rot_fine", threshold=0.4, budget=8192))
                 status = encode(LearnerStatus(run_id=run, algo="q", version=10**6, n_states=1, updates_per_s=0.0,
                                               wall_time=time.time() + 3600))
-                late_monitor = None
-                for k in range(30):
+                late_monitor, late_status = None, tmp_path / "m2" / "status.jsonl"
+                late_seen_at = None     # the forger goes on until the late monitor has run 10 rounds beside it
+                for k in range(3000):
+                    if late_seen_at is None and late_monitor is not None and late_status.is_file() \
+                            and late_status.read_text().strip():
+                        late_seen_at = k
+                    if k >= 30 and late_seen_at is not None and k >= late_seen_at + 10:
+                        break
                     for payload in ahead:
                         session.put(keys.qtable(run), payload)
                     for payload in delta:

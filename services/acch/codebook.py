@@ -16,6 +16,15 @@ a half turn): an object whose top carries little of the first (a square white li
 repeats a quarter turn on) has it read from the one it carries (``harmonic_for`` decides,
 ``AcchServoEnv.state_harmonic`` per object; docs/codebook.md).
 
+Elevations (``elevations``: 1, or ``ELEVATION_BANDS``, the default recipe's): a state may know
+the arm's commanded elevation, which the arm knows from its own joints. Then a state is a stored
+ACCH *at* one of the commanded elevations 0, 5, ..., 90, and its Q-table row is ``row(id,
+elevation)`` = id x 19 + elevation / 5. The search, the budget, the threshold and the stored
+ACCHs are the views' (one search per step, as before); what the elevation adds is that one
+view seen at elevations 75 and 85 has values for each, where a state of the view alone held the
+mean of both (docs/objects.md, "The misses"). The learner sends ``elevations`` with every
+update, so replicas and checkpoints file their rows alike.
+
 Search: L1 of non-negative vectors is ``|a| + |b| - 2 sum min(a, b)``, and the sum needs only
 the query's non-zero bins, so the stored features are kept bin-major and the kernel walks the
 query's non-zeros across all states at once; the rotation term is computed only for states
@@ -36,6 +45,27 @@ METRICS = {"cross_l1": 0.0, "cross_l1_rot": 0.08, "cross_l1_rot_fine": 0.12}   #
 DEFAULT_STATE_METRIC = "cross_l1_rot_fine"
 DEFAULT_STATE_THRESHOLD = 0.4
 DEFAULT_STATE_BUDGET = 8192
+ELEVATION_STEP_DEG = 5.0     # the arm's rise: its commanded elevations lie on this grid
+ELEVATION_BANDS = 19         # 0, 5, ..., 90 deg
+
+
+def elevations_filed(n_states: int, n_rows: int, default: int = 1) -> int:
+    """How a table of ``n_rows`` rows over ``n_states`` states files them: one row per state (1)
+    or one per state and elevation (``ELEVATION_BANDS``); ``default`` for an empty one. ValueError
+    for neither."""
+    if n_states == 0 and n_rows == 0:
+        return default
+    if n_rows == n_states:
+        return 1
+    if n_rows == n_states * ELEVATION_BANDS:
+        return ELEVATION_BANDS
+    raise ValueError(f"{n_rows} Q-table rows fit neither {n_states} states nor {n_states} states x "
+                     f"{ELEVATION_BANDS} elevations")
+
+
+def elevation_band(elevation_deg: float) -> int:
+    """The band of a commanded elevation (deg): 0 for 0 deg .. 18 for 90."""
+    return int(min(ELEVATION_BANDS - 1, max(0, round(float(elevation_deg) / ELEVATION_STEP_DEG))))
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
@@ -78,10 +108,10 @@ class Codebook:
     def __init__(self, n_bins: int, metric: str = DEFAULT_STATE_METRIC,
                  threshold: float = DEFAULT_STATE_THRESHOLD, acchs: np.ndarray | None = None,
                  n_colors: int = 20, n_angle_bins: int = 10, budget: int = DEFAULT_STATE_BUDGET,
-                 harmonic: int = 1):
-        self.harmonic = 1
+                 harmonic: int = 1, elevations: int = 1):
+        self.harmonic, self.elevations = 1, 1
         self.size = 0
-        self.set_rule(metric, threshold, budget, harmonic)
+        self.set_rule(metric, threshold, budget, harmonic, elevations)
         self.n_bins = int(n_bins)
         self.n_colors, self.n_angle_bins = n_colors, n_angle_bins
         n_features = cross_color_part(np.zeros(self.n_bins, np.float32), n_colors, n_angle_bins).shape[0]
@@ -102,6 +132,28 @@ class Codebook:
     def __len__(self) -> int:
         return self.size
 
+    @property
+    def n_rows(self) -> int:
+        """Q-table rows of the stored states: one per state and commanded elevation."""
+        return self.size * self.elevations
+
+    def row(self, state: int, elevation_deg: float | None = None) -> int:
+        """The Q-table row of ``state`` at the arm's commanded ``elevation_deg`` (the state
+        itself when states do not know the elevation); -1 for -1."""
+        if state < 0 or self.elevations == 1:
+            return state
+        if elevation_deg is None:
+            raise ValueError("this codebook's states know the arm's commanded elevation: give it")
+        return state * self.elevations + elevation_band(elevation_deg)
+
+    def rows(self, states: np.ndarray, elevations_deg: np.ndarray) -> np.ndarray:
+        """``row`` of each state (>= 0) at each commanded elevation."""
+        states = np.asarray(states, np.int64)
+        if self.elevations == 1:
+            return states
+        bands = np.clip(np.rint(np.asarray(elevations_deg, np.float64) / ELEVATION_STEP_DEG), 0, ELEVATION_BANDS - 1)
+        return states * self.elevations + bands.astype(np.int64)
+
     def features(self, acch: np.ndarray) -> np.ndarray:
         return cross_color_part(acch, self.n_colors, self.n_angle_bins)
 
@@ -118,14 +170,22 @@ class Codebook:
                                self.harmonic)
         return int(index), float(dist)
 
-    def set_rule(self, metric: str, threshold: float, budget: int, harmonic: int) -> None:
-        """The matching rule; a replica adopts its learner's from every update."""
+    def set_rule(self, metric: str, threshold: float, budget: int, harmonic: int,
+                 elevations: int | None = None) -> None:
+        """The matching rule; a replica adopts its learner's from every update (``elevations``
+        None: as it is; it can change only while the codebook is empty)."""
         if metric not in METRICS:
             raise ValueError(f"codebook metric must be one of {sorted(METRICS)}, got {metric!r}")
         if int(budget) < 1:
             raise ValueError(f"codebook budget must be at least 1 state, got {budget!r}")
         if not (isinstance(harmonic, (int, np.integer)) and 1 <= harmonic <= MAX_STATE_HARMONIC):
             raise ValueError(f"codebook harmonic must be a whole number in 1..{MAX_STATE_HARMONIC}, got {harmonic!r}")
+        if elevations is not None and int(elevations) != self.elevations:
+            if int(elevations) not in (1, ELEVATION_BANDS):
+                raise ValueError(f"codebook elevations must be 1 or {ELEVATION_BANDS}, got {elevations!r}")
+            if self.size:
+                raise ValueError("a codebook's elevations cannot change once it holds states")
+            self.elevations = int(elevations)
         self.metric, self.weight = metric, METRICS[metric]
         self.threshold, self.budget = float(threshold), int(budget)
         if int(harmonic) != self.harmonic:

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from services.learner import Trained, load_trained
+from services.records import sim
 from services.task.actions import InPlace, greedy_action, must_rise
 
 
@@ -24,18 +25,31 @@ class GreedyPolicy:
         """The closest stored ACCH, however far (the paper's rule for acting)."""
         return self.codebook.match(acch)[0]
 
-    def action(self, acch: np.ndarray, in_place: InPlace = InPlace(), rise: bool = False) -> int:
-        """argmax Q of the nearest state over the allowed actions (actions.greedy_action, with
-        the trained controller's rule against a rise its table expects to crash)."""
-        return greedy_action(self.q[self.state(acch)], in_place, rise, no_rise_into_crash=True)
+    def action(self, acch: np.ndarray, in_place: InPlace = InPlace(), rise: bool = False,
+               elevation_deg: float | None = None) -> int:
+        """argmax Q of the nearest state (at the arm's commanded ``elevation_deg``, when the
+        states know it) over the allowed actions (actions.greedy_action, with the trained
+        controller's rule against a rise its table expects to crash)."""
+        return self.decide(acch, in_place, rise, elevation_deg)["action"]
 
-    def q_values(self, acch: np.ndarray) -> np.ndarray:
-        return self.q[self.state(acch)]
+    def decide(self, acch: np.ndarray, in_place: InPlace = InPlace(), rise: bool = False,
+               elevation_deg: float | None = None) -> dict:
+        """``action`` and what it came from: the state, its Q-table row, the Q-values."""
+        state = self.state(acch)
+        row = self.codebook.row(state, elevation_deg)
+        q = self.q[row]
+        return {"state": state, "row": row, "q_values": q,
+                "action": greedy_action(q, in_place, rise, no_rise_into_crash=True)}
+
+    def q_values(self, acch: np.ndarray, elevation_deg: float | None = None) -> np.ndarray:
+        return self.q[self.codebook.row(self.state(acch), elevation_deg)]
 
 
-def rollout(env, policy: GreedyPolicy, roll: float, seed: int, placement_offset_mm=None) -> dict:
+def rollout(env, policy: GreedyPolicy, roll: float, seed: int, placement_offset_mm=None, listeners=(),
+            episode: int = 0) -> dict:
     """One greedy episode from elevation 0, roll 0 (the object at ``placement_offset_mm``, when
-    given); its end as a dict (eval.json's rows)."""
+    given); its end as a dict (eval.json's rows). ``listeners``: recorders and live views
+    (services/records) that hear every step."""
     options = {"object_roll_deg": roll}
     if placement_offset_mm is not None:
         options["placement_offset_mm"] = placement_offset_mm
@@ -43,9 +57,14 @@ def rollout(env, policy: GreedyPolicy, roll: float, seed: int, placement_offset_
     steps, in_place = 0, InPlace()
     while True:
         rise = must_rise(steps, env.max_steps, info["commanded_elevation_deg"])
-        action = policy.action(obs, in_place, rise)
+        decided = policy.decide(obs, in_place, rise, info["commanded_elevation_deg"])
+        action = decided["action"]
+        if listeners:
+            sim.before_step(listeners, env, {**decided, "acch": obs}, steps, episode, info)
         in_place = in_place.after(action)
         obs, _, terminated, truncated, info = env.step(action)
+        if listeners:
+            sim.after_step(listeners, env)
         steps += 1
         if terminated or truncated:
             break

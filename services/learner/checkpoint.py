@@ -22,7 +22,8 @@ import msgpack
 import numpy as np
 
 from protocol.messages import N_ACTIONS, decode_array, encode_array
-from services.acch import Codebook
+from services.acch import ELEVATION_BANDS, Codebook
+from services.acch.codebook import elevations_filed
 from services.failpoints import failpoint
 
 CHECKPOINT_FORMAT = 1
@@ -123,15 +124,16 @@ def load_trained(path: Path) -> Trained:
     try:
         acchs, q = arrays["codebook"], arrays["q"]
         settings = meta.get("settings", {})
-        if acchs.ndim != 2 or q.shape != (acchs.shape[0], N_ACTIONS):
+        if acchs.ndim != 2 or q.ndim != 2 or q.shape[1] != N_ACTIONS:
             raise ValueError(f"codebook {acchs.shape} and Q {q.shape} do not fit together")
+        elevations = elevations_filed(acchs.shape[0], q.shape[0], ELEVATION_BANDS if settings.get("state_elevations") else 1)
         if len(acchs) == 0:
             raise CheckpointError(f"checkpoint {path} has no states yet; train longer")
         recorded = meta.get("object") if isinstance(meta.get("object"), dict) else {}
         codebook = Codebook(acchs.shape[1], settings.get("state_metric", "cross_l1"),
                             settings.get("state_threshold", 0.12), acchs,
                             budget=max(len(acchs), settings.get("state_budget", 1)),
-                            harmonic=int(recorded.get("state_harmonic", 1)))
+                            harmonic=int(recorded.get("state_harmonic", 1)), elevations=elevations)
     except CheckpointError:
         raise
     except (KeyError, TypeError, ValueError) as exc:

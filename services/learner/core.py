@@ -34,10 +34,12 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from protocol.messages import (MAX_ACTORS, MAX_CLOCK_SKEW_S, MAX_SEQ_JUMP, N_ACTIONS, LearnerCounters, ProtocolError,
                                TransitionBatch, from_the_future, incarnation_time, newer_incarnation)
-from services.acch import DEFAULT_STATE_BUDGET, DEFAULT_STATE_METRIC, DEFAULT_STATE_THRESHOLD, Codebook
-from services.acch.codebook import METRICS
+from services.acch import DEFAULT_STATE_BUDGET, DEFAULT_STATE_METRIC, DEFAULT_STATE_THRESHOLD, ELEVATION_BANDS, Codebook
+from services.acch.codebook import METRICS, elevations_filed
 from services.failpoints import failpoint
 from services.recipes import DEFAULT_ALGO
+from services.task import GOAL_ELEVATION_DEG
+from services.task.actions import ACTIONS_DEG
 
 from .hindsight import HindsightLabels
 from .model import TransitionModel
@@ -50,10 +52,10 @@ from .model import TransitionModel
 # forgets the returns of its first, near-random episodes), and new states' initial values
 # (the nearest state's). The actors' exploration is set by algo too (sim_actor/config.py).
 ALGO_DEFAULTS = {
-    "dyna": {"q_order": "online", "gamma": 0.98, "mc_alpha": 0.0, "inherit_q": True},
-    "q": {"q_order": "online", "gamma": 0.9, "mc_alpha": 0.0, "inherit_q": True},
-    "mc": {"q_order": "online", "gamma": 0.98, "mc_alpha": 0.1, "inherit_q": True},
-    "hindsight": {"q_order": "online", "gamma": 0.98, "mc_alpha": 0.0, "inherit_q": True},
+    "dyna": {"q_order": "online", "gamma": 0.98, "mc_alpha": 0.0, "inherit_q": True, "state_elevations": False},
+    "q": {"q_order": "online", "gamma": 0.9, "mc_alpha": 0.0, "inherit_q": True, "state_elevations": False},
+    "mc": {"q_order": "online", "gamma": 0.98, "mc_alpha": 0.1, "inherit_q": True, "state_elevations": False},
+    "hindsight": {"q_order": "online", "gamma": 0.98, "mc_alpha": 0.0, "inherit_q": True, "state_elevations": True},
 }
 PLANNING = ("dyna", "hindsight")   # the rules with a model to plan on
 
@@ -83,6 +85,10 @@ class LearnerSettings(BaseModel):
                                    "ACCH becomes a new state")
     state_budget: int = Field(DEFAULT_STATE_BUDGET, ge=1, le=1_000_000, description="most states; past "
                               "it every ACCH is matched to its nearest state")
+    state_elevations: bool | None = Field(None, description="a state knows the arm's commanded elevation: "
+                                          "its values are a stored ACCH's at one elevation (the arm knows its "
+                                          "joints; services/acch/codebook.py); default by algo (hindsight: on; "
+                                          "q, mc, dyna: off, the paper's state)")
     plan_sweeps: int = Field(50, ge=0, description="dyna: most model sweeps per planning round")
     plan_tol: float = Field(1e-4, gt=0, description="dyna: stop sweeping when no Q moves more")
     n_bins: int = Field(2100, ge=1)
@@ -103,8 +109,7 @@ class LearnerSettings(BaseModel):
 class TabularLearner:
     def __init__(self, settings: LearnerSettings):
         self.settings = settings
-        self.codebook = Codebook(settings.n_bins, settings.state_metric, settings.state_threshold,
-                                 budget=settings.state_budget)
+        self.codebook = self._new_codebook()
         self._q = np.zeros((64, N_ACTIONS), dtype=np.float64)        # grown by doubling
         self._visits = np.zeros((64, N_ACTIONS), dtype=np.int64)
         self.model = TransitionModel() if settings.algo in PLANNING else None
@@ -116,20 +121,31 @@ class TabularLearner:
         self.step_cost: float | None = None
         self.task_object: dict | None = None  # the object the first batch named: digest, name, symmetry_deg, state_harmonic
         self._episodes: dict[str, tuple[int, list]] = {}     # actor -> (episode id, rows) of whole-episode rules
+        self._arm: dict[str, tuple[int, int, int]] = {}   # actor -> (episode, next step, its commanded elevation)
         self.changed = False
 
     # -- states ---------------------------------------------------------------------------
+    def _new_codebook(self) -> Codebook:
+        settings = self.settings
+        return Codebook(settings.n_bins, settings.state_metric, settings.state_threshold, budget=settings.state_budget,
+                        elevations=ELEVATION_BANDS if settings.state_elevations else 1)
+
     @property
     def n_states(self) -> int:
         return self.codebook.size
 
     @property
+    def n_rows(self) -> int:
+        """Q-table rows: a state's at each commanded elevation, when states know it."""
+        return self.codebook.n_rows
+
+    @property
     def q(self) -> np.ndarray:
-        return self._q[:self.codebook.size]
+        return self._q[:self.n_rows]
 
     @property
     def visits(self) -> np.ndarray:
-        return self._visits[:self.codebook.size]
+        return self._visits[:self.n_rows]
 
     def _add_state(self, acch: np.ndarray) -> int:
         """The state of a new ACCH: a match, or a new state.
@@ -137,18 +153,21 @@ class TabularLearner:
         With ``inherit_q`` a new state starts from the Q-values of its nearest stored state (it
         lies just past the threshold, so that is the best guess there is), plus the small random
         initialisation; otherwise (and for the very first state) from the initialisation alone."""
-        size_before = self.codebook.size
-        state, nearest = self.codebook.lookup_or_add(acch)
-        if self.codebook.size > size_before:
-            if state >= self._q.shape[0]:
-                grow = self._q.shape[0]
+        book = self.codebook
+        size_before = book.size
+        state, nearest = book.lookup_or_add(acch)
+        if book.size > size_before:
+            k = book.elevations      # its rows: one per commanded elevation, each from the nearest state's
+            rows = slice(state * k, state * k + k)
+            if rows.stop > self._q.shape[0]:
+                grow = max(self._q.shape[0], rows.stop - self._q.shape[0])
                 self._q = np.vstack([self._q, np.zeros((grow, N_ACTIONS))])
                 self._visits = np.vstack([self._visits, np.zeros((grow, N_ACTIONS), np.int64)])
                 if self.hindsight is not None:
                     self.hindsight.grow(self._q.shape[0])
             scale = self.settings.q_init_scale
-            prior = self._q[nearest] if nearest >= 0 and self.settings.inherits_q else 0.0
-            self._q[state] = prior + self.rng.uniform(-scale, scale, N_ACTIONS)
+            prior = self._q[nearest * k:nearest * k + k] if nearest >= 0 and self.settings.inherits_q else 0.0
+            self._q[rows] = prior + self.rng.uniform(-scale, scale, (k, N_ACTIONS))
         return state
 
     # -- batches: bookkeeping -------------------------------------------------------------
@@ -172,8 +191,9 @@ class TabularLearner:
                                "symmetry_deg": batch.symmetry_deg, "state_harmonic": batch.state_harmonic,
                                "task": batch.task})
         new_ids: dict[int, int] = {}
-        states = self._resolve(batch, batch.state[skip:], new_ids)
-        next_states = self._resolve(batch, batch.next_state[skip:], new_ids)
+        elevation, next_elevation = self._elevations(batch, skip)
+        states = self.codebook.rows(self._resolve(batch, batch.state[skip:], new_ids), elevation)
+        next_states = self.codebook.rows(self._resolve(batch, batch.next_state[skip:], new_ids), next_elevation)
         rows = slice(skip, n)
         self.learn(actor, batch.episode_id[rows], states, batch.action[rows].astype(np.int64),
                    batch.reward[rows].astype(np.float64), next_states,
@@ -253,6 +273,27 @@ class TabularLearner:
             out.append(views[k] if done else None)
             k += done
         return out
+
+    def _elevations(self, batch: TransitionBatch, skip: int) -> tuple[np.ndarray, np.ndarray]:
+        """The arm's commanded elevation (deg) at the states and next states of a batch's rows
+        from ``skip`` on: the batch's own columns, or, where it has none, each episode's rises
+        followed from its first step (``self._arm``)."""
+        actor = batch.actor_id
+        if batch.elevation_deg.shape[0]:
+            out = batch.elevation_deg[skip:].astype(np.int64), batch.next_elevation_deg[skip:].astype(np.int64)
+            last = len(batch) - 1
+            self._arm[actor] = (int(batch.episode_id[last]), int(batch.step[last]) + 1, int(batch.next_elevation_deg[last]))
+            return out
+        here, after = [], []
+        for episode, step, action in zip(batch.episode_id[skip:].tolist(), batch.step[skip:].tolist(),
+                                         batch.action[skip:].tolist()):
+            known = self._arm.get(actor)
+            elevation = known[2] if known is not None and known[:2] == (episode, step) else 0
+            rise = ACTIONS_DEG[action][0]
+            here.append(elevation)
+            after.append(min(int(GOAL_ELEVATION_DEG), elevation + int(rise)))
+            self._arm[actor] = (episode, step + 1, after[-1])
+        return np.array(here, np.int64), np.array(after, np.int64)
 
     def _resolve(self, batch: TransitionBatch, refs: np.ndarray, new_ids: dict) -> np.ndarray:
         """State ids of a batch's references: ids as they are, new ACCHs matched or added."""
@@ -335,8 +376,8 @@ class TabularLearner:
     def labelled(self) -> np.ndarray:
         """hindsight: the states with labels (a boolean per state)."""
         if self.hindsight is None:
-            return np.zeros(self.codebook.size, bool)
-        return self.hindsight.label_n[:self.codebook.size] > 0
+            return np.zeros(self.n_rows, bool)
+        return self.hindsight.label_n[:self.n_rows] > 0
 
     def plan(self) -> int:
         """Dyna: sweep the model's backups over Q (a no-op for q and mc); returns the sweeps run."""
@@ -348,9 +389,29 @@ class TabularLearner:
             labels = self.hindsight
             fixed = labels.label_n[:self._q.shape[0]] > 0
             self._q[fixed] = labels.label_sum[fixed] / labels.label_n[fixed, None]
+            self._from_nearest_elevation(fixed)
         sweeps, _ = self.model.plan(self._q, self._visits, self.settings.gamma,
                                     self.settings.plan_sweeps, self.settings.plan_tol, fixed)
         return sweeps
+
+    def _from_nearest_elevation(self, labelled: np.ndarray) -> None:
+        """A state's rows at the elevations it was never seen at (no labels, no visits) take the
+        values of its nearest elevation that has labels: what the state knows, not a guess."""
+        k = self.codebook.elevations
+        n = self.codebook.size
+        if k == 1 or n == 0:
+            return
+        have = labelled[:n * k].reshape(n, k)
+        unseen = ~have & (self._visits[:n * k].sum(1) == 0).reshape(n, k)
+        if not (unseen & have.any(1)[:, None]).any():
+            return
+        band = np.arange(k)
+        below = np.maximum.accumulate(np.where(have, band, -k), axis=1)             # nearest labelled at or below
+        above = np.minimum.accumulate(np.where(have, band, 2 * k)[:, ::-1], axis=1)[:, ::-1]   # ... at or above
+        source = np.where(band - below <= above - band, below, above)
+        fill = unseen & have.any(1)[:, None]
+        views, bands = np.nonzero(fill)
+        self._q[views * k + bands] = self._q[views * k + source[views, bands]]
 
     def drop_actor_episode(self, actor: str) -> None:
         """An actor left: its unfinished Monte-Carlo episode can never end."""
@@ -379,7 +440,7 @@ class TabularLearner:
         if self.model is not None:
             arrays.update(self.model.arrays())
         if self.hindsight is not None:
-            arrays.update(self.hindsight.arrays(self.codebook.size))
+            arrays.update(self.hindsight.arrays(self.n_rows))
         arrays.update(self._open_episode_arrays())
         meta = {"settings": self.settings.model_dump(), "counters": self.counters.model_dump(),
                 "expected_seq": {a: list(v) for a, v in self.expected_seq.items()},
@@ -395,14 +456,20 @@ class TabularLearner:
         if meta["settings"].get("algo") != self.settings.algo:
             raise ValueError(f"it was trained with --algo {meta['settings'].get('algo')}, not {self.settings.algo}")
         codebook = np.asarray(arrays["codebook"], np.float32)
-        n = codebook.shape[0]
         q, visits = arrays["q"], arrays["visits"]
+        # its states are filed as the checkpoint's were (one saved before states knew the elevation: not)
+        elevations = elevations_filed(codebook.shape[0], q.shape[0] if q.ndim == 2 else -1,
+                                      ELEVATION_BANDS if meta["settings"].get("state_elevations") else 1)
+        self.settings = self.settings.model_copy(update={"state_elevations": elevations > 1})
+        self.codebook = self._new_codebook()
+        n = q.shape[0]
         if q.shape != (n, N_ACTIONS) or visits.shape != (n, N_ACTIONS):
             raise ValueError(f"Q {q.shape} and visits {visits.shape} must both be ({n}, {N_ACTIONS})")
-        self.codebook = Codebook(self.settings.n_bins, self.settings.state_metric, self.settings.state_threshold,
-                                 budget=self.settings.state_budget)
         self.codebook.extend(0, codebook)
-        self._q = np.zeros((max(64, 2 * n), N_ACTIONS), np.float64)
+        capacity = 64
+        while capacity < n:           # as the rows grew: by doubling from 64
+            capacity *= 2
+        self._q = np.zeros((capacity, N_ACTIONS), np.float64)
         self._visits = np.zeros_like(self._q, dtype=np.int64)
         self._q[:n], self._visits[:n] = q, visits
         if self.hindsight is not None:

@@ -36,7 +36,7 @@ REPEAT_S = 1.0        # while nothing changes, the latest delta is sent again th
 
 # the learning settings a user sets with flags (the rest keep their defaults)
 SETTINGS_FLAGS = ("algo", "alpha", "q_order", "gamma", "mc_alpha", "seed", "q_init_scale", "inherit_q", "state_metric",
-                  "state_threshold", "state_budget")
+                  "state_threshold", "state_budget", "state_elevations")
 
 
 class LearnerConfig(BaseModel):
@@ -180,7 +180,7 @@ class LearnerService:
         return [CodebookUpdate(run_id=self.run_id, learner_incarnation=self.incarnation, first_id=start,
                                acchs=acchs[start:start + step].copy(), total=len(acchs), metric=codebook.metric,
                                threshold=codebook.threshold, budget=codebook.budget,
-                               harmonic=codebook.harmonic)
+                               harmonic=codebook.harmonic, elevations=codebook.elevations)
                 for start in range(first_id, max(first_id + 1, len(acchs)), step)]
 
     def status_message(self, error: str | None = None) -> LearnerStatus:

@@ -25,6 +25,7 @@ from protocol.messages import (N_ACTIONS, EpisodeSummary, LearnerStatus, count, 
                                new_incarnation, not_news)
 from protocol.signing import Signer, Verifier
 from services.acch import Codebook
+from services.records import sim
 from services.lifecycle import stop_on_signals
 from services.errors import UsageError
 from services.secrets import actor_name, claim_actor
@@ -85,12 +86,15 @@ class Actor:
         self._floors: dict[str, int] = {}   # learner incarnation -> states of its latest checkpoint
         self._batch_lineage = ""            # the learner whose state ids the batch being filled holds
         Codebook.compile_search(self.replica.codebook.n_bins)   # now, not in the first step
+        self.listeners: list = []           # --record: recorders that hear the first episodes' steps
+        self.record_episodes = 0
 
     # -- the loop -------------------------------------------------------------------------
-    def choose(self, state: int, epsilon: float, in_place: InPlace = InPlace(), rise: bool = False) -> int:
-        """Epsilon-greedy on the Q-values of ``state`` (for a new state: of its nearest one);
-        the greedy choice follows the controller's rules (actions.greedy_action)."""
-        q = self.replica.q_values(state)
+    def choose(self, row: int, epsilon: float, in_place: InPlace = InPlace(), rise: bool = False) -> int:
+        """Epsilon-greedy on the Q-values of table ``row`` (a state, or for a new state its nearest
+        one, at the arm's commanded elevation: ``codebook.row``); the greedy choice follows the
+        controller's rules (actions.greedy_action)."""
+        q = self.replica.q_values(row)
         if q is None or self.rng.random() < epsilon:
             return int(self.rng.integers(N_ACTIONS))
         return greedy_action(q, in_place, rise)
@@ -213,20 +217,30 @@ class Actor:
                 looked_up_in = replica.learner_incarnation
             elif state < 0 and replica.codebook.size > looked_up_at:
                 state, nearest = replica.state_id(obs)    # the learner added states meanwhile
-            rise = must_rise(steps, env.max_steps, info["commanded_elevation_deg"])
-            action = self.choose(state if state >= 0 else nearest, epsilon, in_place, rise)
+            elevation = info["commanded_elevation_deg"]
+            rise = must_rise(steps, env.max_steps, elevation)
+            row = replica.codebook.row(state if state >= 0 else nearest, elevation)
+            action = self.choose(row, epsilon, in_place, rise)
+            recording = bool(self.listeners) and self.episodes_done < self.record_episodes
+            if recording:
+                q = replica.q_values(row)
+                sim.before_step(self.listeners, env, {"state": state, "row": row, "action": action, "acch": obs,
+                                                      "q_values": [] if q is None else q}, steps, episode_id, info)
             in_place = in_place.after(action)
             version = replica.version
             if not batches.rows:
                 self._batch_lineage = looked_up_in or ""
             next_obs, reward, terminated, truncated, info = env.step(action)
+            if recording:
+                sim.after_step(self.listeners, env)
             next_state, next_nearest = replica.state_id(next_obs)
             looked_up_at = replica.codebook.size
             stored = replica.codebook.acchs
             batches.add(episode_id, steps, batches.ref(state, stored[state] if state >= 0 else obs), action, reward,
                         batches.ref(next_state, stored[next_state] if next_state >= 0 else next_obs),
                         terminated, truncated, version,
-                        getattr(env, "final_view", None) if terminated else None)
+                        getattr(env, "final_view", None) if terminated else None,
+                        (elevation, info["commanded_elevation_deg"]))
             obs, state, nearest = next_obs, next_state, next_nearest
             total += reward
             steps += 1
@@ -451,6 +465,11 @@ def run(args: argparse.Namespace) -> int:
         except OutboxError as exc:
             raise UsageError(f"--outbox-dir: {exc}") from None
 
+    if args.record is not None:
+        from services.records.mcap import Recorder
+        if args.record_episodes < 1:
+            raise UsageError(f"--record-episodes must be >= 1, got {args.record_episodes}")
+        actor.listeners, actor.record_episodes = [Recorder(args.record)], args.record_episodes
     stop_on_signals(lambda: setattr(actor, "stop_requested", True))
     with open_session(args, "actor", login=login) as session:
         if config.actor_index is None:
@@ -467,6 +486,8 @@ def run(args: argparse.Namespace) -> int:
         finally:
             if actor.outbox is not None:
                 actor.outbox.close()
+            for listener in actor.listeners:
+                listener.close()
     print(f"actor {config.actor_id}: stopped after {actor.episodes_done} episodes, "
           f"{actor.transitions_sent} transitions sent", flush=True)
     actor.env.close()

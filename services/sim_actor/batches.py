@@ -46,11 +46,15 @@ class BatchBuilder:
         return self._new_ref[key]
 
     def add(self, episode_id, step, state, action, reward, next_state, terminated, truncated, version,
-            final_view: np.ndarray | None = None):
-        """One transition; ``final_view``: the finer ACCH of a terminated row's final image."""
+            final_view: np.ndarray | None = None, elevations: tuple[float, float] | None = None):
+        """One transition; ``final_view``: the finer ACCH of a terminated row's final image;
+        ``elevations``: the arm's commanded elevation (deg) at the state and at the next state
+        (rows without: the learner follows the episode's rises itself)."""
         if not self.rows:
             self.first_time = time.monotonic()
-        self.rows.append((episode_id, step, state, action, reward, next_state, terminated, truncated, version))
+        here, after = (-1, -1) if elevations is None else (int(round(elevations[0])), int(round(elevations[1])))
+        self.rows.append((episode_id, step, state, action, reward, next_state, terminated, truncated, version,
+                          here, after))
         if terminated and final_view is not None:
             self.final_views.append(final_view)
 
@@ -61,6 +65,14 @@ class BatchBuilder:
                                     or len(self.final_views) >= MAX_FINAL_VIEWS
                                     or (self.flush_seconds is not None
                                         and time.monotonic() - self.first_time >= self.flush_seconds))
+
+    @staticmethod
+    def _elevations(cols: list) -> dict:
+        """The batch's elevation columns: one per row when every row has them, else none."""
+        here, after = np.array(cols[9], np.int16), np.array(cols[10], np.int16)
+        if here.size and int(min(here.min(), after.min())) >= 0:
+            return {"elevation_deg": here, "next_elevation_deg": after}
+        return {}
 
     def take(self) -> TransitionBatch | None:
         if not self.rows:
@@ -78,7 +90,8 @@ class BatchBuilder:
             terminated=np.array(cols[6], bool), truncated=np.array(cols[7], bool),
             policy_version=np.array(cols[8], np.int64),
             new_acchs=np.array(self.new_acchs, np.float32).reshape(len(self.new_acchs), n_bins),
-            final_views=np.array(views, np.float32).reshape(len(views), views[0].shape[0] if views else 0))
+            final_views=np.array(views, np.float32).reshape(len(views), views[0].shape[0] if views else 0),
+            **self._elevations(cols))
         self.next_seq += len(self.rows)
         self.taken_stored, self.stored = self.stored, {}
         self.rows, self.new_acchs, self.final_views, self._new_ref = [], [], [], {}

@@ -207,6 +207,8 @@ def _rows(batch: TransitionBatch, lo: int, hi: int) -> TransitionBatch:
         views = views[before:before + int(np.count_nonzero(batch.terminated[sl]))]
     columns = {name: getattr(batch, name)[sl] for name in ("episode_id", "step", "action", "reward", "terminated",
                                                          "truncated", "policy_version")}
+    if batch.elevation_deg.shape[0]:
+        columns.update(elevation_deg=batch.elevation_deg[sl], next_elevation_deg=batch.next_elevation_deg[sl])
     return batch.model_copy(update={**columns, "state": move(batch.state), "next_state": move(batch.next_state),
                                     "new_acchs": batch.new_acchs[used].reshape(len(used), batch.new_acchs.shape[1]),
                                     "final_views": views, "first_seq": batch.first_seq + lo})

@@ -98,10 +98,11 @@ class Replica:
             if update.first_id != 0:
                 return     # another learner's chunk, and not its first: ask for its full set
             # a learner (re)started, perhaps from an older checkpoint: take its codebook whole
-            self.codebook = Codebook(self.codebook.n_bins, update.metric, harmonic=update.harmonic)
+            self.codebook = Codebook(self.codebook.n_bins, update.metric, harmonic=update.harmonic,
+                                     elevations=update.elevations)
             self.learner_incarnation, self.codebook_total, self._pending = update.learner_incarnation, 0, {}
         try:
-            self.codebook.set_rule(update.metric, update.threshold, update.budget, update.harmonic)
+            self.codebook.set_rule(update.metric, update.threshold, update.budget, update.harmonic, update.elevations)
         except ValueError:
             self._count("invalid")
             return
@@ -122,5 +123,6 @@ class Replica:
         """(state, nearest): the state id or -1 for a new state, and the nearest stored state."""
         return self.codebook.classify(acch)
 
-    def q_values(self, state: int) -> np.ndarray | None:
-        return self.q[state] if 0 <= state < min(self.q.shape[0], self.codebook.size) else None
+    def q_values(self, row: int) -> np.ndarray | None:
+        """The Q-values of a table row (``codebook.row``: a state at a commanded elevation)."""
+        return self.q[row] if 0 <= row < min(self.q.shape[0], self.codebook.n_rows) else None
