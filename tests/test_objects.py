@@ -280,3 +280,28 @@ def test_the_codebook_reads_rotations_from_the_harmonic_the_objects_top_carries(
     assert info.value.reason == "task_mismatch"
     with pytest.raises(ValueError, match="codebook harmonic"):
         Codebook(2100, harmonic=0)
+
+
+def test_check_object_says_before_training_whether_an_object_can_be_learned():
+    """``acch-servo check-object``: one sentence per finding; exit 0 for an object it passes (the
+    milk pack), 1 for one it fails, with why and what would help (a plain top over textured
+    sides: the views either side of the goal are one state)."""
+    passed = cli("check-object", "milk-pack", timeout=300)
+    assert passed.returncode == 0, passed.stderr
+    lines = passed.stdout.strip().splitlines()
+    assert len(lines) == 6 and all(line.startswith("ok ") for line in lines[:5])
+    assert "milk-pack can be learned to every target" in lines[-1]
+    failed = cli("check-object", str(EXAMPLES / "blank-top"), "--json", timeout=300)
+    assert failed.returncode == 1, failed.stderr
+    assert "MISS which way to turn" in failed.stdout and "another grasp axis" in failed.stdout
+    report = json.loads(failed.stdout.strip().splitlines()[-1])
+    assert report["object"] == "blank-top" and report["limits"]["goal_sides_apart"] < 1.0
+    assert [f["ok"] for f in report["findings"]].count(False) == 1
+
+
+def test_check_object_on_a_folder_it_cannot_read_is_one_sentence(tmp_path):
+    folder = _bad_folder(tmp_path, {**FLASK, "grasp_axis": [1, 1, 0]})
+    for spec in (str(folder), str(tmp_path / "nowhere"), "no-such-object"):
+        proc = cli("check-object", spec)
+        assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+        assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr

@@ -1,6 +1,10 @@
-"""Writes the two example objects of the README (run from the repository's root; the files are
-committed, so nobody needs to): ``biscuit-box/`` (a box by its size and six face images) and
-``flask/`` (a textured OBJ: a flask whose footprint is a D, one flat label side, in mm)."""
+"""Writes the example objects (run from the repository's root; the files are committed, so nobody
+needs to): ``biscuit-box/`` (a box by its size and six face images), ``flask/`` (a textured OBJ: a
+flask whose footprint is a D, one flat label side, in mm), ``tea-caddy/`` (a squat box of square
+footprint with six faces drawn: leaves, stripes, a label), and two that ``acch-servo
+check-object`` fails, each for its own reason: ``plain-box/`` (one colour all over: nothing to tell
+rolls apart) and ``blank-top/`` (textured sides under a plain top: the top view looks alike at
+every roll)."""
 
 from __future__ import annotations
 
@@ -60,6 +64,63 @@ def flask() -> None:
         "description": "a flask with a flat label side: a textured OBJ in mm"}, indent=2) + "\n")
 
 
+def _box(name: str, box_m, faces: dict, description: str) -> None:
+    folder = HERE / name
+    folder.mkdir(exist_ok=True)
+    for face, img in faces.items():
+        cv2.imwrite(str(folder / f"{face}.png"), img)
+    (folder / "object.json").write_text(json.dumps({
+        "name": name, "box_m": list(box_m), "grasp_axis": [0, 1, 0], "symmetry_deg": 180,
+        "faces": {face: f"{face}.png" for face in faces}, "description": description}, indent=2) + "\n")
+
+
+def _drawn_face(rng, background, kind: str) -> np.ndarray:
+    """A face of a tea caddy: a background, and leaves, stripes or a label (BGR)."""
+    img = np.zeros((256, 256, 3), np.uint8)
+    img[...] = background[::-1]
+    if kind == "leaves":
+        for _ in range(9):
+            centre = (int(rng.uniform(30, 226)), int(rng.uniform(30, 226)))
+            axes = (int(rng.uniform(18, 40)), int(rng.uniform(7, 14)))
+            cv2.ellipse(img, centre, axes, float(rng.uniform(0, 180)), 0, 360, (40, 130, 30), -1)
+            cv2.ellipse(img, centre, (axes[0], 1), 0, 0, 360, (20, 70, 10), 1)
+    elif kind == "stripes":
+        for k, x in enumerate(range(0, 256, 32)):
+            cv2.rectangle(img, (x, 0), (x + 14, 256), (30, 30, 160) if k % 2 else (220, 210, 200), -1)
+    else:
+        cv2.rectangle(img, (30, 80), (226, 176), (235, 240, 245), -1)
+        cv2.putText(img, "TEA", (62, 150), cv2.FONT_HERSHEY_SIMPLEX, 2.0, (20, 20, 120), 5, cv2.LINE_AA)
+        cv2.circle(img, (200, 40), 22, (0, 180, 230), -1)
+    return img
+
+
+def tea_caddy() -> None:
+    rng = np.random.default_rng(11)
+    faces = {"front": ((190, 40, 40), "label"), "back": ((40, 90, 160), "leaves"), "left": ((230, 200, 60), "stripes"),
+             "right": ((60, 150, 90), "leaves"), "top": ((120, 60, 140), "label"), "bottom": ((90, 60, 40), "stripes")}
+    _box("tea-caddy", (0.085, 0.085, 0.12), {face: _drawn_face(rng, colour, kind) for face, (colour, kind) in faces.items()},
+         "a squat tea caddy of square footprint, six faces drawn")
+
+
+def plain_box() -> None:
+    plain = np.full((64, 64, 3), (150, 170, 180), np.uint8)
+    _box("plain-box", (0.10, 0.07, 0.16), {face: plain for face in ("front", "back", "left", "right", "top", "bottom")},
+         "a box of one colour all over (check-object fails it: nothing to tell rolls apart)")
+
+
+def blank_top() -> None:
+    rng = np.random.default_rng(5)
+    sides = {face: _drawn_face(rng, colour, kind) for face, colour, kind in (
+        ("front", (190, 40, 40), "label"), ("back", (40, 90, 160), "leaves"), ("left", (230, 200, 60), "stripes"),
+        ("right", (60, 150, 90), "leaves"), ("bottom", (90, 60, 40), "stripes"))}
+    sides["top"] = np.full((64, 64, 3), (200, 200, 200), np.uint8)
+    _box("blank-top", (0.10, 0.07, 0.16), sides,
+         "textured sides under a plain top (check-object fails it: the top looks alike at every roll)")
+
+
 if __name__ == "__main__":
     biscuit_box()
     flask()
+    tea_caddy()
+    plain_box()
+    blank_top()

@@ -37,6 +37,7 @@ def run(args: argparse.Namespace) -> int:
     make_folder(run_plan, args)
     record(run_plan, args)
     announce(run_plan, args)
+    check_object(run_plan, args)
     status, interrupted = train(run_plan, args)
     checkpoint_file = finish(run_plan, status, interrupted)
     if interrupted or checkpoint_file is None:
@@ -44,6 +45,23 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_eval:
         evaluate(run_plan, args, checkpoint_file)
     return 0
+
+
+def check_object(run_plan: TrainPlan, args) -> None:
+    """``--object`` other than the default: ``acch-servo check-object``'s findings first. A finding
+    that says the object may miss the targets is said, with what would help; the run goes on."""
+    from services.env.object_check import findings, measure, verdict
+    from services.world.catalog import DEFAULT_OBJECT
+
+    if args.no_check_object or args.object == DEFAULT_OBJECT:
+        return
+    name = run_plan.task_object.name
+    print(f"train: checking {name} first (acch-servo check-object; --no-check-object skips it)", flush=True)
+    found = findings(measure(run_plan.task_object))
+    for finding in found:
+        if not finding.ok:
+            print(f"train: {name}: {finding.sentence}", flush=True)
+    print(f"train: {name} {verdict(found)}", flush=True)
 
 
 def train(run_plan: TrainPlan, args) -> tuple:

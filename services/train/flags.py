@@ -58,6 +58,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="extra argument for the learner (repeatable), e.g. --learner-arg=--alpha=0.3")
     parser.add_argument("--actor-arg", action="append", default=[], metavar="ARG",
                         help="extra argument for every actor (repeatable)")
+    parser.add_argument("--no-check-object", action="store_true",
+                        help="with --object: skip acch-servo check-object's measurements before training (about 15 s)")
     parser.add_argument("--no-eval", action="store_true",
                         help="skip the evaluation over the 360 object rolls at the end (about 20 s)")
     parser.add_argument("--eval-rolls", default="0:360:1", metavar="START:STOP:STEP",
