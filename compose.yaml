@@ -17,6 +17,8 @@ x-settings: &settings
   ACCH_ROUTER_LISTEN: ${ACCH_ROUTER_LISTEN:-tcp/127.0.0.1:7447}   # where the router listens
   ACCH_ALGO: ${ACCH_ALGO:-hindsight}                # hindsight | dyna | q | mc (services/recipes.py)
   ACCH_SEED: ${ACCH_SEED:-0}
+  ACCH_TASK: ${ACCH_TASK:-precise}                  # precise: the object anywhere near its place, the pose to a fraction of a step; paper
+  ACCH_PLACEMENT_RADIUS_MM: ${ACCH_PLACEMENT_RADIUS_MM:-}   # precise: how far from its place the object stands; empty: the arm's room (40 mm)
   ACCH_OBJECT: ${ACCH_OBJECT:-milk-pack}            # a built-in object, or your own folder put in ${ACCH_RUNS}: /runs/FOLDER
   ACCH_NOISE_DEG: ${ACCH_NOISE_DEG:-0.5}            # joint noise sigma of the actors
   ACCH_STEP_COST: ${ACCH_STEP_COST:-0.03}           # the task's cost per step; 0 (the paper's rewards) for q and mc
@@ -77,11 +79,11 @@ services:
     depends_on: [router, learner]
     command:
       - >-
-        exec acch-servo actor --actor-index auto --object "$$ACCH_OBJECT" --seed "$$ACCH_SEED" --noise-deg "$$ACCH_NOISE_DEG"
+        exec acch-servo actor --actor-index auto --object "$$ACCH_OBJECT" --task "$$ACCH_TASK" --seed "$$ACCH_SEED" --noise-deg "$$ACCH_NOISE_DEG"
         --step-cost "$$ACCH_STEP_COST" --light-randomize "$$ACCH_LIGHT_RANDOMIZE"
         --epsilon-episodes "$$ACCH_EPSILON_EPISODES" --camera-randomize "$$ACCH_CAMERA_RANDOMIZE"
         --smoothing-px "$$ACCH_SMOOTHING_PX" --tone-correction "$$ACCH_TONE_CORRECTION"
-        $${ACCH_ACTOR_EPISODES:+--episodes "$$ACCH_ACTOR_EPISODES"} --outbox-dir "/runs/$$ACCH_RUN_ID/outbox"
+        $${ACCH_PLACEMENT_RADIUS_MM:+--placement-radius-mm "$$ACCH_PLACEMENT_RADIUS_MM"} $${ACCH_ACTOR_EPISODES:+--episodes "$$ACCH_ACTOR_EPISODES"} --outbox-dir "/runs/$$ACCH_RUN_ID/outbox"
         -e "$$ACCH_ROUTER" --run-id "$$ACCH_RUN_ID" --secrets "/runs/$$ACCH_RUN_ID/secrets"
 
   monitor:

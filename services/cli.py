@@ -23,11 +23,17 @@ JOB_COMMANDS = {
     "train": ("services.train", "train: router, learner, N actors and the monitor on this machine"),
     "eval": ("services.evaluation.run_eval", "evaluate a checkpoint's greedy controller over object rolls"),
     "render": ("services.world.render_cli", "render the gripper camera's view of a pose to a PNG"),
+    "check-object": ("services.env.object_check", "say, before training, whether an object can be learned to "
+                     "every target, and why not"),
     "acch": ("services.acch.__main__", "print the ACCH summary of an image"),
     "watch": ("services.monitor.watch", "show the live status of a running system"),
     "sub": ("services.topics.sub", "print every sample on a key expression, one JSON line each"),
     "get": ("services.topics.get", "query a key expression (the Q-table, the codebook), one JSON line a reply"),
     "secrets": ("services.secrets", "make a run's keys, logins and access rules (train makes its own)"),
+    "servo": ("services.cell.servo", "drive a cell live with a trained checkpoint: ROS 2 over Zenoh, or a camera "
+              "and an arm driver"),
+    "sim-robot": ("services.cell.sim_robot", "the simulated cell as a ROS 2 robot over Zenoh"),
+    "replay": ("services.cell.replay", "run a checkpoint's controller on a recording and say where it decides otherwise"),
 }
 SUBCOMMANDS = {**SERVICE_COMMANDS, **JOB_COMMANDS}
 

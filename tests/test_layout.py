@@ -19,15 +19,22 @@ ALLOWED = {
     "services.world": {"protocol", "services.acch", "services.shared"},
     "services.env": {"protocol", "services.acch", "services.task", "services.world", "services.servo",
                      "services.shared"},
+    "services.ros2": {"services.shared"},  # ROS 2's messages and rmw_zenoh's wire: nothing of the project's own
+    "services.records": {"services.ros2", "services.world", "services.shared"},   # MCAP and Rerun
     "services.sim_actor": {"protocol", "services.acch", "services.task", "services.world", "services.servo",
-                           "services.env", "services.shared"},
+                           "services.env", "services.records", "services.shared"},
     "services.learner": {"protocol", "services.acch", "services.task", "services.shared"},
     "services.router": {"protocol", "services.shared"},
     "services.topics": {"protocol", "services.shared"},
-    "services.monitor": {"protocol", "services.acch", "services.task", "services.shared"},
+    "services.monitor": {"protocol", "services.acch", "services.task", "services.records", "services.shared"},
     # the wiring of `acch-servo eval`: the world and the env, never the actor service
     "services.evaluation": {"protocol", "services.acch", "services.task", "services.world", "services.servo",
-                            "services.env", "services.learner", "services.shared"},
+                            "services.env", "services.learner", "services.records", "services.shared"},
+    # a cell to drive (ROS 2 or a driver) and the simulated one dressed as a robot: the world, the env and
+    # the evaluation's controller, never the actor service
+    "services.cell": {"protocol", "services.acch", "services.task", "services.world", "services.servo", "services.env",
+                      "services.learner", "services.evaluation", "services.ros2", "services.records",
+                      "services.shared"},
 }
 SHARED = {p.stem for p in (ROOT / "services").glob("*.py")} - {"__init__", "train", "in_process", "cli"}
 

@@ -141,11 +141,13 @@ class AcchServoEnv(gym.Env):
             goal_tolerance_deg = self.derived_tolerance()
         self.goal_check = GoalCheck(tolerance_deg=float(goal_tolerance_deg))
         self.servo = PreciseServo(self) if task == "precise" else None
+        self.cell = None      # a real cell (services/cell): commands go to its arm, images come from its camera
         self.placement_radius_mm = self._placement_radius(placement_radius_mm)
         n_bins = acch_length(n_colors, n_angle_bins)
         self.observation_space = gym.spaces.Box(0.0, 1.0, shape=(n_bins,), dtype=np.float32)
         self.action_space = gym.spaces.Discrete(N_ACTIONS)
         self._image: np.ndarray | None = None
+        self.raw_image: np.ndarray | None = None   # the last image as the camera gave it (before the tone correction)
         self.final_view: np.ndarray | None = None   # the goal check's ACCH of the last episode's end
         self._started = False
         self.object_roll_deg = 0.0
@@ -259,11 +261,23 @@ class AcchServoEnv(gym.Env):
             self.servo.centre(self._labels)
         return obs
 
+    def set_cell(self, cell) -> None:
+        """Drive a real cell instead of the simulated one: each pose's joints (this arm model's
+        kinematics) go to ``cell.move_and_see(joints, physics)``, which moves the arm, sets
+        ``physics`` to the joints it measured and returns its camera's next image; the goal
+        image of the fine phase is the one the cell recorded (``cell.goal_image``). Nothing of
+        the simulated object is used, and the errors the env reports are unknown (NaN)."""
+        self.cell = cell
+
     def _command_and_see(self) -> np.ndarray:
         """Command the pose, with its joint noise, and the camera's image of it (not yet read)."""
         aim = (0.0, 0.0) if self.servo is None else self.servo.aim_mm
+        if self.cell is not None:
+            joints = self.physics.inverse_kinematics(self.elevation_deg, self.roll_deg, aim)
+            self._image = self.raw_image = self.cell.move_and_see(joints, self.physics)
+            return self._image
         self.physics.move_to(self.elevation_deg, self.roll_deg, self.joint_noise_deg, self.np_random, aim_mm=aim)
-        self._image = camera_image(self.physics.render(), self.camera, self.np_random)
+        self._image = self.raw_image = camera_image(self.physics.render(), self.camera, self.np_random)
         return self._image
 
     def set_view(self, smoothing_px: float = 0.0, tone_correction: bool = False) -> None:
@@ -514,7 +528,11 @@ class AcchServoEnv(gym.Env):
         comparison = None
         outcome = None
         reward = self.rewards.intermediate
-        if terminated:
+        if terminated and self.cell is not None:       # a real cell: no simulated goal to judge by
+            outcome, reward = "top", 0.0
+            if self.servo is not None:
+                self.servo.fine(self._image)
+        elif terminated:
             comparison = self.goal_comparison(self._image, self.object_roll_deg)
             outcome = "goal" if self.goal_check.is_goal(comparison[0], comparison[2]) else "crash"
             reward = self.rewards.goal if outcome == "goal" else self.rewards.crash
@@ -564,7 +582,8 @@ class AcchServoEnv(gym.Env):
 
     def _info(self, outcome: str | None, comparison: tuple[float, float, float] | None) -> dict:
         achieved = self.physics.achieved_pose()
-        errors = self.roll_error(achieved.gripper_roll_deg, self.object_roll_deg)
+        errors = (math.nan, math.nan) if self.cell is not None else \
+            self.roll_error(achieved.gripper_roll_deg, self.object_roll_deg)
         return {
             "gripper_elevation_deg": achieved.gripper_elevation_deg,
             "gripper_roll_deg": achieved.gripper_roll_deg,
@@ -580,7 +599,7 @@ class AcchServoEnv(gym.Env):
             "outcome": outcome,
             "steps": self.steps,
             **({} if self.servo is None else {
-                "position_error_mm": self.physics.grasp_offset_m() * 1000.0,   # truth, for the evaluation
+                "position_error_mm": math.nan if self.cell is not None else self.physics.grasp_offset_m() * 1000.0,
                 "placement_offset_mm": self.physics.placement_offset_mm,
                 "aim_mm": tuple(float(v) for v in self.servo.aim_mm),
                 "fine_steps": self.servo.fine_steps, "aligned": self.servo.aligned}),

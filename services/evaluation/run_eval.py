@@ -33,6 +33,8 @@ from services.env.view import add_view_arguments as view_flags
 from services.world.light import DEFAULT_LIGHT, parse_light
 from services.task import DEFAULT_JOINT_NOISE_DEG, DEFAULT_MAX_STEPS
 from services.world.physics import checked_object
+from services.records import live_view
+from services.records.mcap import Recorder
 
 _worker = {}
 
@@ -79,6 +81,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "episode's seed (default: the arm's whole room around it, 40 mm for every built-in "
                              "object); --placement-offset-mm X,Y puts it at one place instead")
     camera_flags(parser)
+    parser.add_argument("--record", type=Path, default=None, metavar="FILE.mcap",
+                        help="record the first --record-rolls episodes step by step (MCAP, ROS 2 schemas)")
+    parser.add_argument("--record-rolls", type=int, default=3, metavar="N",
+                        help="episodes --record and --rerun show (default 3)")
+    live_view.add_arguments(parser)
 
 
 def _init(checkpoint_path: str, noise_deg: float, light, color_constancy: str, camera: dict, placement,
@@ -240,14 +247,16 @@ def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:3
                         noise_deg: float = DEFAULT_JOINT_NOISE_DEG, seed: int = 0, figures: bool = True,
                         light=DEFAULT_LIGHT, color_constancy: str = DEFAULT_METHOD,
                         camera: CameraSettings = IDEAL_CAMERA, placement=(0.0, 0.0),
-                        view: dict | None = None, task_object=None, placement_radius_mm: float | None = None) -> dict:
+                        view: dict | None = None, task_object=None, placement_radius_mm: float | None = None,
+                        listeners=(), record_rolls: int = 3) -> dict:
     """The whole evaluation (``acch-servo eval``, and the end of ``acch-servo train``): the greedy
     controller over the rolls, ``OUT/eval.json`` and the figures; returns the report. ``view``:
     the image smoothing and tone correction (None, or a None in it: the checkpoint's own,
     ``checkpoint_view``). ``task_object``: the object (``--object``; None: the checkpoint's own,
     ``checkpoint_object``). The task is the checkpoint's; in the precise one each episode's object
     stands at ``placement`` when given, else anywhere within ``placement_radius_mm`` (default the
-    arm's whole room), drawn from the episode's seed."""
+    arm's whole room), drawn from the episode's seed. ``listeners`` (a recording, a live view)
+    hear the first ``record_rolls`` episodes again, run the same way in this process."""
     rolls = parse_rolls(rolls_spec)
     light, placement = _check_settings(workers, noise_deg, light, placement, color_constancy)
     policy, task_object, view, palette = _controller(checkpoint_path, task_object, view, noise_deg)
@@ -276,7 +285,20 @@ def evaluate_checkpoint(checkpoint_path: Path, out: Path, rolls_spec: str = "0:3
                                               "placement_offset_mm") if k in r} for r in results]}
     (out / "eval.json").write_text(json.dumps(report, indent=1))
     report["figures"] = _figures(report, results, policy, task_object, out, figures)
+    if listeners:
+        _record(listeners, record_rolls, rolls, seed, (str(checkpoint_path), noise_deg, tuple(light), color_constancy,
+                                                       camera.model_dump(), tuple(placement), view, task_object, task))
     return report
+
+
+def _record(listeners, n: int, rolls: list[float], seed: int, settings: tuple) -> None:
+    """The first ``n`` episodes again in this process (the same seeds: the same episodes), heard
+    by ``listeners``."""
+    from .policy import rollout
+    _init(*settings)
+    for index, (roll, episode_seed) in enumerate(list(zip(rolls, episode_seeds(seed, len(rolls))))[:n]):
+        rollout(_worker["env"], _worker["policy"], roll, episode_seed, listeners=listeners, episode=index)
+    _worker["env"].close()
 
 
 def _task_of(policy, task_object, placement, radius_mm: float | None) -> dict:
@@ -393,8 +415,16 @@ def summary_line(report: dict, out: Path) -> str:
 def run(args: argparse.Namespace) -> int:
     camera, placement = camera_from_args(args)
     view = {name: getattr(args, name) for name in VIEW_FLAGS}
-    report = evaluate_checkpoint(args.checkpoint, args.out, args.rolls, args.workers, args.noise_deg, args.seed,
-                                 not args.no_figures, args.light, args.color_constancy, camera, placement, view,
-                                 args.object, args.placement_radius_mm)
+    if args.record_rolls < 1:
+        raise UsageError(f"--record-rolls must be >= 1, got {args.record_rolls}")
+    listeners = [x for x in (Recorder(args.record) if args.record is not None else None,
+                             live_view.from_args(args, "eval")) if x is not None]
+    try:
+        report = evaluate_checkpoint(args.checkpoint, args.out, args.rolls, args.workers, args.noise_deg, args.seed,
+                                     not args.no_figures, args.light, args.color_constancy, camera, placement, view,
+                                     args.object, args.placement_radius_mm, listeners, args.record_rolls)
+    finally:
+        for listener in listeners:
+            listener.close()
     print(summary_line(report, args.out))
     return 0

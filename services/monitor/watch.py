@@ -17,6 +17,7 @@ import time
 from protocol import keys
 from protocol.messages import MonitorStatus, ProtocolError, count, decode, not_news
 from services.errors import UsageError
+from services.records import live_view
 from services.session import add_session_arguments, attachment_of, authentic, identity, open_session
 
 
@@ -24,6 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--once", action="store_true", help="print one status and exit")
     parser.add_argument("--timeout", type=float, default=30.0,
                         help="give up after this many seconds without a status (default 30)")
+    live_view.add_arguments(parser)
     add_session_arguments(parser)
 
 
@@ -70,6 +72,7 @@ def run(args: argparse.Namespace) -> int:
         except queue.Full:
             pass
     tty = sys.stdout.isatty() and not args.once
+    viewer = live_view.from_args(args, "watch")     # the learning curve, in Rerun
     refused: dict[str, int] = {}
     shown = None                # the stamp of the status shown last
     with open_session(args, "watch", login=login) as session:
@@ -94,6 +97,11 @@ def run(args: argparse.Namespace) -> int:
                     count(refused, reason)
                     continue
                 shown, last = status.wall_time, time.time()
+                if viewer is not None:
+                    viewer.on_learning(status.episodes, {
+                        "success_rate": status.success_rate, "mean_roll_error_deg": status.mean_roll_error_deg,
+                        "states": status.n_states, "env_steps_per_s": status.env_steps_per_s,
+                        "max_abs_dq": status.max_abs_dq}, int(status.wall_time * 1e9))
                 text = render(status, refused)
                 print(("\033[H\033[2J" + text) if tty else text + "\n", flush=True)
                 if args.once:
@@ -102,3 +110,5 @@ def run(args: argparse.Namespace) -> int:
             return 0
         finally:
             sub.undeclare()
+            if viewer is not None:
+                viewer.close()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 import uuid
 from typing import Literal
 
@@ -125,6 +126,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         flag = {"joint_noise_deg": "--noise-deg"}.get(name)
         add_field_flag(parser, ActorConfig, name, flag)
     camera_flags(parser)
+    parser.add_argument("--record", type=Path, default=None, metavar="FILE.mcap",
+                        help="record the first --record-episodes episodes step by step (MCAP, ROS 2 schemas)")
+    parser.add_argument("--record-episodes", type=int, default=3, metavar="N", help="episodes --record keeps (default 3)")
     add_session_arguments(parser)
 
 
