@@ -101,6 +101,8 @@ class PreciseServo:
         the object at its place and roll 0, noise-free, through the camera's lens and stream, as
         the episode reads its images (``AcchServoEnv.reference_of``)."""
         env = self.env
+        if env.cell is not None:            # a real cell: the image it recorded (acch-servo servo --record-goal)
+            return env.read_as_the_episode(env.cell.goal_image)
         under = (env.camera, env.light, None if env._tone_lut is None else env._tone_lut.tobytes())
         if self._goal is None or self._goal[0] != under:
             with env.physics.recording_cell() as physics:
@@ -118,26 +120,32 @@ class PreciseServo:
         for _ in range(FINE_TRIES):
             if turned is None:
                 return image
-            rotation, offset_mm, target = turned
+            rotation, offset_mm, target, seen = turned
             if abs(rotation) <= FINE_ROLL_DEG and offset_mm <= FINE_OFFSET_MM:
                 self.aligned = True
                 return image
-            roll = env.physics.achieved_pose().gripper_roll_deg - float(np.clip(rotation, -ROLL_STEP_DEG, ROLL_STEP_DEG))
+            turn = float(np.clip(rotation, -ROLL_STEP_DEG, ROLL_STEP_DEG))
+            roll = env.physics.achieved_pose().gripper_roll_deg - turn
             env.roll_deg, self.aim_mm = roll % 360.0, self._aim_of(target)
             image = env.read_as_the_episode(env._command_and_see())
             self.fine_steps += 1
-            turned = self._residual(image, goal, period)
+            turned = self._residual(image, goal, period, expected_deg=seen - turn)
         self.aligned = turned is not None and abs(turned[0]) <= FINE_ROLL_DEG and turned[1] <= FINE_OFFSET_MM
         return image
 
-    def _residual(self, image: np.ndarray, goal: np.ndarray, period: float):
+    def _residual(self, image: np.ndarray, goal: np.ndarray, period: float, expected_deg: float | None = None):
         """(turn against the nearest grasp, deg; the grasp centre's distance from the axis, mm;
-        the grasp centre, world) as this view shows them; None when it does not align."""
+        the grasp centre, world; the turn against the goal image itself) as this view shows them;
+        None when it does not align. The first
+        view of the phase starts from the ACCH's rotation read and each grasp after it; a later
+        one from what the last command left (``expected_deg``: the turn read less the turn made)."""
         env = self.env
-        check = env.goal_check
-        start = rotation_deg(env.goal_features(image, env._gains), env.goal_features(goal, env._gains),
-                             env.n_colors, check.n_angle_bins)
-        starts = [((start + k * period + 180.0) % 360.0) - 180.0 for k in range(int(round(360.0 / period)))]
+        if expected_deg is None:
+            start = rotation_deg(env.goal_features(image, env._gains), env.goal_features(goal, env._gains),
+                                 env.n_colors, env.goal_check.n_angle_bins)
+            starts = [((start + k * period + 180.0) % 360.0) - 180.0 for k in range(int(round(360.0 / period)))]
+        else:
+            starts = [expected_deg]
         found = align(image, goal, env.mask, starts)
         if found is None:
             return None
@@ -148,4 +156,4 @@ class PreciseServo:
         if target is None or axis is None:
             return None
         rotation = ((found.rotation_deg + period / 2.0) % period) - period / 2.0
-        return rotation, float(np.hypot(*(target - axis)[:2]) * 1000.0), target
+        return rotation, float(np.hypot(*(target - axis)[:2]) * 1000.0), target, found.rotation_deg

@@ -11,7 +11,10 @@ contrast), over the camera's disk:
 * the start turns: the ACCH's rotation read (``services.acch.rotation_deg``, good to a few
   degrees but blind to a half turn) and each turn by the grasp's symmetry after it, ranked by the
   grey images' correlation at a quarter of the resolution;
-* the best of them aligned at half the resolution, then at the full one.
+* the best of them aligned at half the resolution. ECC's sub-pixel warp there is good to 0.02 deg
+  and 0.04 px of the full image (p95 over views turned 3 deg and shifted 4 px under noise and a
+  contrast change), where refining it at full resolution took 4.5x the time for 0.01 deg and
+  0.02 px (measured on this machine: docs/precise.md, "The last fraction of a step").
 
 The warp maps the goal's pixels to this view's: ``rotation_deg`` is how far the view is turned
 against the goal (the gripper's roll beyond the goal's, positive counter-clockwise), and
@@ -27,7 +30,7 @@ import cv2
 import numpy as np
 
 SMOOTHING_PX = 1.0      # the grey images are smoothed this much first (noise, JPEG blocks)
-ITERATIONS = (30, 20)   # ECC's iterations at half and at full resolution
+ITERATIONS = 30         # ECC's iterations at half resolution
 EPSILON = 1e-4          # ... and the change in the correlation that ends them
 MIN_SCORE = 0.5         # a correlation below this is no alignment (another face, the object out of view)
 
@@ -95,15 +98,11 @@ def align(image: np.ndarray, goal: np.ndarray, mask: np.ndarray, starts_deg=(0.0
     half = size // 2
     half_view, half_goal = (cv2.resize(x, (half, half), interpolation=cv2.INTER_AREA) for x in (view, turned))
     half_mask = cv2.resize(mask.astype(np.uint8), (half, half), interpolation=cv2.INTER_NEAREST).astype(bool)
-    coarse = _ecc(half_view, half_goal, half_mask, _warp(0.0, (half - 1) / 2.0), ITERATIONS[0])
-    if coarse is None:
+    found = _ecc(half_view, half_goal, half_mask, _warp(0.0, (half - 1) / 2.0), ITERATIONS)
+    if found is None or found[0] < MIN_SCORE:
         return None
-    warp = coarse[1].copy()
+    score, warp = found[0], found[1].copy()
     warp[:, 2] = warp[:, 2] * (size / half) + (size / half - 1) / 2 * (1 - warp[:, :2].sum(axis=1))   # pixel centres
-    fine = _ecc(view, turned, mask, warp, ITERATIONS[1])
-    if fine is None or fine[0] < MIN_SCORE:
-        return None
-    score, warp = fine
     u, v = warp @ np.array([centre, centre, 1.0]) - centre      # the goal's centre: the start's turn keeps it
     rotation = start + math.degrees(math.atan2(warp[1, 0], warp[0, 0]))
     return Alignment(((rotation + 180.0) % 360.0) - 180.0, (float(u), float(v)), float(score))
