@@ -6,7 +6,7 @@ Three processes on loopback: a router, ``acch-servo sim-robot`` (following each 
 once: ``--time-scale 0``, so the loop runs as fast as the controller and the wire allow; the
 arm model's velocity limits would set a real arm's pace, stated below) and ``acch-servo servo``
 (ROS 2 messages: 200x200 rgb8 images, joint states, joint trajectories). For the precise task
-the goal image is recorded first (``servo --record-goal``). Image-to-command latency: from the
+the empty cell and the goal image are recorded first (``servo --record-empty``, ``--record-goal``). Image-to-command latency: from the
 sim-robot stamping an image (its rmw_zenoh attachment's source timestamp) to the servo
 publishing the command it decided from it, every command but each episode's first (which reads
 a new episode's light and tone); the loop's rate: commands per second. Prints one line; target
@@ -17,19 +17,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def cli(*argv) -> list[str]:
@@ -48,6 +41,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--episodes must be >= 1")
     sys.path.insert(0, str(ROOT))
     from services.learner import load_trained
+    from services.processes import free_port
     trained = load_trained(args.checkpoint)
     args.out.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -59,12 +53,13 @@ def main(argv: list[str] | None = None) -> int:
         time.sleep(1.0)
         goal = []
         if trained.task == "precise":
-            robot = subprocess.Popen(cli("sim-robot", *robot_flags, "--object-roll", "0"), cwd=ROOT,
-                                     stdout=logs[1], stderr=subprocess.STDOUT)
-            subprocess.run(cli("servo", "-e", endpoint, "--checkpoint", args.checkpoint, "--record-goal",
-                               args.out / "goal"), cwd=ROOT, check=True, capture_output=True, timeout=300)
-            robot.terminate()
-            robot.wait(30)
+            for flags, record in ((["--empty"], "--record-empty"), ([], "--record-goal")):   # what a cell records once
+                robot = subprocess.Popen(cli("sim-robot", *robot_flags, "--object-roll", "0", *flags), cwd=ROOT,
+                                         stdout=logs[1], stderr=subprocess.STDOUT)
+                subprocess.run(cli("servo", "-e", endpoint, "--checkpoint", args.checkpoint, record, args.out / "goal"),
+                               cwd=ROOT, check=True, capture_output=True, timeout=300)
+                robot.terminate()
+                robot.wait(30)
             goal = ["--goal", args.out / "goal"]
         robot = subprocess.Popen(cli("sim-robot", *robot_flags, "--seed", "1"), cwd=ROOT, stdout=logs[1],
                                  stderr=subprocess.STDOUT)

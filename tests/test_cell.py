@@ -195,6 +195,17 @@ def cell(endpoint, tmp_path):
         yield robot
 
 
+def record_at_the_cell(cell, endpoint, checkpoint, folder):
+    """What a cell records once for the precise task: its empty views (the object taken away),
+    then the goal image (the object at its place, roll 0)."""
+    for flags, what in ((["--empty"], "--record-empty"), ([], "--record-goal")):
+        with cell("--object-roll", "0", *flags, log=f"sim{what}.log"):
+            recorded = cli("servo", "-e", endpoint, "--checkpoint", checkpoint, what, folder)
+        assert recorded.returncode == 0, recorded.stdout + recorded.stderr
+    from services.env.precise import EMPTY_VIEW_NAMES
+    assert (folder / "goal.png").is_file() and all((folder / name).is_file() for name in EMPTY_VIEW_NAMES)
+
+
 @pytest.mark.timeout(600)
 def test_the_servo_drives_the_simulated_robot_through_a_router(short_run, cell, endpoint, tmp_path):
     """Separate processes: record the goal image at the grasp pose, then an episode with the object
@@ -205,10 +216,7 @@ def test_the_servo_drives_the_simulated_robot_through_a_router(short_run, cell, 
     from services.world.arm_limits import MODEL_LIMITS
     from conftest import zenoh_client
     checkpoint = short_run / "checkpoint.msgpack"
-    with cell("--object-roll", "0"):
-        recorded = cli("servo", "-e", endpoint, "--checkpoint", checkpoint, "--record-goal", tmp_path / "goal")
-    assert recorded.returncode == 0, recorded.stdout + recorded.stderr
-    assert (tmp_path / "goal" / "goal.png").is_file()
+    record_at_the_cell(cell, endpoint, checkpoint, tmp_path / "goal")
     with cell("--placement-offset-mm", "20,0", "--seed", "4", log="sim2.log"):
         session = zenoh_client(endpoint)
         tokens = []
@@ -242,8 +250,7 @@ def test_the_arm_holds_when_the_camera_falls_silent_and_stops_on_the_stop_topic(
     from conftest import zenoh_client
     from services.ros2.rmw_zenoh import RosNode
     checkpoint = short_run / "checkpoint.msgpack"
-    with cell("--object-roll", "0"):
-        assert cli("servo", "-e", endpoint, "--checkpoint", checkpoint, "--record-goal", tmp_path / "goal").returncode == 0
+    record_at_the_cell(cell, endpoint, checkpoint, tmp_path / "goal")
     with cell("--seed", "5", log="sim2.log") as robot:
         out = tmp_path / "servo.log"
         servo = subprocess.Popen([sys.executable, "-m", "services.cli", "servo", "-e", endpoint, "--checkpoint",
@@ -304,8 +311,13 @@ def test_stale_out_of_order_malformed_and_mistyped_samples_are_counted_and_refus
 def test_servo_flags_are_one_sentence_before_anything_starts(short_run, tmp_path):
     checkpoint = short_run / "checkpoint.msgpack"
     (tmp_path / "limits.json").write_text('{"pan": {"lower": 0}}')
+    import cv2
+    (tmp_path / "goal-only").mkdir()
+    cv2.imwrite(str(tmp_path / "goal-only" / "goal.png"), np.zeros((200, 200, 3), np.uint8))
     cases = [([], "record it once with --record-goal"),
              (["--goal", tmp_path / "nowhere"], "no goal image"),
+             (["--goal", tmp_path / "goal-only"], "record them once with acch-servo servo --record-empty"),
+             (["--record-goal", tmp_path / "g", "--record-empty", tmp_path / "g"], "are two runs"),
              (["--goal", tmp_path, "--camera", "0"], "--camera and --arm go together"),
              (["--goal", tmp_path, "--image-topic", "camera image"], "is not a ROS 2 topic name"),
              (["--goal", tmp_path, "--domain-id", "300"], "--domain-id must lie in 0..232"),

@@ -67,6 +67,7 @@ class Cell:
         self.image_timeout_s = image_timeout_s
         self.say = say
         self.goal_image: np.ndarray | None = None
+        self.empty_images: list[np.ndarray] = []      # the empty cell's views (the precise task's centring)
         self.stop_requested = False
         self.holds = 0
         self.last_command: tuple[np.ndarray, float, int] | None = None   # (positions, duration, stamp ns)
@@ -137,33 +138,53 @@ class Cell:
                 raise ServiceError(f"no image for {self.image_timeout_s:g} s: is the camera publishing "
                                    "(and on the topic given)? The arm holds")
 
-    def record_goal(self, folder: Path) -> Path:
-        """The goal image at the pose the arm stands in: the median of ``GOAL_FRAMES`` fresh frames,
-        with the joints, into ``folder``."""
+    def median_frame(self) -> np.ndarray:
+        """The median of ``GOAL_FRAMES`` fresh frames at the pose the arm stands in."""
         frames = []
         after = time.time_ns()
         while len(frames) < GOAL_FRAMES:
             image = self.image_after(after, max(1.0, self.image_timeout_s))
             if image is None:
-                raise ServiceError("no image to record the goal from: is the camera publishing?")
+                raise ServiceError("no image to record from: is the camera publishing?")
             frames.append(image)
             after = time.time_ns()
+        return np.median(np.stack(frames), axis=0).astype(np.uint8)
+
+    def record_goal(self, folder: Path) -> Path:
+        """The goal image at the pose the arm stands in, with the joints, into ``folder``."""
         folder.mkdir(parents=True, exist_ok=True)
-        goal = np.median(np.stack(frames), axis=0).astype(np.uint8)
-        cv2.imwrite(str(folder / "goal.png"), goal[..., ::-1])
+        cv2.imwrite(str(folder / "goal.png"), self.median_frame()[..., ::-1])
         np.save(folder / "joints.npy", self.joints())
         return folder / "goal.png"
 
-    def load_goal(self, folder: Path, size: int) -> None:
+    def record_empty(self, folder: Path, name: str) -> Path:
+        """One view of the empty cell at the pose the arm stands in: ``folder/name``."""
+        folder.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(folder / name), self.median_frame()[..., ::-1])
+        return folder / name
+
+    def load_goal(self, folder: Path, size: int, empty_names=()) -> None:
+        """The goal image (``folder/goal.png``) and the empty cell's views (``empty_names`` in
+        ``folder``: the precise task's centring tells the object from them); UsageError naming
+        what is missing and how to record it."""
         path = folder / "goal.png" if folder.is_dir() else folder
+        self.goal_image = self._image_file(path, size, f"--goal {folder}: no goal image (goal.png) there; record it "
+                                           f"once at the cell with acch-servo servo --record-goal {folder} (docs/real-arm.md)")
+        missing = [name for name in empty_names if not (path.parent / name).is_file()]
+        if missing:
+            raise UsageError(f"--goal {folder}: no view of the empty cell ({', '.join(missing)}); take the object away "
+                             f"and record them once with acch-servo servo --record-empty {path.parent} (docs/real-arm.md)")
+        self.empty_images = [self._image_file(path.parent / name, size, "") for name in empty_names]
+
+    @staticmethod
+    def _image_file(path: Path, size: int, missing: str) -> np.ndarray:
         image = cv2.imread(str(path), cv2.IMREAD_COLOR) if path.is_file() else None
         if image is None:
-            raise UsageError(f"--goal {folder}: no goal image (goal.png) there; record it once at the cell with "
-                             f"acch-servo servo --record-goal {folder} (docs/real-arm.md)")
+            raise UsageError(missing or f"{path} is no image OpenCV can read; record it again")
         if image.shape[:2] != (size, size):
-            raise UsageError(f"--goal {path} is {image.shape[1]}x{image.shape[0]} pixels; the controller's camera "
-                             f"gives {size}x{size}: record it again with --record-goal")
-        self.goal_image = np.ascontiguousarray(image[..., ::-1])
+            raise UsageError(f"{path} is {image.shape[1]}x{image.shape[0]} pixels; the controller's camera gives "
+                             f"{size}x{size}: record it again at this cell")
+        return np.ascontiguousarray(image[..., ::-1])
 
 
 class RosCell(Cell):

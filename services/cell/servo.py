@@ -1,6 +1,7 @@
 """``acch-servo servo``: a trained checkpoint drives a cell live, in a closed loop: camera images
 in, arm commands out.
 
+    acch-servo servo --checkpoint CKPT --record-empty goal/       # once, the object taken away: the empty cell
     acch-servo servo --checkpoint CKPT --record-goal goal/        # once: the goal image, at the grasp pose
     acch-servo servo --checkpoint CKPT --goal goal/ [--episodes 3] [--record run.mcap] [--rerun]
 
@@ -40,6 +41,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the goal image recorded at this cell (--record-goal); the precise task needs it")
     parser.add_argument("--record-goal", type=Path, default=None, metavar="DIR",
                         help="move the arm to the grasp pose over the object's place and record the goal image there")
+    parser.add_argument("--record-empty", type=Path, default=None, metavar="DIR",
+                        help="with the object taken away: record the empty cell's views (the precise task's centring "
+                             "tells the object from them) into DIR, beside the goal image")
     parser.add_argument("--episodes", type=int, default=1, help="episodes to run (default 1)")
     parser.add_argument("--record", type=Path, default=None, metavar="FILE.mcap",
                         help="record images, joints, commands and each step's decision (MCAP, ROS 2 schemas)")
@@ -60,7 +64,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _checked(args):
-    """Every flag checked, before anything starts: (policy, env, limits, goal image or None)."""
+    """Every flag checked, before anything starts: (policy, env, limits, topics, the goal image and the
+    empty views as a ``Cell`` holds them, or None)."""
     from services.env.acch_servo import AcchServoEnv
     from services.evaluation.policy import GreedyPolicy
     from services.evaluation.run_eval import check_palette, checkpoint_object, checkpoint_view
@@ -84,17 +89,22 @@ def _checked(args):
     env = AcchServoEnv(object=task_object, task=policy.trained.task, joint_noise_deg=0.0)
     env.set_view(**checkpoint_view(policy, env.palette.digest, args.checkpoint))
     check_palette(policy, env)
+    if args.record_goal is not None and args.record_empty is not None:
+        raise UsageError("--record-goal and --record-empty are two runs: the goal with the object at its place, "
+                         "the empty cell with it taken away")
     goal = None
-    if args.record_goal is None:
-        if args.goal is None and policy.trained.task == "precise":
+    if args.record_goal is None and args.record_empty is None:
+        precise = policy.trained.task == "precise"
+        if args.goal is None and precise:
             raise UsageError("the precise task's fine phase compares each view with the goal image recorded at this "
-                             "cell: record it once with --record-goal DIR (the object at its place, roll 0), then "
-                             "give --goal DIR (docs/real-arm.md)")
+                             "cell: record it once with --record-goal DIR (the object at its place, roll 0) and "
+                             "--record-empty DIR (the object taken away), then give --goal DIR (docs/real-arm.md)")
         if args.goal is not None:
+            from services.env.precise import EMPTY_VIEW_NAMES
+
             from .cells import Cell
-            probe = Cell(topics["joint_names"], limits)
-            probe.load_goal(args.goal, env.physics.image_size)
-            goal = probe.goal_image
+            goal = Cell(topics["joint_names"], limits)
+            goal.load_goal(args.goal, env.physics.image_size, EMPTY_VIEW_NAMES if precise else ())
     return policy, env, limits, topics, goal
 
 
@@ -182,6 +192,28 @@ def record_goal(cell, env, folder: Path) -> int:
     return 0
 
 
+def record_empty(cell, env, folder: Path) -> int:
+    """The empty cell's views (``services/env/precise.py``'s ``EMPTY_VIEWS``), each reached the
+    way an episode rises, at its roll."""
+    from services.env.precise import EMPTY_VIEWS, empty_view_name
+
+    print(f"servo: recording the empty cell at {len(EMPTY_VIEWS)} poses (elevations 0-90, two rolls): keep clear; "
+          "the object must be taken away", flush=True)
+    physics = env.physics
+    for roll in sorted({r for _, r in EMPTY_VIEWS}):
+        back_to_start(env, cell)
+        for r in np.linspace(0.0, roll, int(np.ceil(roll / 30.0)) + 1)[1:]:
+            cell.move_and_see(physics.inverse_kinematics(0.0, float(r)), physics)
+        for elevation in np.arange(0.0, 90.0 + 1e-9, 5.0):
+            cell.move_and_see(physics.inverse_kinematics(float(elevation), roll), physics)
+            if (float(elevation), roll) in EMPTY_VIEWS:
+                cell.record_empty(folder, empty_view_name(float(elevation), roll))
+    back_to_start(env, cell)
+    print(f"servo: recorded the empty cell in {folder}; put the object back and record the goal there "
+          f"(--record-goal {folder})", flush=True)
+    return 0
+
+
 def _timing(cell, ends: list[dict]) -> dict:
     """Image-to-command latency (each episode's first command apart: it reads the light and tone
     of a new episode), the loop's rate, over the episodes ``ends``."""
@@ -209,7 +241,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.record_goal is not None:
             return record_goal(cell, env, args.record_goal)
-        cell.goal_image = goal
+        if args.record_empty is not None:
+            return record_empty(cell, env, args.record_empty)
+        if goal is not None:
+            cell.goal_image, cell.empty_images = goal.goal_image, goal.empty_images
         env.set_cell(cell)
         for k in range(args.episodes):
             if hasattr(cell, "reset_pub"):     # a simulated cell places its object anew (a real one: nobody listens)

@@ -50,6 +50,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--placement-radius-mm", type=float, default=0.0, metavar="MM",
                         help="the precise task's cell: the object anywhere this near its place, drawn at every "
                              "reset (default 0: at its place, or --placement-offset-mm)")
+    parser.add_argument("--empty", action="store_true",
+                        help="the object taken away: the empty cell, for acch-servo servo --record-empty")
     parser.add_argument("--noise-deg", type=float, default=0.5, help="joint noise sigma per command (default 0.5)")
     parser.add_argument("--rate", type=float, default=30.0, help="images and joint states per second (default 30)")
     parser.add_argument("--time-scale", type=float, default=1.0,
@@ -116,7 +118,7 @@ class SimRobot:
         physics = self.physics
         joints = physics.joints()
         self.joints_pub.put(msgs.joint_state_message(self.names, joints))
-        rgb = apply(physics.render(), self.camera, self.rng)
+        rgb = apply(physics.render_empty() if self.args.empty else physics.render(), self.camera, self.rng)
         self.image_pub.put(msgs.image_message(rgb) if self.args.image_format == "raw" else
                            msgs.compressed_message(rgb, image_format=self.args.image_format))
         error = self.env.roll_error(physics.achieved_pose().gripper_roll_deg, self.object_roll)[0]

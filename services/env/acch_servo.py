@@ -266,8 +266,12 @@ class AcchServoEnv(gym.Env):
         kinematics) go to ``cell.move_and_see(joints, physics)``, which moves the arm, sets
         ``physics`` to the joints it measured and returns its camera's next image; the goal
         image of the fine phase is the one the cell recorded (``cell.goal_image``). Nothing of
-        the simulated object is used, and the errors the env reports are unknown (NaN)."""
+        the simulated object is used, and the errors the env reports are unknown (NaN). The
+        precise task's centring tells the object from the cell's own empty views
+        (``cell.empty_images``) where the cell has them."""
         self.cell = cell
+        if self.servo is not None and getattr(cell, "empty_images", None):
+            self.servo.learn_background(cell.empty_images)
 
     def _command_and_see(self) -> np.ndarray:
         """Command the pose, with its joint noise, and the camera's image of it (not yet read)."""

@@ -39,6 +39,14 @@ EMPTY_VIEWS = [(e, r) for e in (0.0, 30.0, 60.0, 90.0) for r in (0.0, 90.0)]   #
 _BACKGROUNDS: dict[tuple, Background] = {}
 
 
+def empty_view_name(elevation_deg: float, roll_deg: float) -> str:
+    """The file a real cell keeps its empty view at one of ``EMPTY_VIEWS`` in (``servo --record-empty``)."""
+    return f"empty-{elevation_deg:02.0f}-{roll_deg:03.0f}.png"
+
+
+EMPTY_VIEW_NAMES = tuple(empty_view_name(e, r) for e, r in EMPTY_VIEWS)
+
+
 class PreciseServo:
     """The task's additions to an ``AcchServoEnv`` (see the module docstring)."""
 
@@ -66,6 +74,12 @@ class PreciseServo:
                     views.append(env.labels(physics.render_empty()))
             _BACKGROUNDS[key] = Background.learn(views, env.mask, env.n_colors)
         return _BACKGROUNDS[key]
+
+    def learn_background(self, images) -> None:
+        """A real cell's own empty views (``EMPTY_VIEWS``, recorded by ``acch-servo servo
+        --record-empty``) instead of the simulated cell's: its turntable and beyond are its own."""
+        env = self.env
+        self.background = Background.learn([env.labels(image) for image in images], env.mask, env.n_colors)
 
     # -- an episode -------------------------------------------------------------------------
     def draw_placement(self, rng: np.random.Generator, given=None) -> tuple[float, float]:
