@@ -129,3 +129,20 @@ def test_the_flags_bad_values_are_one_sentence(argv, message, tmp_path):
     proc = subprocess.run([sys.executable, "-m", "services.cli", *argv], cwd=tmp_path, capture_output=True,
                           text=True, timeout=120)
     assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+
+
+def test_the_precise_targets_follow_the_floor_eval_reports():
+    """Where the floor (the true pose, one noisy command) lies above a roll target the bound is
+    1.2x the floor's; position p95 and max within 1.3x the floor's; the converged share at least
+    0.95x the floor's where that is below 95%. Without a floor, the fixed targets."""
+    from services.evaluation.targets import meets, missed
+    floor = {"mean_error_deg": 0.6, "p95_error_deg": 1.28, "max_error_deg": 1.8, "p95_position_mm": 6.5,
+             "max_position_mm": 8.2, "converged": {"1deg_10mm": 0.92, "1deg_5mm": 0.8}}
+    report = {"task": "precise", "mean_error_deg": 0.6, "p95_error_deg": 1.3, "max_error_deg": 2.0,
+              "p95_position_mm": 8.0, "max_position_mm": 10.0, "converged": {"1deg_10mm": 0.9, "1deg_5mm": 0.8},
+              "reached_top_rate": 1.0, "floor": floor}
+    assert meets(report), missed(report)
+    worse = {**report, "max_position_mm": 11.0, "converged": {"1deg_10mm": 0.85, "1deg_5mm": 0.8}}
+    assert missed(worse) == ["position max 11.00 > 10.66 mm", "converged within 1 cm and 1 deg 85.0% < 87.4%"]
+    alone = {k: v for k, v in report.items() if k != "floor"}
+    assert missed(alone) == ["mean 0.60 > 0.5 deg", "p95 1.30 > 1.2 deg", "converged within 1 cm and 1 deg 90.0% < 95.0%"]

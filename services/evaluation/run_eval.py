@@ -21,7 +21,7 @@ from pydantic import ValidationError
 
 from services.errors import UsageError, from_validation
 from services.events import EventLog
-from services.evaluation.grasp import pose_figures, pose_line
+from services.evaluation.grasp import floor_figures, floor_of, pose_figures, pose_line
 from services.acch.constancy import DEFAULT_METHOD, METHODS
 from services.world.camera import IDEAL as IDEAL_CAMERA
 from services.world.camera import CameraSettings, check_placement, describe
@@ -104,7 +104,11 @@ def _episode(job: tuple[int, float, int]) -> dict:
     from .policy import rollout
 
     index, roll, seed = job
-    return {"index": index, **rollout(_worker["env"], _worker["policy"], roll, seed)}
+    env = _worker["env"]
+    result = {"index": index, **rollout(env, _worker["policy"], roll, seed)}
+    if env.servo is not None:          # the precise task: its cell's floor, as the episode left it
+        result["floor"] = floor_of(env, roll, seed)
+    return result
 
 
 def episode_seeds(seed: int, n: int) -> list[int]:
@@ -157,6 +161,7 @@ def summarise(results: list[dict]) -> dict:
         "mean_steps": float(np.mean([r["steps"] for r in results])),
         "by_turning": by_turning(results),
         **pose_figures(results),
+        **({"floor": floor_figures([r["floor"] for r in results])} if all("floor" in r for r in results) else {}),
     }
 
 
