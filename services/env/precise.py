@@ -13,8 +13,10 @@ readings (``services.servo``), run below the learned controller:
   (its own camera, the object at its place, the grasp pose; ``services.servo.alignment``); the
   turn read (at most a roll step) and the grasp centre seen are the next command, until the view
   says the pose is within ``FINE_ROLL_DEG`` and ``FINE_OFFSET_MM`` of the goal, at most
-  ``FINE_TRIES`` commands. Each command draws its own joint noise: correcting until the image
-  says the pose is right goes below one command's noise, at the cost of the commands it takes.
+  ``FINE_TRIES`` commands; a view that does not align (the object too far off the middle for
+  the warp to find it) is centred on the object's pixels once first. Each command draws its own
+  joint noise: correcting until the image says the pose is right goes below one command's
+  noise, at the cost of the commands it takes.
 
 The learned approach's reward is the paper task's (the goal check of its last view at the top),
 so the same rules learn it; the errors an episode reports are those after the fine phase.
@@ -131,9 +133,17 @@ class PreciseServo:
         goal = self.goal_image()
         period = env.object.symmetry_deg
         turned = self._residual(image, goal, period)
+        centred = False
         for _ in range(FINE_TRIES):
-            if turned is None:
-                return image
+            if turned is None:          # the view does not align with the goal: centre on the object once
+                if centred:
+                    return image
+                centred = True
+                self.centre(env.labels(image, env._gains))
+                image = env.read_as_the_episode(env._command_and_see())
+                self.fine_steps += 1
+                turned = self._residual(image, goal, period)
+                continue
             rotation, offset_mm, target, seen = turned
             if abs(rotation) <= FINE_ROLL_DEG and offset_mm <= FINE_OFFSET_MM:
                 self.aligned = True
