@@ -28,7 +28,6 @@ import math
 
 import numpy as np
 
-from services.acch import rotation_deg
 from services.servo.alignment import align
 from services.servo.centring import Background, object_offset, ray_on_plane, seen_point
 from services.task import GOAL_ELEVATION_DEG
@@ -37,6 +36,7 @@ from services.task.actions import ROLL_STEP_DEG
 FINE_TRIES = 4           # the most commands of the fine phase
 FINE_ROLL_DEG = 0.5      # ... which stops once the view is turned at most this much against the goal
 FINE_OFFSET_MM = 2.5     # ... and the grasp centre this near the gripper's axis
+START_STEP_DEG = 10.0    # the phase's first view: the turns its alignment may start from, every this many deg
 EMPTY_VIEWS = [(e, r) for e in (0.0, 30.0, 60.0, 90.0) for r in (0.0, 90.0)]   # the empty cell, recorded
 _BACKGROUNDS: dict[tuple, Background] = {}
 
@@ -160,14 +160,13 @@ class PreciseServo:
     def _residual(self, image: np.ndarray, goal: np.ndarray, period: float, expected_deg: float | None = None):
         """(turn against the nearest grasp, deg; the grasp centre's distance from the axis, mm;
         the grasp centre, world; the turn against the goal image itself) as this view shows them;
-        None when it does not align. The first
-        view of the phase starts from the ACCH's rotation read and each grasp after it; a later
-        one from what the last command left (``expected_deg``: the turn read less the turn made)."""
+        None when it does not align. The first view of the phase starts from every
+        ``START_STEP_DEG`` of a turn (ranked photometrically: ``services.servo.alignment``); a
+        later one from what the last command left (``expected_deg``: the turn read less the turn
+        made)."""
         env = self.env
         if expected_deg is None:
-            start = rotation_deg(env.goal_features(image, env._gains), env.goal_features(goal, env._gains),
-                                 env.n_colors, env.goal_check.n_angle_bins)
-            starts = [((start + k * period + 180.0) % 360.0) - 180.0 for k in range(int(round(360.0 / period)))]
+            starts = list(np.arange(-180.0, 180.0, START_STEP_DEG))
         else:
             starts = [expected_deg]
         found = align(image, goal, env.mask, starts)

@@ -8,9 +8,8 @@ by maximising the enhanced correlation coefficient between the two grey images (
 ``findTransformECC``, a Euclidean warp; invariant to the light's brightness and the camera's
 contrast), over the camera's disk:
 
-* the start turns: the ACCH's rotation read (``services.acch.rotation_deg``, good to a few
-  degrees but blind to a half turn) and each turn by the grasp's symmetry after it, ranked by the
-  grey images' correlation at a quarter of the resolution;
+* the start turns (the fine phase's first view: every 10 deg of a turn; a later one: what the
+  last command left), ranked by the grey images' correlation at a quarter of the resolution;
 * the best of them aligned at half the resolution. ECC's sub-pixel warp there is good to 0.02 deg
   and 0.04 px of the full image (p95 over views turned 3 deg and shifted 4 px under noise and a
   contrast change), where refining it at full resolution took 4.5x the time for 0.01 deg and
@@ -56,23 +55,21 @@ def _warp(rotation_deg: float, centre: float, scale: float = 1.0) -> np.ndarray:
     return np.hstack([rot, (np.array([c, c], np.float32) - rot @ np.array([c, c], np.float32))[:, None]])
 
 
-def _correlation(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
-    x, y = a[mask] - a[mask].mean(), b[mask] - b[mask].mean()
-    norm = float(np.sqrt((x * x).sum() * (y * y).sum()))
-    return float((x * y).sum() / norm) if norm > 0 else 0.0
-
-
 def _rank(view: np.ndarray, goal: np.ndarray, mask: np.ndarray, starts_deg) -> list[float]:
     """The start turns, best first, by correlation at a quarter of the resolution."""
     size = view.shape[1] // 4
     small_view, small_goal = (cv2.resize(x, (size, size), interpolation=cv2.INTER_AREA) for x in (view, goal))
-    small_mask = cv2.resize(mask.astype(np.uint8), (size, size), interpolation=cv2.INTER_NEAREST).astype(bool)
+    inside = np.flatnonzero(cv2.resize(mask.astype(np.uint8), (size, size), interpolation=cv2.INTER_NEAREST))
+    seen = small_view.ravel()[inside]
+    seen = seen - seen.mean()
     centre = (size - 1) / 2.0
     scored = []
     for start in starts_deg:
-        turned = cv2.warpAffine(small_goal, _warp(start, centre), (size, size), flags=cv2.INTER_LINEAR)
         # warpAffine maps destination to source through the inverse: the goal turned by start
-        scored.append((_correlation(small_view, turned, small_mask), start))
+        turned = cv2.warpAffine(small_goal, _warp(start, centre), (size, size), flags=cv2.INTER_LINEAR).ravel()[inside]
+        turned = turned - turned.mean()
+        norm = float(np.sqrt(np.dot(seen, seen) * np.dot(turned, turned)))
+        scored.append((float(np.dot(seen, turned)) / norm if norm > 0 else 0.0, start))
     return [start for _, start in sorted(scored, reverse=True)]
 
 
