@@ -11,9 +11,9 @@ readings (``services.servo``), run below the learned controller:
   the views the controller learned from.
 * **The fine phase**, at the top: the view is aligned with the goal image the cell recorded
   (its own camera, the object at its place, the grasp pose; ``services.servo.alignment``); the
-  turn read (at most a roll step) and the grasp centre seen are the next command, until the view
-  says the pose is within ``FINE_ROLL_DEG`` and ``FINE_OFFSET_MM`` of the goal, at most
-  ``FINE_TRIES`` commands; a view that does not align (the object too far off the middle for
+  turn read (at most ``FINE_MAX_TURN_DEG`` a command: the approach may end a step or more off)
+  and the grasp centre seen are the next command, until the view says the pose is within
+  ``FINE_ROLL_DEG`` and ``FINE_OFFSET_MM`` of the goal, at most ``FINE_TRIES`` commands; a view that does not align (the object too far off the middle for
   the warp to find it) is centred on the object's pixels once first. Each command draws its own
   joint noise: correcting until the image says the pose is right goes below one command's
   noise, at the cost of the commands it takes.
@@ -31,11 +31,11 @@ import numpy as np
 from services.servo.alignment import align
 from services.servo.centring import Background, object_offset, ray_on_plane, seen_point
 from services.task import GOAL_ELEVATION_DEG
-from services.task.actions import ROLL_STEP_DEG
 
 FINE_TRIES = 4           # the most commands of the fine phase
 FINE_ROLL_DEG = 0.5      # ... which stops once the view is turned at most this much against the goal
 FINE_OFFSET_MM = 2.5     # ... and the grasp centre this near the gripper's axis
+FINE_MAX_TURN_DEG = 30.0  # ... each command turning at most this much
 START_STEP_DEG = 10.0    # the phase's first view: the turns its alignment may start from, every this many deg
 EMPTY_VIEWS = [(e, r) for e in (0.0, 30.0, 60.0, 90.0) for r in (0.0, 90.0)]   # the empty cell, recorded
 _BACKGROUNDS: dict[tuple, Background] = {}
@@ -148,7 +148,7 @@ class PreciseServo:
             if abs(rotation) <= FINE_ROLL_DEG and offset_mm <= FINE_OFFSET_MM:
                 self.aligned = True
                 return image
-            turn = float(np.clip(rotation, -ROLL_STEP_DEG, ROLL_STEP_DEG))
+            turn = float(np.clip(rotation, -FINE_MAX_TURN_DEG, FINE_MAX_TURN_DEG))
             roll = env.physics.achieved_pose().gripper_roll_deg - turn
             env.roll_deg, self.aim_mm = roll % 360.0, self._aim_of(target)
             image = env.read_as_the_episode(env._command_and_see())
