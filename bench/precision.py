@@ -70,14 +70,12 @@ def _init(object_spec, noise_deg: float, condition: dict, paths: dict, views: di
 
 
 def floor_episode(env, roll: float, seed: int) -> dict:
-    """The floor: the exact goal pose (object roll, where it stands), one command with joint noise."""
+    """The floor (``services.evaluation.grasp.floor_of``) of the episode's cell: the exact goal
+    pose over where the object stands, one command with joint noise."""
+    from services.evaluation.grasp import floor_of
+
     env.reset(seed=seed, options={"object_roll_deg": roll})
-    physics = env.physics
-    placement = physics.placement_offset_mm
-    physics.move_to(90.0, env.goal_rolls(roll)[0], env.joint_noise_deg, env.np_random, aim_mm=placement)
-    return {"error_deg": env.roll_error(physics.achieved_pose().gripper_roll_deg, roll)[0],
-            "position_error_mm": physics.grasp_offset_m() * 1000.0, "steps": 1, "placement_offset_mm": list(placement),
-            "outcome": "goal"}
+    return {**floor_of(env, roll, seed), "steps": 1, "outcome": "goal"}
 
 
 def _episode(job) -> dict:

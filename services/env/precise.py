@@ -24,6 +24,7 @@ so the same rules learn it; the errors an episode reports are those after the fi
 
 from __future__ import annotations
 
+import hashlib
 import math
 
 import numpy as np
@@ -62,6 +63,7 @@ class PreciseServo:
         self.fine_steps = 0
         self.aligned = False
         self._goal: tuple | None = None          # (what it was recorded under, the goal image)
+        self._hand: tuple | None = None          # (which goal image, the grasp centre's pixel in it)
 
     def _background(self) -> Background:
         """The empty cell's labels, recorded once per object and view (its turntable and beyond,
@@ -174,9 +176,27 @@ class PreciseServo:
             return None
         physics = env.physics
         frame = physics.camera_frame()
-        target = ray_on_plane(frame, *found.offset_px, self.focal_px, physics.top_z)
+        hand = self._grasp_pixel(goal)           # where the goal image shows the grasp centre
+        a = math.radians(found.rotation_deg)
+        u = found.offset_px[0] + math.cos(a) * hand[0] - math.sin(a) * hand[1]
+        v = found.offset_px[1] + math.sin(a) * hand[0] + math.cos(a) * hand[1]
+        seen = ray_on_plane(frame, u, v, self.focal_px, physics.top_z)           # ... and this view
+        under = ray_on_plane(frame, hand[0], hand[1], self.focal_px, physics.top_z)
         axis = ray_on_plane(frame, 0.0, 0.0, self.focal_px, physics.top_z)
-        if target is None or axis is None:
+        if seen is None or under is None or axis is None:
             return None
+        target = axis + (seen - under)          # the gripper's axis moved as the grasp centre moved in view
         rotation = ((found.rotation_deg + period / 2.0) % period) - period / 2.0
-        return rotation, float(np.hypot(*(target - axis)[:2]) * 1000.0), target, found.rotation_deg
+        return rotation, float(np.hypot(*(seen - under)[:2]) * 1000.0), target, found.rotation_deg
+
+    def _grasp_pixel(self, goal: np.ndarray) -> tuple[float, float]:
+        """Where the goal image shows the grasp centre (px right and down of its centre): the
+        middle of the object's top there, as the centring finds it. The camera looks down the
+        gripper's axis only as well as it was mounted; at the grasp pose the axis passes through
+        the grasp centre, so this pixel is where the gripper's axis is seen, mount and all (the
+        image centre for a perfect mount)."""
+        key = hashlib.blake2b(np.ascontiguousarray(goal).tobytes(), digest_size=8).digest()
+        if self._hand is None or self._hand[0] != key:
+            found = object_offset(self.env.labels(goal), self.env.mask, self.background)
+            self._hand = (key, (0.0, 0.0) if found is None else (found[0], found[1]))
+        return self._hand[1]
