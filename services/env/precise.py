@@ -30,7 +30,7 @@ import math
 import numpy as np
 
 from services.servo.alignment import align
-from services.servo.centring import Background, object_offset, ray_on_plane, seen_point
+from services.servo.centring import Background, object_offset, outline_centre, ray_on_plane, seen_point
 from services.task import GOAL_ELEVATION_DEG
 
 FINE_TRIES = 4           # the most commands of the fine phase
@@ -197,6 +197,5 @@ class PreciseServo:
         image centre for a perfect mount)."""
         key = hashlib.blake2b(np.ascontiguousarray(goal).tobytes(), digest_size=8).digest()
         if self._hand is None or self._hand[0] != key:
-            found = object_offset(self.env.labels(goal), self.env.mask, self.background)
-            self._hand = (key, (0.0, 0.0) if found is None else (found[0], found[1]))
+            self._hand = (key, outline_centre(self.env.labels(goal), self.env.mask, self.background) or (0.0, 0.0))
         return self._hand[1]

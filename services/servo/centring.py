@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 MIN_SHARE = 0.002       # a label of the empty cell: at least this share of its views' pixels
@@ -42,6 +43,20 @@ def object_offset(labels: np.ndarray, mask: np.ndarray, background: Background) 
         return None
     centre_y, centre_x = (labels.shape[0] - 1) / 2.0, (labels.shape[1] - 1) / 2.0
     return float(xs.mean() - centre_x), float(ys.mean() - centre_y), int(len(xs))
+
+
+def outline_centre(labels: np.ndarray, mask: np.ndarray, background: Background) -> tuple[float, float] | None:
+    """The middle of the object's outline (px right and down of the image centre): the centroid
+    of the convex hull of its pixels (a mark or a band across the top in a colour the empty cell
+    shows too is still the top); None when too few are in view."""
+    ys, xs = np.nonzero(mask & ~background.labels[labels])
+    if len(xs) < MIN_OBJECT_PIXELS:
+        return None
+    moments = cv2.moments(cv2.convexHull(np.stack([xs, ys], axis=1).astype(np.int32)))
+    if moments["m00"] <= 0:
+        return None
+    centre_y, centre_x = (labels.shape[0] - 1) / 2.0, (labels.shape[1] - 1) / 2.0
+    return float(moments["m10"] / moments["m00"] - centre_x), float(moments["m01"] / moments["m00"] - centre_y)
 
 
 def seen_point(camera_frame, u: float, v: float, focal_px: float, distance_m: float) -> np.ndarray:
