@@ -266,14 +266,23 @@ def run(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, previous)
         for item in listeners:
             item.close()
-        timing = _timing(cell, ends)
-        refused = getattr(getattr(cell, "node", None), "refused", {})
-        if args.report is not None:
-            args.report.write_text(json.dumps({"episodes": ends, "timing": timing, "holds": cell.holds,
-                                               "refused": refused}, indent=1))
-        print(f"servo: {len(ends)} episodes; image to command p50 {timing['latency_p50_ms']:.1f} ms, p99 "
-              f"{timing['latency_p99_ms']:.1f} ms; {cell.holds} holds; refused {refused or 'nothing'}", flush=True)
-        for item in reversed(to_close):
-            item.close()
-        env.close()
+        try:
+            timing = _timing(cell, ends)
+            refused = getattr(getattr(cell, "node", None), "refused", {})
+            if args.report is not None:
+                args.report.write_text(json.dumps({"episodes": ends, "timing": timing, "holds": cell.holds,
+                                                   "refused": refused}, indent=1, default=_plain))
+            print(f"servo: {len(ends)} episodes; image to command p50 {timing['latency_p50_ms']:.1f} ms, p99 "
+                  f"{timing['latency_p99_ms']:.1f} ms; {cell.holds} holds; refused {refused or 'nothing'}", flush=True)
+        finally:                 # the session and the arm are let go whatever the report met
+            for item in reversed(to_close):
+                item.close()
+            env.close()
     return 0
+
+
+def _plain(value):
+    """A numpy scalar or array as JSON takes it."""
+    if isinstance(value, (np.generic, np.ndarray)):
+        return value.tolist()
+    raise TypeError(f"{type(value).__name__} is not JSON serializable")

@@ -156,7 +156,7 @@ class PreciseServo:
             image = env.read_as_the_episode(env._command_and_see())
             self.fine_steps += 1
             turned = self._residual(image, goal, period, expected_deg=seen - turn)
-        self.aligned = turned is not None and abs(turned[0]) <= FINE_ROLL_DEG and turned[1] <= FINE_OFFSET_MM
+        self.aligned = bool(turned is not None and abs(turned[0]) <= FINE_ROLL_DEG and turned[1] <= FINE_OFFSET_MM)
         return image
 
     def _residual(self, image: np.ndarray, goal: np.ndarray, period: float, expected_deg: float | None = None):
