@@ -79,7 +79,7 @@ def test_the_output_shown_is_what_train_prints():
     shown = next(text for page, text in blocks("") if page.name == "README.md" and text.startswith("train: run"))
     first = shown.splitlines()[0]
     assert re.fullmatch(r"train: run \S+, 2 actors, object milk-pack \([\d.]+ x [\d.]+ x [\d.]+ cm, grasp symmetry "
-                        r"180 deg\), algo hindsight \(the default: the best measured, "
+                        r"180 deg\), task precise \(the object anywhere within 40 mm of its place\), algo hindsight \(the default: the best measured, "
                         r"bench/repeatability.py\), budget 20000 env steps, light randomised 0.35:1.6:1.8, "
                         r"camera randomised real, images smoothed 1.5 px and tone-corrected, router \S+, out \S+",
                         first), first
@@ -132,6 +132,7 @@ def shrunk(argv: list[str], tmp_path, endpoint: str, checkpoint) -> list[str]:
     return argv
 
 
+@pytest.mark.timeout(900)      # some thirty commands, 120-150 s on a quiet machine: 3x that and more beside load
 def test_every_example_runs(live, short_run, tmp_path):
     """Every Python block of the README and the docs, run against a live learner and monitor;
     and every ``acch-servo`` line, run (train and eval with a test's budget, on the live

@@ -200,7 +200,7 @@ class Finding:
 
 # the bounds of each finding: on their right side every object's runs met every target (docs/objects.md)
 MAX_ONE_COLOUR = 0.80        # share of the top view's disk in one colour
-MIN_GOAL_SIDES = 1.0         # the views either side of the goal, x threshold
+MIN_GOAL_SIDES = 2.0         # the views either side of the goal, x threshold
 MAX_POSE_SPREAD = 1.0        # two views of one top pose, x threshold
 MIN_GOAL_SEEN = 0.75         # the right top view judged goal through a real camera
 
@@ -216,16 +216,17 @@ def findings(limits: dict) -> list[Finding]:
                 f"texture: {share:.0%} of the top view is one colour" + (
                     " (at most 80% lets the ACCH tell rolls apart)" if share <= MAX_ONE_COLOUR else
                     ", more than the 80% that lets the ACCH tell rolls apart: print a texture on the top")),
-        Finding(read <= tolerance / 2,
-                f"turns: the goal check reads a 5-deg turn of the top {read:.2f} deg off" + (
-                    f" (within half its {tolerance:.2f}-deg tolerance)" if read <= tolerance / 2 else
-                    f", more than half its {tolerance:.2f}-deg tolerance: the top looks alike turned; a top "
-                    "texture without that symmetry, or another grasp axis")),
+        Finding(5.0 - read > tolerance,
+                f"turns: the goal check reads a 5-deg turn of the top as {5.0 - read:.2f} deg" + (
+                    f" (beyond its {tolerance:.2f}-deg tolerance: it tells the goal from a step off)"
+                    if 5.0 - read > tolerance else
+                    f", within its {tolerance:.2f}-deg tolerance: a step off looks like the goal; a top texture "
+                    "without that symmetry, or another grasp axis")),
         Finding(sides >= MIN_GOAL_SIDES,
                 f"which way to turn: the views either side of the goal lie {sides:.1f}x the codebook's threshold "
-                "apart" + (" (1x or more: two states)" if sides >= MIN_GOAL_SIDES else
-                           ", under 1x: one state, which cannot tell which way to turn; a top texture that "
-                           "differs either side of the grasp axis, or another grasp axis")),
+                "apart" + (" (2x or more: states of their own, noise and all)" if sides >= MIN_GOAL_SIDES else
+                           ", under 2x: states shared by both sides, which cannot tell which way to turn; a top "
+                           "texture that differs either side of the grasp axis, or another grasp axis")),
         Finding(spread <= MAX_POSE_SPREAD,
                 f"one pose: two views of one top pose under the joint noise lie {spread:.1f}x the threshold apart"
                 + (" (under 1x: one state)" if spread <= MAX_POSE_SPREAD else
