@@ -13,14 +13,16 @@ from services.in_process import connected_actor, evaluation_env, train_steps
 from services.learner import Trained
 from services.learner.core import LearnerSettings, TabularLearner
 
-STEPS = 3_000      # a short budget: mean 2.21, max 7.75 deg on the held-out rolls (measured)
+STEPS = 3_000      # a short budget: mean 1.83, max 4.12 deg on the held-out rolls (measured; the paper task)
 HELD_OUT = [15.0 * k + 0.5 + (k % 5) for k in range(24)]    # never trained on (actors take whole degrees)
 MEAN_BOUND_DEG, MAX_BOUND_DEG = 2.5, 10.0
 
 
 def train(seed: int, learner: TabularLearner | None = None, steps: int = STEPS, **actor_settings):
     """The default rule (or ``learner``) in process on exactly ``steps`` env steps: the learner
-    and the actor that fed it."""
+    and the actor that fed it. On the paper's task: what the rule learned is the approach, which
+    the precise task's fine phase would turn right at the top (a broken rule too)."""
+    actor_settings.setdefault("task", "paper")
     learner = learner or TabularLearner(LearnerSettings(seed=seed))
     actor = connected_actor(learner, "learning-test", seed, **actor_settings)
     train_steps(actor, steps, seed)
