@@ -268,10 +268,11 @@ class AcchServoEnv(gym.Env):
         image of the fine phase is the one the cell recorded (``cell.goal_image``). Nothing of
         the simulated object is used, and the errors the env reports are unknown (NaN). The
         precise task's centring tells the object from the cell's own empty views
-        (``cell.empty_images``) where the cell has them."""
+        (``cell.empty_images``) where the cell has them, and the fine phase reads where its goal
+        image shows the grasp centre once, here."""
         self.cell = cell
-        if self.servo is not None and getattr(cell, "empty_images", None):
-            self.servo.learn_background(cell.empty_images)
+        if self.servo is not None:
+            self.servo.learn_cell(getattr(cell, "empty_images", None), getattr(cell, "goal_image", None))
 
     def _command_and_see(self) -> np.ndarray:
         """Command the pose, with its joint noise, and the camera's image of it (not yet read)."""

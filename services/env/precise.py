@@ -37,7 +37,7 @@ FINE_TRIES = 4           # the most commands of the fine phase
 FINE_ROLL_DEG = 0.5      # ... which stops once the view is turned at most this much against the goal
 FINE_OFFSET_MM = 2.5     # ... and the grasp centre this near the gripper's axis
 FINE_MAX_TURN_DEG = 30.0  # ... each command turning at most this much
-START_STEP_DEG = 10.0    # the phase's first view: the turns its alignment may start from, every this many deg
+START_STEP_DEG = 10.0   # the phase's first view: the turns its alignment may start from, every this many deg
 EMPTY_VIEWS = [(e, r) for e in (0.0, 30.0, 60.0, 90.0) for r in (0.0, 90.0)]   # the empty cell, recorded
 _BACKGROUNDS: dict[tuple, Background] = {}
 
@@ -64,6 +64,7 @@ class PreciseServo:
         self.aligned = False
         self._goal: tuple | None = None          # (what it was recorded under, the goal image)
         self._hand: tuple | None = None          # (which goal image, the grasp centre's pixel in it)
+        self._cell_hand: tuple | None = None     # ... in a real cell's goal image
 
     def _background(self) -> Background:
         """The empty cell's labels, recorded once per object and view (its turntable and beyond,
@@ -79,11 +80,17 @@ class PreciseServo:
             _BACKGROUNDS[key] = Background.learn(views, env.mask, env.n_colors)
         return _BACKGROUNDS[key]
 
-    def learn_background(self, images) -> None:
-        """A real cell's own empty views (``EMPTY_VIEWS``, recorded by ``acch-servo servo
-        --record-empty``) instead of the simulated cell's: its turntable and beyond are its own."""
+    def learn_cell(self, empty_images, goal_image) -> None:
+        """A real cell's own records (``acch-servo servo --record-empty``, ``--record-goal``): its
+        empty views (``EMPTY_VIEWS``) instead of the simulated cell's, its turntable and beyond
+        being its own; and where its goal image shows the grasp centre, read once before the arm
+        moves rather than at the first top."""
         env = self.env
-        self.background = Background.learn([env.labels(image) for image in images], env.mask, env.n_colors)
+        if empty_images:
+            self.background = Background.learn([env.labels(image) for image in empty_images], env.mask, env.n_colors)
+        if goal_image is not None:
+            self._cell_hand = None
+            self._cell_hand = self._grasp_pixel(goal_image)
 
     # -- an episode -------------------------------------------------------------------------
     def draw_placement(self, rng: np.random.Generator, given=None) -> tuple[float, float]:
@@ -195,6 +202,8 @@ class PreciseServo:
         gripper's axis only as well as it was mounted; at the grasp pose the axis passes through
         the grasp centre, so this pixel is where the gripper's axis is seen, mount and all (the
         image centre for a perfect mount)."""
+        if self.env.cell is not None and self._cell_hand is not None:
+            return self._cell_hand            # a real cell's goal image, read once (learn_cell)
         key = hashlib.blake2b(np.ascontiguousarray(goal).tobytes(), digest_size=8).digest()
         if self._hand is None or self._hand[0] != key:
             self._hand = (key, outline_centre(self.env.labels(goal), self.env.mask, self.background) or (0.0, 0.0))

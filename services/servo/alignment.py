@@ -9,7 +9,8 @@ by maximising the enhanced correlation coefficient between the two grey images (
 contrast), over the camera's disk:
 
 * the start turns (the fine phase's first view: every 10 deg of a turn; a later one: what the
-  last command left), ranked by the grey images' correlation at a quarter of the resolution;
+  last command left), ranked by the grey images' correlation at a quarter of the resolution, in
+  polar coordinates about the centre, where every whole-degree turn is a shift (one FFT);
 * the best of them aligned at half the resolution. ECC's sub-pixel warp there is good to 0.02 deg
   and 0.04 px of the full image (p95 over views turned 3 deg and shifted 4 px under noise and a
   contrast change), where refining it at full resolution took 4.5x the time for 0.01 deg and
@@ -32,6 +33,7 @@ SMOOTHING_PX = 1.0      # the grey images are smoothed this much first (noise, J
 ITERATIONS = 30         # ECC's iterations at half resolution
 EPSILON = 1e-4          # ... and the change in the correlation that ends them
 MIN_SCORE = 0.5         # a correlation below this is no alignment (another face, the object out of view)
+POLAR_ANGLES = 360      # the start turns are ranked to the whole degree
 
 
 @dataclass(frozen=True)
@@ -56,21 +58,28 @@ def _warp(rotation_deg: float, centre: float, scale: float = 1.0) -> np.ndarray:
 
 
 def _rank(view: np.ndarray, goal: np.ndarray, mask: np.ndarray, starts_deg) -> list[float]:
-    """The start turns, best first, by correlation at a quarter of the resolution."""
+    """The start turns, best first, by the grey images' correlation at a quarter of the resolution
+    over the camera's disk: in polar coordinates a turn about the centre is a shift along the
+    angle, so every whole-degree turn's correlation comes from one FFT (rings weighted by their
+    radius, as their area grows)."""
+    starts = list(starts_deg)
+    if len(starts) == 1:
+        return starts
     size = view.shape[1] // 4
     small_view, small_goal = (cv2.resize(x, (size, size), interpolation=cv2.INTER_AREA) for x in (view, goal))
-    inside = np.flatnonzero(cv2.resize(mask.astype(np.uint8), (size, size), interpolation=cv2.INTER_NEAREST))
-    seen = small_view.ravel()[inside]
-    seen = seen - seen.mean()
-    centre = (size - 1) / 2.0
-    scored = []
-    for start in starts_deg:
-        # warpAffine maps destination to source through the inverse: the goal turned by start
-        turned = cv2.warpAffine(small_goal, _warp(start, centre), (size, size), flags=cv2.INTER_LINEAR).ravel()[inside]
-        turned = turned - turned.mean()
-        norm = float(np.sqrt(np.dot(seen, seen) * np.dot(turned, turned)))
-        scored.append((float(np.dot(seen, turned)) / norm if norm > 0 else 0.0, start))
-    return [start for _, start in sorted(scored, reverse=True)]
+    radius = math.sqrt(float(mask.sum()) / math.pi) / 4.0
+    rings = max(4, int(radius))
+    centre = ((size - 1) / 2.0, (size - 1) / 2.0)
+    weights = np.arange(rings) + 0.5
+    polar = []
+    for image in (small_view, small_goal):
+        p = cv2.warpPolar(image, (rings, POLAR_ANGLES), centre, radius, cv2.INTER_LINEAR | cv2.WARP_POLAR_LINEAR)
+        polar.append(p - float((p @ weights).sum() / (weights.sum() * POLAR_ANGLES)))
+    seen, goal_polar = polar
+    # score[k] = sum over rings r of w_r * sum over angles a of seen[a, r] * goal[a - k, r]: the goal turned by k deg
+    spectrum = np.fft.rfft(seen, axis=0) * np.conj(np.fft.rfft(goal_polar, axis=0))
+    scores = np.fft.irfft(spectrum, n=POLAR_ANGLES, axis=0) @ weights
+    return sorted(starts, key=lambda s: -scores[int(round(s)) % POLAR_ANGLES])
 
 
 def _ecc(view: np.ndarray, goal: np.ndarray, mask: np.ndarray, warp: np.ndarray, iterations: int):
