@@ -296,7 +296,7 @@ def test_check_object_says_before_training_whether_an_object_can_be_learned():
     assert "MISS which way to turn" in failed.stdout and "another grasp axis" in failed.stdout
     report = json.loads(failed.stdout.strip().splitlines()[-1])
     assert report["object"] == "blank-top" and report["limits"]["goal_sides_apart"] < 1.0
-    assert [f["ok"] for f in report["findings"]].count(False) == 1
+    assert [f["ok"] for f in report["findings"]] == [False, True, False, True, True]   # its plain top: texture, which way
 
 
 def test_check_object_on_a_folder_it_cannot_read_is_one_sentence(tmp_path):

@@ -4,16 +4,17 @@ target, and if not, why and what would help.
 What it measures (``measure``) is what limits the ACCH on an object, on its own rendered views
 (``bench/objects.py`` prints the same figures beside every training run):
 
-* on its goal views (18 object rolls): the largest share of the camera's disk in one palette
-  colour, and the goal check's rotation read against a true turn of 5 deg (its error);
+* on its goal views (18 object rolls): the largest share of the object's top (the colours the
+  empty cell does not show) in one palette colour, and the goal check's rotation read against a
+  true turn of 5 deg (its error);
 * on its start views through the ideal camera, how far the light and tone reads stray from none,
   and how often one start view reads a known tone curve (gamma 0.75, 1.33) the right way; through
   a sensor's read noise alone (6/255), how far the light read strays;
 * the share of right top views the goal check judges goal through a random real camera;
 * how far the codebook (services/acch/codebook.py) puts two views of one top pose apart (joint
   noise 0.5 deg), in units of its threshold (past 1: each is a new state); the views on either
-  side of the goal (gripper roll goal +- 10, 20, 30 deg, elevations 60-85; below 1 one state,
-  which cannot tell which way to turn); one gripper roll at elevations 85 and 75; and how far a
+  side of the goal (gripper roll goal +- 10, 20, 30 deg, elevations 60-85; below 2 they share
+  states, which cannot tell which way to turn); one gripper roll at elevations 85 and 75; and how far a
   random real camera moves the top view's state against a 5-degree turn.
 
 ``findings`` turns them into one sentence each, with the bounds that separate the objects that
@@ -31,16 +32,20 @@ import numpy as np
 
 
 def _goal_views(env) -> dict:
-    """The largest one-colour share of a goal view's disk, and the goal check's rotation read
-    against a true 5-deg turn (median error)."""
+    """The largest one-colour share of the object's own pixels in a goal view (the colours the
+    empty cell does not show: its top, not the turntable around it), and the goal check's
+    rotation read against a true 5-deg turn (median error)."""
     from services.acch import rotation_deg
+    from services.env.precise import PreciseServo
     n, bins = env.n_colors, env.goal_check.n_angle_bins
+    background = PreciseServo(env).background
     shares, misses = [], []
     for roll in range(0, 180, 10):
         goal_roll = env.goal_rolls(roll)[0]
         image = env.goal_image(roll, goal_roll)
-        labels = env.labels(image)[env.mask]
-        shares.append(np.bincount(labels.ravel(), minlength=n).max() / labels.size)
+        labels = env.labels(image)
+        top = labels[env.mask & ~background.labels[labels]]
+        shares.append(np.bincount(top, minlength=n).max() / max(1, top.size))
         turned = env.goal_features(env.goal_image(roll, goal_roll + 5.0))
         misses.append(abs(abs(rotation_deg(turned, env.goal_features(image), n, bins)) - 5.0))
     return {"one_colour_share": float(np.max(shares)), "rotation_read_error_5deg": float(np.median(misses)),
@@ -199,7 +204,7 @@ class Finding:
 
 
 # the bounds of each finding: on their right side every object's runs met every target (docs/objects.md)
-MAX_ONE_COLOUR = 0.80        # share of the top view's disk in one colour
+MAX_ONE_COLOUR = 0.92        # share of the object's top, in the goal view, in one colour
 MIN_GOAL_SIDES = 2.0         # the views either side of the goal, x threshold
 MAX_POSE_SPREAD = 1.0        # two views of one top pose, x threshold
 MIN_GOAL_SEEN = 0.75         # the right top view judged goal through a real camera
@@ -213,9 +218,10 @@ def findings(limits: dict) -> list[Finding]:
     read, tolerance = limits["rotation_read_error_5deg"], limits["goal_tolerance_deg"]
     return [
         Finding(share <= MAX_ONE_COLOUR,
-                f"texture: {share:.0%} of the top view is one colour" + (
-                    " (at most 80% lets the ACCH tell rolls apart)" if share <= MAX_ONE_COLOUR else
-                    ", more than the 80% that lets the ACCH tell rolls apart: print a texture on the top")),
+                f"texture: {share:.0%} of the object's top is one colour" + (
+                    f" (at most {MAX_ONE_COLOUR:.0%} lets the ACCH tell rolls apart)" if share <= MAX_ONE_COLOUR else
+                    f", more than the {MAX_ONE_COLOUR:.0%} that lets the ACCH tell rolls apart: print a texture on "
+                    "the top")),
         Finding(5.0 - read > tolerance,
                 f"turns: the goal check reads a 5-deg turn of the top as {5.0 - read:.2f} deg" + (
                     f" (beyond its {tolerance:.2f}-deg tolerance: it tells the goal from a step off)"
