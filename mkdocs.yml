@@ -48,12 +48,14 @@ nav:
       - Security: security.md
       - Monitoring and evaluation: monitoring.md
   - Results:
+      - The grasp pose to a degree: precise.md
       - The default, every time: default.md
       - Reproducing the paper: reproduction.md
       - Few trials: few-trials.md
       - Illumination: illumination.md
-      - A real camera and a real placement: real-camera.md
+      - A real camera: real-camera.md
       - Any textured object: objects.md
+  - On a real arm: real-arm.md
   - Reference:
       - Python API: api.md
       - Dependencies: dependencies.md
