@@ -1,6 +1,6 @@
 """The real-cell loop's speed: a trained controller driving the simulated robot through Zenoh.
 
-    python bench/servo_loop.py [--checkpoint runs/train/checkpoint.msgpack] [--episodes 5] [--out runs/servo-loop]
+    python bench/servo_loop.py [--checkpoint runs/train/checkpoint.msgpack] [--episodes 15] [--out runs/servo-loop]
 
 Three processes on loopback: a router, ``acch-servo sim-robot`` (following each command at
 once: ``--time-scale 0``, so the loop runs as fast as the controller and the wire allow; the
@@ -32,7 +32,8 @@ def cli(*argv) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", type=Path, default=ROOT / "runs" / "train" / "checkpoint.msgpack")
-    parser.add_argument("--episodes", type=int, default=5)
+    parser.add_argument("--episodes", type=int, default=15,
+                        help="episodes (default 15: some 330 commands, so the p99 is not one command's)")
     parser.add_argument("--out", type=Path, default=ROOT / "runs" / "servo-loop")
     args = parser.parse_args(argv)
     if not args.checkpoint.is_file():

@@ -328,3 +328,16 @@ def test_servo_flags_are_one_sentence_before_anything_starts(short_run, tmp_path
         proc = cli("servo", "--checkpoint", checkpoint, "-e", "tcp/127.0.0.1:1", *extra, timeout=120)
         assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr, (extra, proc.stderr)
         assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+@pytest.mark.timeout(600)
+def test_the_servo_loop_bench_prints_its_line(short_run, tmp_path):
+    """bench/servo_loop.py end to end on one episode: the empty cell and the goal recorded, the
+    loop timed, one line (its exit code says whether the targets were met; beside load they may not)."""
+    proc = subprocess.run([sys.executable, "bench/servo_loop.py", "--checkpoint", str(short_run / "checkpoint.msgpack"),
+                           "--episodes", "1", "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+                          timeout=540)
+    assert proc.returncode in (0, 1), proc.stdout + proc.stderr
+    line = proc.stdout.strip().splitlines()[-1]
+    assert line.startswith("servo loop (1 episodes, precise task") and "image to command p50" in line, line
+    assert (tmp_path / "servo_loop.json").is_file() and (tmp_path / "goal" / "goal.png").is_file()
