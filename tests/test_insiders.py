@@ -181,7 +181,9 @@ def test_no_reader_takes_a_replayed_status_or_table_for_news(tmp_path, endpoint)
                 entity.undeclare()
             host.close()
             router.close()
-    assert "episodes 222" in watched and "episodes 111" not in watched, watched
+    # a fresh status, never the replayed one: the fresh copy (222) or, where it comes first beside
+    # load, the late monitor's own first status (0 episodes)
+    assert "episodes 111" not in watched and ("episodes 222" in watched or "episodes 0 " in watched), watched
     lines = [json.loads(line) for line in subbed.splitlines() if line.startswith("{")]
     assert {line.get("refused") for line in lines if line["message"]["episodes"] == 111} <= {"stale", "replayed"}
     assert any(line.get("signed_by") == "monitor" and line["message"]["episodes"] == 222 for line in lines), lines
