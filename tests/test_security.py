@@ -390,8 +390,11 @@ def test_the_router_denies_each_login_everything_but_its_own_keys(tmp_path, endp
             assert not wrong, "\n".join(wrong)
             # what reached a subscriber allowed all of the run: the allowed puts and tokens, no more
             sessions["actor.0"].put(keys.transitions(ACL_RUN, "0"), b"last")       # after everything else
-            wait_for(lambda: seen.count(keys.transitions(ACL_RUN, "0")) >= 2, 15, message="actor 0's last put")
             allowed_puts = {key for login in ACL_ALLOWED for key in ACL_KEYS.values() if acl_allows(login, "put", key)}
+            # every put has been decided at the router (above); what is left is delivery, whose order
+            # across sessions is free: wait for each allowed one and actor 0's last
+            wait_for(lambda: seen.count(keys.transitions(ACL_RUN, "0")) >= 2 and allowed_puts <= set(seen), 15,
+                     message="every allowed put and actor 0's last")
             assert set(seen) == allowed_puts, set(seen) ^ allowed_puts
             assert keys.alive(ACL_RUN, "actor", "ghost") not in tokens
             assert set(tokens) <= {key for login in ACL_ALLOWED for key in ACL_KEYS.values() if acl_allows(login, "token", key)}
