@@ -186,7 +186,9 @@ def test_no_reader_takes_a_replayed_status_or_table_for_news(tmp_path, endpoint)
     assert "episodes 111" not in watched and ("episodes 222" in watched or "episodes 0 " in watched), watched
     lines = [json.loads(line) for line in subbed.splitlines() if line.startswith("{")]
     assert {line.get("refused") for line in lines if line["message"]["episodes"] == 111} <= {"stale", "replayed"}
-    assert any(line.get("signed_by") == "monitor" and line["message"]["episodes"] == 222 for line in lines), lines
+    # a fresh status taken (the fresh copy, or beside load the late monitor's own first): never the replayed
+    assert any(line.get("signed_by") == "monitor" and not line.get("refused") and line["message"]["episodes"] in (222, 0)
+               for line in lines), lines
     replies = [json.loads(line) for line in got.splitlines() if line.startswith("{")]
     by_version = {r["message"]["version"]: r for r in replies}
     assert by_version[600].get("signed_by") == "learner" and by_version[100].get("refused") == "replayed", replies
