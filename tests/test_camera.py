@@ -43,6 +43,41 @@ def test_shot_noise_grows_with_the_signal():
         assert out.std() == pytest.approx(255 * math.sqrt(level / 255 / 1000), rel=0.05)
 
 
+def test_shot_and_read_noise_add_as_one_gaussian():
+    """Drawn as one normal of variance shot^2 + read^2 (services/world/sensor.py): the same
+    distribution as two independent draws."""
+    image = np.full((200, 200, 3), 128, np.uint8)
+    out = apply(image, CameraSettings(shot_noise_e=1000, read_noise=6), np.random.default_rng(3)).astype(float)
+    expected = math.sqrt(255 ** 2 * (128 / 255) / 1000 + 6 ** 2 + 1 / 12)
+    assert out.std() == pytest.approx(expected, rel=0.03) and abs(out.mean() - 128) < 0.15
+
+
+def test_the_sensors_normals_are_standard_normal():
+    """The ziggurat's draws: moments, tail shares and a Kolmogorov-Smirnov distance against the
+    normal CDF, over 2 million of them."""
+    from services.world.sensor import normals
+
+    z = normals(12345, 2_000_000)
+    assert abs(z.mean()) < 0.003 and abs(z.std() - 1.0) < 0.002
+    assert abs((z ** 4).mean() - 3.0) < 0.03
+    for k in (1, 2, 3, 4):
+        assert (np.abs(z) > k).mean() == pytest.approx(math.erfc(k / math.sqrt(2)), rel=0.05 if k < 4 else 0.3)
+    zs = np.sort(z[::4])
+    cdf = 0.5 * (1 + np.array([math.erf(v / math.sqrt(2)) for v in zs[::50]]))
+    empirical = (np.arange(len(zs))[::50] + 0.5) / len(zs)
+    assert np.abs(cdf - empirical).max() < 1.63 / math.sqrt(len(zs))
+    assert not np.array_equal(normals(1, 100), normals(2, 100))
+
+
+@pytest.mark.parametrize("gamma", [0.7, 1.4, 2.2])
+def test_the_tone_curve_is_the_rounded_power(gamma):
+    """Read off thresholds, the level is rint(255 v ^ (1 / gamma)) for every level in."""
+    levels = np.arange(256, dtype=np.uint8).reshape(16, 16, 1).repeat(3, axis=2)
+    out = apply(levels, CameraSettings(gamma=gamma), np.random.default_rng(0))[..., 0].ravel().astype(int)
+    exact = np.rint(255 * (np.arange(256) / 255.0) ** (1 / gamma)).astype(int)
+    assert np.abs(out - exact).max() <= 1 and (out == exact).mean() > 0.99
+
+
 def test_defocus_blur_has_its_sigma():
     """A step edge blurred: its derivative is the Gaussian, whose spread is the sigma."""
     image = np.zeros((61, 61, 3), np.uint8)

@@ -28,9 +28,10 @@ import functools
 import math
 
 import cv2
-import numba
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from . import sensor
 
 NEUTRAL = {"read_noise": 0.0, "shot_noise_e": 0.0, "defocus_px": 0.0, "motion_blur_px": 0.0,
            "jpeg_quality": 0, "gamma": 1.0, "exposure": 1.0, "white_balance": (1.0, 1.0),
@@ -100,89 +101,59 @@ def _vignette(height: int, width: int, strength: float) -> np.ndarray:
 
 
 _NO_ARRAY = np.zeros((1, 1), np.float32)
-
-
-@numba.njit(cache=True, nogil=True)
-def _sensor(src, scale, vignette, exposure, full_well, shot, read_sigma, read, gains, out):  # pragma: no cover
-    """Exposure, shot and read noise and white balance of every pixel, in the order ``apply``
-    lists, each clipped to 0..1 as a sensor's well and its converter clip: ``src`` (h, 3w,
-    uint8 or float32) times ``scale`` (1/255 for 8-bit) and, when it is (h, 3w), ``vignette``;
-    ``shot`` and ``read`` (h, 3w standard normals each; 1 x 1: none) scaled to the pixel's shot
-    noise and to ``read_sigma``; ``gains``: each column's white-balance gain. Row by row, each
-    step over the row's values in turn, so the compiler vectorises every one; in float32, step
-    for step as numpy computed it, so the images are the ones it gave."""
-    h, n = src.shape[0], src.shape[1]
-    vignetted, shot_noisy, read_noisy = vignette.shape[0] == h, shot.shape[0] == h, read.shape[0] == h
-    zero, one = np.float32(0.0), np.float32(1.0)
-    for y in range(h):
-        row, o = src[y], out[y]
-        for j in range(n):
-            o[j] = np.float32(row[j]) * scale
-        if vignetted:
-            v = vignette[y]
-            for j in range(n):
-                o[j] = o[j] * v[j]
-        for j in range(n):
-            o[j] = min(max(o[j] * exposure, zero), one)
-        if shot_noisy:
-            z = shot[y]
-            for j in range(n):
-                o[j] = o[j] + z[j] * np.sqrt(o[j] / full_well)
-        if read_noisy:
-            z = read[y]
-            for j in range(n):
-                o[j] = o[j] + z[j] * read_sigma
-        for j in range(n):
-            o[j] = min(max(o[j] * gains[j], zero), one)
-    return out
-
-
-@numba.njit(cache=True, nogil=True)
-def _to_8bit(values, out):  # pragma: no cover - jitted
-    """``rint(255 v)`` clipped to 0..255, as uint8."""
-    flat, o = values.ravel(), out.ravel()
-    for i in range(flat.shape[0]):
-        o[i] = np.uint8(min(max(np.rint(flat[i] * np.float32(255.0)), np.float32(0.0)), np.float32(255.0)))
-    return out
+_NO_THRESHOLDS = (np.zeros(1), np.zeros(1, np.int64))
 
 
 def apply(rgb: np.ndarray, settings: CameraSettings, rng: np.random.Generator) -> np.ndarray:
     """The image ``settings`` would deliver for the rendered ``rgb`` (uint8 RGB), with its noise
     drawn from ``rng``; the render itself when the camera is ideal. The lens (vignetting,
-    defocus, motion blur) on a float image when it blurs, then the sensor's exposure, noise and
-    white balance in one compiled pass (``_sensor``), the tone curve, and JPEG."""
+    defocus, motion blur) on a float image when it blurs, then the sensor's exposure, noise,
+    white balance and tone curve in one compiled pass (``sensor.sensor``), and JPEG. A camera
+    with no noise, no blur and no vignetting is a table per channel of the 256 levels,
+    computed by that same pass."""
     s = settings
     if all(getattr(s, k) == NEUTRAL[k] for k in NEUTRAL if not k.startswith("mount")):
         return rgb
     h, w = rgb.shape[:2]
-    vignette = _vignette(h, w, float(s.vignetting)) if s.vignetting else _NO_ARRAY
-    src, scale = rgb, np.float32(1.0 / 255.0)
-    if s.defocus_px or s.motion_blur_px >= 1.0:      # the lens blurs the light before it meets the sensor
-        src, scale = rgb.astype(np.float32) / 255.0, np.float32(1.0)
-        if s.vignetting:
-            src *= vignette[..., None]
-            vignette = _NO_ARRAY
-        if s.defocus_px:
-            src = cv2.GaussianBlur(src, (0, 0), s.defocus_px, borderType=cv2.BORDER_REFLECT)
-        if s.motion_blur_px >= 1.0:
-            src = cv2.filter2D(src, -1, _motion_kernel(s.motion_blur_px, rng.uniform(0, math.pi)),
-                               borderType=cv2.BORDER_REFLECT)
-    # Poisson shot noise as its Gaussian limit (exact enough past ~20 e-), then read noise
-    shot = rng.standard_normal((h, 3 * w), np.float32) if s.shot_noise_e else _NO_ARRAY
-    read = rng.standard_normal((h, 3 * w), np.float32) if s.read_noise else _NO_ARRAY
-    if vignette is not _NO_ARRAY:
-        vignette = np.repeat(vignette, 3, axis=1)
-    gains = np.tile(np.array([s.white_balance[0], 1.0, s.white_balance[1]], np.float32), w)
-    values = _sensor(np.ascontiguousarray(src).reshape(h, 3 * w), scale, vignette, np.float32(s.exposure),
-                     np.float32(s.shot_noise_e or 1.0), shot, np.float32(s.read_noise / 255.0), read, gains,
-                     np.empty((h, 3 * w), np.float32))
-    if s.gamma != 1.0:
-        np.power(values, np.float32(1.0 / s.gamma), out=values)
-    out = _to_8bit(values, np.empty((h, w, 3), np.uint8))
+    if not (s.vignetting or s.defocus_px or s.motion_blur_px >= 1.0 or s.shot_noise_e or s.read_noise):
+        out = cv2.LUT(np.ascontiguousarray(rgb), _levels(s))
+    else:
+        vignette = _vignette(h, w, float(s.vignetting)) if s.vignetting else _NO_ARRAY
+        src, scale = rgb, np.float32(1.0 / 255.0)
+        if s.defocus_px or s.motion_blur_px >= 1.0:      # the lens blurs the light before it meets the sensor
+            src, scale = rgb.astype(np.float32) / 255.0, np.float32(1.0)
+            if s.vignetting:
+                src *= vignette[..., None]
+                vignette = _NO_ARRAY
+            if s.defocus_px:
+                src = cv2.GaussianBlur(src, (0, 0), s.defocus_px, borderType=cv2.BORDER_REFLECT)
+            if s.motion_blur_px >= 1.0:
+                src = cv2.filter2D(src, -1, _motion_kernel(s.motion_blur_px, rng.uniform(0, math.pi)),
+                                   borderType=cv2.BORDER_REFLECT)
+        if vignette is not _NO_ARRAY:
+            vignette = np.repeat(vignette, 3, axis=1)
+        # Poisson shot noise as its Gaussian limit (exact enough past ~20 e-), with the read noise
+        seed = int(rng.integers(2**63)) if (s.shot_noise_e or s.read_noise) else 0
+        out = _sense(np.ascontiguousarray(src).reshape(h, 3 * w), scale, vignette, s, seed).reshape(h, w, 3)
     if s.jpeg_quality:
         ok, buf = cv2.imencode(".jpg", cv2.cvtColor(out, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(s.jpeg_quality)])
         out = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
     return out
+
+
+def _sense(src: np.ndarray, scale, vignette: np.ndarray, s: CameraSettings, seed: int) -> np.ndarray:
+    gains = np.tile(np.array([s.white_balance[0], 1.0, s.white_balance[1]], np.float32), src.shape[1] // 3)
+    curved = s.gamma != 1.0
+    thresholds, index = sensor.tone_thresholds(float(s.gamma)) if curved else _NO_THRESHOLDS
+    return sensor.sensor(src, scale, vignette, float(s.exposure), float(s.shot_noise_e), float(s.read_noise / 255.0),
+                         seed, gains, curved, thresholds, index, np.empty(src.shape, np.uint8))
+
+
+@functools.lru_cache(maxsize=64)
+def _levels(s: CameraSettings) -> np.ndarray:
+    """What a noise-free, blur-free camera makes of each channel's 256 levels: (256, 1, 3) uint8."""
+    levels = np.repeat(np.arange(256, dtype=np.uint8), 3).reshape(256, 3)
+    return _sense(levels, np.float32(1.0 / 255.0), _NO_ARRAY, s, 0).reshape(256, 1, 3)
 
 
 # -- the command line: the same flags on train, actor, eval and render ---------------------
