@@ -14,7 +14,8 @@ smoothing and tone correction the checkpoint's states were labelled with
 budget, 8,192) with the ACCHs of more real views
 (random actions, random lights, random cameras), as a long run's codebook would be: the search
 is linear in the states. One line: p50 and p99 per frame, as a share of a 50 Hz frame period
-(20 ms; target p99 under a fifth of it), the first frames apart, and the stage that dominates.
+(20 ms; target p99 under a fifth of it), the first frames apart, each stage's median and p99, and the
+stage that dominates.
 """
 
 from __future__ import annotations
@@ -166,6 +167,7 @@ def main() -> int:
     every, loop, first = np.array(first + later), np.array(later), np.array(first)
     p50, p99 = np.percentile(loop, 50), np.percentile(loop, 99)
     medians = {name: float(np.median(v)) for name, v in stage_ms.items()}
+    tails = {name: float(np.percentile(v, 99)) for name, v in stage_ms.items()}
     top = max(medians, key=medians.get)
     cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
                 if line.startswith("model name")), platform.processor()) if Path("/proc/cpuinfo").is_file() \
@@ -176,7 +178,8 @@ def main() -> int:
           f"{'met' if p99 / FRAME_MS < 0.2 else 'MISSED'}); an episode's first frame (the light read in full, "
           f"at rest) p50 {np.median(first):.2f} ms, p99 {np.percentile(first, 99):.2f} ms; every frame p99 "
           f"{np.percentile(every, 99):.2f} ms; stages (median ms): "
-          + ", ".join(f"{k} {v:.2f}" for k, v in medians.items()) + f"; {top} dominates", flush=True)
+          + ", ".join(f"{k} {v:.2f}" for k, v in medians.items()) + "; (p99 ms): "
+          + ", ".join(f"{k} {v:.2f}" for k, v in tails.items()) + f"; {top} dominates", flush=True)
     return 0
 
 

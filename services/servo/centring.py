@@ -34,14 +34,22 @@ class Background:
         return cls(counts >= max(1, min_share * total))
 
 
+def _object_pixels(labels: np.ndarray, mask: np.ndarray, background: Background):
+    """(xs, ys) of the object's pixels in the disk, and the image centre (x, y); None when
+    fewer than ``MIN_OBJECT_PIXELS`` are in view."""
+    ys, xs = np.nonzero(mask & ~background.labels[labels])
+    if len(xs) < MIN_OBJECT_PIXELS:
+        return None
+    return xs, ys, ((labels.shape[1] - 1) / 2.0, (labels.shape[0] - 1) / 2.0)
+
+
 def object_offset(labels: np.ndarray, mask: np.ndarray, background: Background) -> tuple[float, float, int] | None:
     """(u, v, n): how far right and down of the image centre the object's pixels' middle lies
     (px), and how many there are; None when too few are in view."""
-    inside = mask & ~background.labels[labels]
-    ys, xs = np.nonzero(inside)
-    if len(xs) < MIN_OBJECT_PIXELS:
+    found = _object_pixels(labels, mask, background)
+    if found is None:
         return None
-    centre_y, centre_x = (labels.shape[0] - 1) / 2.0, (labels.shape[1] - 1) / 2.0
+    xs, ys, (centre_x, centre_y) = found
     return float(xs.mean() - centre_x), float(ys.mean() - centre_y), int(len(xs))
 
 
@@ -49,13 +57,13 @@ def outline_centre(labels: np.ndarray, mask: np.ndarray, background: Background)
     """The middle of the object's outline (px right and down of the image centre): the centroid
     of the convex hull of its pixels (a mark or a band across the top in a colour the empty cell
     shows too is still the top); None when too few are in view."""
-    ys, xs = np.nonzero(mask & ~background.labels[labels])
-    if len(xs) < MIN_OBJECT_PIXELS:
+    found = _object_pixels(labels, mask, background)
+    if found is None:
         return None
+    xs, ys, (centre_x, centre_y) = found
     moments = cv2.moments(cv2.convexHull(np.stack([xs, ys], axis=1).astype(np.int32)))
     if moments["m00"] <= 0:
         return None
-    centre_y, centre_x = (labels.shape[0] - 1) / 2.0, (labels.shape[1] - 1) / 2.0
     return float(moments["m10"] / moments["m00"] - centre_x), float(moments["m01"] / moments["m00"] - centre_y)
 
 
