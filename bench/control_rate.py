@@ -14,8 +14,8 @@ smoothing and tone correction the checkpoint's states were labelled with
 budget, 8,192) with the ACCHs of more real views
 (random actions, random lights, random cameras), as a long run's codebook would be: the search
 is linear in the states. One line: p50 and p99 per frame, as a share of a 50 Hz frame period
-(20 ms; target p99 under a fifth of it), the first frames apart, each stage's median and p99, and the
-stage that dominates.
+(20 ms; target p99 under a fifth of it), the first frames apart, each stage's median and p99
+over the servo loop's frames, and the stage that dominates.
 """
 
 from __future__ import annotations
@@ -147,7 +147,7 @@ def main() -> int:
             in_place = in_place.after(action)
             (first if step == 0 else later).append((t1 - t0) * 1e3)
         env.new_view()
-        for image, elevation in frames:       # the stages of the same frames
+        for step, (image, elevation) in enumerate(frames):       # the stages of the same frames
             t0 = time.perf_counter()
             env.perceive(image)
             gains, corrected = env._gains, env._image
@@ -162,7 +162,8 @@ def main() -> int:
                           no_rise_into_crash=True)   # as policy.action
             t5 = time.perf_counter()
             for name, dt in zip(stage_ms, (t1 - t0 - (t3 - t1), t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
-                stage_ms[name].append(dt * 1e3)
+                if step:                     # the servo loop's frames, as its p50 and p99
+                    stage_ms[name].append(dt * 1e3)
     env.close()
     every, loop, first = np.array(first + later), np.array(later), np.array(first)
     p50, p99 = np.percentile(loop, 50), np.percentile(loop, 99)
