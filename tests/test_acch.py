@@ -227,3 +227,30 @@ def test_rotation_is_read_from_the_harmonics(angle):
     tolerance = 0.5 if abs(angle) <= 10 else 0.12 * abs(angle)
     assert abs(abs(rotation_deg(a, b, 8, 36)) - abs(angle)) < tolerance
     assert abs(rotation_deg(b, b, 8, 36)) < 1e-9
+
+
+@pytest.mark.parametrize("angle", [2.0, -3.0, 92.0, -87.0])
+def test_a_view_that_repeats_every_quarter_turn_is_read_modulo_it(angle):
+    """A pattern with four-fold symmetry (a square top) carries no first harmonic: read modulo 90
+    from the second, a 2-deg turn reads 2 whether or not a quarter turn is added."""
+    from services.acch import rotation_deg
+
+    rng = np.random.default_rng(5)
+    img = np.zeros((400, 400, 3), np.uint8)
+    for _ in range(12):
+        x, y = rng.integers(110, 190, 2)
+        colour = tuple(int(c) for c in rng.integers(0, 255, 3))
+        for quarter in range(4):            # the same patch turned by every quarter turn about the centre
+            pts = np.array([[x, y], [x + 26, y], [x + 26, y + 14], [x, y + 14]], np.float64) - 199.5
+            c, s = np.cos(quarter * np.pi / 2), np.sin(quarter * np.pi / 2)
+            turned_pts = pts @ np.array([[c, s], [-s, c]]) + 199.5
+            cv2.fillPoly(img, [np.rint(turned_pts).astype(np.int32)], colour)
+    turned = cv2.warpAffine(img, cv2.getRotationMatrix2D((199.5, 199.5), angle, 1.0), (400, 400),
+                            flags=cv2.INTER_NEAREST)
+    palette = Palette.fit([img], n_colors=8, seed=0)
+    mask = disk_mask(200)
+    crop = lambda im: palette.labels(np.ascontiguousarray(im[100:300, 100:300]))
+    a, b = (acch(crop(im), 8, 36, 12.0, mask) for im in (turned, img))
+    expected = (angle + 45.0) % 90.0 - 45.0
+    read = rotation_deg(a, b, 8, 36, period=90.0)
+    assert -45.0 < read <= 45.0 and abs(abs(read) - abs(expected)) < 1.0, read   # 36 bins: the second harmonic alone

@@ -39,10 +39,15 @@ def harmonics(hist: np.ndarray, n_colors: int, n_angle_bins: int, k: int = 1) ->
     return part_harmonics(cross_color_part(hist, n_colors, n_angle_bins), n_angle_bins, k)
 
 
-def rotation_deg(a: np.ndarray, b: np.ndarray, n_colors: int, n_angle_bins: int) -> float:
-    """The rotation of view ``a`` against view ``b`` in degrees, in (-90, 90].
+def rotation_deg(a: np.ndarray, b: np.ndarray, n_colors: int, n_angle_bins: int, period: float = 180.0) -> float:
+    """The rotation of view ``a`` against view ``b`` in degrees, in (-period/2, period/2].
 
-    Only relative: 0 for a view and itself; the sign follows the image's angle convention."""
+    Only relative: 0 for a view and itself; the sign follows the image's angle convention. With
+    a ``period`` dividing 180 (a view that repeats every ``period`` deg: a square top, a hexagonal
+    lid), the rotation modulo it, read from the harmonic m = 180/period, which such a view
+    carries (the first harmonics of a square top are mostly noise: a read of them can land a
+    quarter turn off); refined from the harmonic 2m when there are at least 20m bins."""
+    m = _harmonic(period)
     part_a = cross_color_part(a, n_colors, n_angle_bins)
     part_b = cross_color_part(b, n_colors, n_angle_bins)
 
@@ -50,12 +55,13 @@ def rotation_deg(a: np.ndarray, b: np.ndarray, n_colors: int, n_angle_bins: int)
         return math.degrees(np.angle(np.vdot(part_harmonics(part_b, n_angle_bins, k),
                                              part_harmonics(part_a, n_angle_bins, k))))
 
-    coarse = phase_deg(1) / 2.0
-    if n_angle_bins < 20:
-        return coarse
-    fine = phase_deg(2) / 4.0
-    best = min((fine + 90.0 * m for m in (-2, -1, 0, 1, 2)), key=lambda f: abs(f - coarse))
-    return float((best + 90.0) % 180.0 - 90.0)
+    coarse = phase_deg(m) / (2.0 * m)
+    if n_angle_bins < 20 * m:
+        return float(coarse)
+    half = 90.0 / m                     # the fine read is ambiguous modulo half the period
+    fine = phase_deg(2 * m) / (4.0 * m)
+    best = min((fine + half * j for j in (-2, -1, 0, 1, 2)), key=lambda f: abs(f - coarse))
+    return float((best + period / 2.0) % period - period / 2.0)
 
 
 def turn_bins(hist: np.ndarray, turn_deg: float, n_angle_bins: int) -> np.ndarray:

@@ -236,8 +236,10 @@ class AcchServoEnv(gym.Env):
         """(rotation in deg, cross-colour L1 distance, coherence) of an image against the goal
         image; the goal check reads the rotation and the coherence (``GoalCheck``). For an
         object with more than one grasp in a half turn: against the goal image of the grasp it
-        is nearest to, with the coherence of the harmonic its symmetry repeats in
-        (``coherence``'s ``period``: a square top's outline is the same after a quarter turn)."""
+        is nearest to, the rotation read modulo the symmetry period and the coherence from the
+        harmonic that period repeats in (``rotation_deg``'s and ``coherence``'s ``period``: a
+        square top's outline is the same after a quarter turn, and its first harmonics are
+        mostly noise)."""
         n, bins, period = self.n_colors, self.goal_check.n_angle_bins, self.object.symmetry_deg
         # the episode's own image keeps the episode's correction (estimated once, in _move); the
         # goal image is then the reference this episode's camera records and is read as its own
@@ -246,7 +248,7 @@ class AcchServoEnv(gym.Env):
         mine = self.goal_features(rgb, self._gains if episode else None)
         if episode:
             self.final_view = mine     # what an actor sends with the episode's last transition
-        turned, goal = min(((rotation_deg(mine, goal, n, bins), goal) for goal in
+        turned, goal = min(((rotation_deg(mine, goal, n, bins, period), goal) for goal in
                             (self._goal_of(object_roll_deg, g, episode) for g in self.goal_rolls(object_roll_deg))),
                            key=lambda found: abs(found[0]))
         return (turned, distance(cross_color_part(mine, n, bins), cross_color_part(goal, n, bins), "l1"),
@@ -447,7 +449,7 @@ class AcchServoEnv(gym.Env):
                     goal_roll = self.goal_rolls(roll)[0]
                     turned = self.goal_features(self.goal_image(roll, goal_roll + 5.0))
                     goal = self.goal_features(self.goal_image(roll, goal_roll))
-                    reads.append(abs(rotation_deg(turned, goal, n, bins)) / 5.0)
+                    reads.append(abs(rotation_deg(turned, goal, n, bins, self.object.symmetry_deg)) / 5.0)
             scale = float(np.median(reads))
             _TOLERANCES[key] = (DEFAULT_GOAL_TOLERANCE_DEG if abs(scale - 1.0) <= 0.1
                                 else round(DEFAULT_GOAL_TOLERANCE_DEG * scale, 2))

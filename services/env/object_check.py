@@ -47,7 +47,7 @@ def _goal_views(env) -> dict:
         top = labels[env.mask & ~background.labels[labels]]
         shares.append(np.bincount(top, minlength=n).max() / max(1, top.size))
         turned = env.goal_features(env.goal_image(roll, goal_roll + 5.0))
-        misses.append(abs(abs(rotation_deg(turned, env.goal_features(image), n, bins)) - 5.0))
+        misses.append(abs(abs(rotation_deg(turned, env.goal_features(image), n, bins, env.object.symmetry_deg)) - 5.0))
     return {"one_colour_share": float(np.max(shares)), "rotation_read_error_5deg": float(np.median(misses)),
             "goal_tolerance_deg": env.goal_check.tolerance_deg}
 

@@ -172,8 +172,9 @@ class HindsightLabels:
         if self.reference is None:
             return None
         mean = self.reference / self.n_goals
-        turned = rotation_deg(view, mean, _n_colors(view.shape[0]), GOAL_VIEW_BINS)   # ~ final - goal
-        turned = (turned + self.period / 2) % self.period - self.period / 2   # to the nearest grasp
+        # ~ final - goal, to the nearest grasp: read modulo the symmetry period, from the harmonic
+        # such a view carries
+        turned = rotation_deg(view, mean, _n_colors(view.shape[0]), GOAL_VIEW_BINS, self.period)
         k = int(round(turned / ROLL_STEP_DEG)) or (1 if turned >= 0 else -1)   # a crash: not this roll
         return (final_roll(actions) - ROLL_STEP_DEG * k) % 360.0
 
