@@ -207,6 +207,17 @@ def test_cli_bad_image_is_one_sentence(tmp_path):
     assert "does not exist" in proc.stderr and "Traceback" not in proc.stderr
 
 
+def _turned_acchs(img: np.ndarray, angle: float) -> tuple[np.ndarray, np.ndarray]:
+    """The 36-bin ACCHs (8 colours, radius 12) of ``img`` turned by ``angle`` and of ``img``,
+    each cut to the 200-px disk about its centre."""
+    turned = cv2.warpAffine(img, cv2.getRotationMatrix2D((199.5, 199.5), angle, 1.0), (400, 400),
+                            flags=cv2.INTER_NEAREST)
+    palette = Palette.fit([img], n_colors=8, seed=0)
+    mask = disk_mask(200)
+    crop = lambda im: palette.labels(np.ascontiguousarray(im[100:300, 100:300]))
+    return tuple(acch(crop(im), 8, 36, 12.0, mask) for im in (turned, img))
+
+
 @pytest.mark.parametrize("angle", [0.0, 1.0, 2.0, 4.0, 7.5, -3.0, 30.0])
 def test_rotation_is_read_from_the_harmonics(angle):
     from services.acch import rotation_deg
@@ -216,12 +227,7 @@ def test_rotation_is_read_from_the_harmonics(angle):
     for _ in range(40):
         x, y = rng.integers(80, 320, 2)
         cv2.rectangle(img, (int(x), int(y)), (int(x) + 30, int(y) + 18), tuple(int(c) for c in rng.integers(0, 255, 3)), -1)
-    turned = cv2.warpAffine(img, cv2.getRotationMatrix2D((199.5, 199.5), angle, 1.0), (400, 400),
-                            flags=cv2.INTER_NEAREST)
-    palette = Palette.fit([img], n_colors=8, seed=0)
-    mask = disk_mask(200)
-    crop = lambda im: palette.labels(np.ascontiguousarray(im[100:300, 100:300]))
-    a, b = (acch(crop(im), 8, 36, 12.0, mask) for im in (turned, img))
+    a, b = _turned_acchs(img, angle)
     # cv2 turns counter-clockwise for positive angles; the sign follows the image convention.
     # Precise near zero (what the goal check needs); content entering the disk biases large angles.
     tolerance = 0.5 if abs(angle) <= 10 else 0.12 * abs(angle)
@@ -245,12 +251,7 @@ def test_a_view_that_repeats_every_quarter_turn_is_read_modulo_it(angle):
             c, s = np.cos(quarter * np.pi / 2), np.sin(quarter * np.pi / 2)
             turned_pts = pts @ np.array([[c, s], [-s, c]]) + 199.5
             cv2.fillPoly(img, [np.rint(turned_pts).astype(np.int32)], colour)
-    turned = cv2.warpAffine(img, cv2.getRotationMatrix2D((199.5, 199.5), angle, 1.0), (400, 400),
-                            flags=cv2.INTER_NEAREST)
-    palette = Palette.fit([img], n_colors=8, seed=0)
-    mask = disk_mask(200)
-    crop = lambda im: palette.labels(np.ascontiguousarray(im[100:300, 100:300]))
-    a, b = (acch(crop(im), 8, 36, 12.0, mask) for im in (turned, img))
+    a, b = _turned_acchs(img, angle)
     expected = (angle + 45.0) % 90.0 - 45.0
     read = rotation_deg(a, b, 8, 36, period=90.0)
     assert -45.0 < read <= 45.0 and abs(abs(read) - abs(expected)) < 1.0, read   # 36 bins: the second harmonic alone
