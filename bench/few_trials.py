@@ -40,12 +40,11 @@ def evaluate(env, learner, rolls: list[float], seed: int) -> dict:
 
 
 def evaluate_policy(env, policy, rolls: list[float], seed: int) -> dict:
-    """The greedy controller's figures over ``rolls`` (joint noise seeded from ``seed``) and its
-    five worst rolls."""
-    from services.evaluation.policy import rollout
-    from services.evaluation.run_eval import episode_seeds, summarise
+    """The greedy controller's figures over ``rolls`` (joint noise seeded from ``seed``), with the
+    precise task's floor as eval measures it, and its five worst rolls."""
+    from services.evaluation.run_eval import episode_end, episode_seeds, summarise
 
-    ends = [rollout(env, policy, r, s) for r, s in zip(rolls, episode_seeds(seed, len(rolls)))]
+    ends = [episode_end(env, policy, r, s) for r, s in zip(rolls, episode_seeds(seed, len(rolls)))]
     figures = {**summarise(ends), "task": getattr(env, "task", "paper")}    # whose targets it is held to
     figures["worst_rolls"] = [e["object_roll_deg"] for e in sorted(ends, key=lambda e: -e["error_deg"])[:5]]
     return figures

@@ -101,12 +101,17 @@ def _init(checkpoint_path: str, noise_deg: float, light, color_constancy: str, c
 
 
 def _episode(job: tuple[int, float, int]) -> dict:
+    index, roll, seed = job
+    return {"index": index, **episode_end(_worker["env"], _worker["policy"], roll, seed)}
+
+
+def episode_end(env, policy, roll: float, seed: int) -> dict:
+    """One greedy episode's end (``policy.rollout``) and, on the precise task, its cell's floor
+    as the episode left it."""
     from .policy import rollout
 
-    index, roll, seed = job
-    env = _worker["env"]
-    result = {"index": index, **rollout(env, _worker["policy"], roll, seed)}
-    if env.servo is not None:          # the precise task: its cell's floor, as the episode left it
+    result = rollout(env, policy, roll, seed)
+    if env.servo is not None:
         result["floor"] = floor_of(env, roll, seed)
     return result
 
