@@ -146,3 +146,17 @@ def test_the_precise_targets_follow_the_floor_eval_reports():
     assert missed(worse) == ["position max 11.00 > 10.66 mm", "converged within 1 cm and 1 deg 85.0% < 87.4%"]
     alone = {k: v for k, v in report.items() if k != "floor"}
     assert missed(alone) == ["mean 0.60 > 0.5 deg", "p95 1.30 > 1.2 deg", "converged within 1 cm and 1 deg 90.0% < 95.0%"]
+
+
+def test_a_top_of_stripes_fixes_no_shift_along_them_and_a_textured_top_every_shift(precise):
+    """The fine phase corrects a shift only where the goal image can see one: along stripes that
+    run out of view it says nothing (the cereal box's top), a printed top fixes both directions."""
+    from services.servo.alignment import unseen_shift
+    mask = precise.mask
+    stripes = np.zeros((200, 200, 3), np.uint8)
+    stripes[:, :] = np.where((np.arange(200) // 12) % 2 == 0, 200, 40)[None, :, None]   # vertical stripes
+    direction = unseen_shift(stripes, mask)
+    assert direction is not None and abs(direction[1]) > 0.99, direction    # down the image: along them
+    turned = np.ascontiguousarray(np.transpose(stripes, (1, 0, 2)))
+    assert abs(unseen_shift(turned, mask)[0]) > 0.99
+    assert unseen_shift(precise.goal_image(30.0), mask) is None              # the milk pack's top

@@ -29,7 +29,7 @@ import math
 
 import numpy as np
 
-from services.servo.alignment import align
+from services.servo.alignment import align, unseen_shift
 from services.servo.centring import Background, object_offset, outline_centre, ray_on_plane, seen_point
 from services.task import GOAL_ELEVATION_DEG
 
@@ -63,8 +63,8 @@ class PreciseServo:
         self.fine_steps = 0
         self.aligned = False
         self._goal: tuple | None = None          # (what it was recorded under, the goal image)
-        self._hand: tuple | None = None          # (which goal image, the grasp centre's pixel in it)
-        self._cell_hand: tuple | None = None     # ... in a real cell's goal image
+        self._hand: tuple | None = None          # (which goal image, (the grasp centre's pixel in it, its unseen shift))
+        self._cell_hand: tuple | None = None     # ... in a real cell's goal image (and its unseen shift)
 
     def _background(self) -> Background:
         """The empty cell's labels, recorded once per object and view (its turntable and beyond,
@@ -90,7 +90,7 @@ class PreciseServo:
             self.background = Background.learn([env.labels(image) for image in empty_images], env.mask, env.n_colors)
         if goal_image is not None:
             self._cell_hand = None
-            self._cell_hand = self._grasp_pixel(goal_image)
+            self._cell_hand = self._goal_reading(goal_image)
 
     # -- an episode -------------------------------------------------------------------------
     def draw_placement(self, rng: np.random.Generator, given=None) -> tuple[float, float]:
@@ -183,10 +183,13 @@ class PreciseServo:
             return None
         physics = env.physics
         frame = physics.camera_frame()
-        hand = self._grasp_pixel(goal)           # where the goal image shows the grasp centre
+        hand, unseen = self._goal_reading(goal)   # where the goal image shows the grasp centre
         a = math.radians(found.rotation_deg)
-        u = found.offset_px[0] + math.cos(a) * hand[0] - math.sin(a) * hand[1]
-        v = found.offset_px[1] + math.sin(a) * hand[0] + math.cos(a) * hand[1]
+        turn = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+        u, v = np.asarray(found.offset_px) + turn @ np.asarray(hand)
+        if unseen is not None:       # along it the view says nothing of the shift: no correction
+            along = turn @ unseen
+            u, v = np.array([u, v]) - float(np.dot([u - hand[0], v - hand[1]], along)) * along
         seen = ray_on_plane(frame, u, v, self.focal_px, physics.top_z)           # ... and this view
         under = ray_on_plane(frame, hand[0], hand[1], self.focal_px, physics.top_z)
         axis = ray_on_plane(frame, 0.0, 0.0, self.focal_px, physics.top_z)
@@ -196,15 +199,18 @@ class PreciseServo:
         rotation = ((found.rotation_deg + period / 2.0) % period) - period / 2.0
         return rotation, float(np.hypot(*(seen - under)[:2]) * 1000.0), target, found.rotation_deg
 
-    def _grasp_pixel(self, goal: np.ndarray) -> tuple[float, float]:
-        """Where the goal image shows the grasp centre (px right and down of its centre): the
-        middle of the object's top there, as the centring finds it. The camera looks down the
-        gripper's axis only as well as it was mounted; at the grasp pose the axis passes through
-        the grasp centre, so this pixel is where the gripper's axis is seen, mount and all (the
-        image centre for a perfect mount)."""
+    def _goal_reading(self, goal: np.ndarray) -> tuple[tuple[float, float], np.ndarray | None]:
+        """Where the goal image shows the grasp centre (px right and down of its centre), and the
+        direction along which it fixes no shift (``alignment.unseen_shift``; None: none).
+
+        The grasp centre's pixel is the middle of the object's top there, as the centring finds
+        it. The camera looks down the gripper's axis only as well as it was mounted; at the grasp
+        pose the axis passes through the grasp centre, so this pixel is where the gripper's axis
+        is seen, mount and all (the image centre for a perfect mount)."""
         if self.env.cell is not None and self._cell_hand is not None:
             return self._cell_hand            # a real cell's goal image, read once (learn_cell)
         key = hashlib.blake2b(np.ascontiguousarray(goal).tobytes(), digest_size=8).digest()
         if self._hand is None or self._hand[0] != key:
-            self._hand = (key, outline_centre(self.env.labels(goal), self.env.mask, self.background) or (0.0, 0.0))
+            hand = outline_centre(self.env.labels(goal), self.env.mask, self.background) or (0.0, 0.0)
+            self._hand = (key, (hand, unseen_shift(goal, self.env.mask)))
         return self._hand[1]

@@ -34,6 +34,9 @@ ITERATIONS = 30         # ECC's iterations at half resolution
 EPSILON = 1e-4          # ... and the change in the correlation that ends them
 MIN_SCORE = 0.5         # a correlation below this is no alignment (another face, the object out of view)
 POLAR_ANGLES = 360      # the start turns are ranked to the whole degree
+WEAK_SHIFT = 0.05       # a goal image fixes no shift along a direction its texture's gradients
+                        # carry under this share of the other's (built-in tops: 0.28-0.99, but a
+                        # top of stripes running out of view 0.0000)
 
 
 @dataclass(frozen=True)
@@ -47,6 +50,21 @@ def grey(image: np.ndarray) -> np.ndarray:
     """The image as ECC reads it: grey, float32, smoothed ``SMOOTHING_PX``."""
     gray = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
     return cv2.GaussianBlur(gray, (0, 0), SMOOTHING_PX).astype(np.float32)
+
+
+def unseen_shift(goal: np.ndarray, mask: np.ndarray) -> np.ndarray | None:
+    """The direction (unit, goal image px: right, down) along which ``goal`` cannot fix a shift,
+    or None: where the grey image's gradients over the disk (its structure tensor) carry under
+    ``WEAK_SHIFT`` of the strongest direction's, as a top of stripes running out of view does
+    along them. ECC's shift along it is noise; the fine phase corrects only across it."""
+    g = grey(goal)
+    gx, gy = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+    inside = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    x, y = gx[inside].astype(np.float64), gy[inside].astype(np.float64)
+    values, vectors = np.linalg.eigh(np.array([[x @ x, x @ y], [x @ y, y @ y]]))
+    if values[1] <= 0 or values[0] >= WEAK_SHIFT * values[1]:
+        return None
+    return vectors[:, 0]
 
 
 def _warp(rotation_deg: float, centre: float, scale: float = 1.0) -> np.ndarray:
