@@ -45,7 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from few_trials import evaluate_policy, run_one, steps_to_targets  # noqa: E402
 
-from services.evaluation.targets import meets  # noqa: E402
+from services.evaluation.targets import meets, missed  # noqa: E402
 
 HELD_OUT = "0.5:360:1"
 
@@ -112,9 +112,14 @@ def met(run: dict) -> bool:
 def line(name: str, runs: list[dict], limit: dict) -> str:
     def figs(rows):
         return ", ".join(f"{r['mean_error_deg']:.2f}/{r['p95_error_deg']:.2f}/{r['max_error_deg']:.2f}"
+                         + (f" pos {r['p95_position_mm']:.1f}/{r['max_position_mm']:.1f} mm"
+                            f" conv {r['converged']['1deg_10mm']:.0%}" if "p95_position_mm" in r else "")
                          + ("" if r["reached_top_rate"] == 1 else f" top {r['reached_top_rate']:.0%}") for r in rows)
     check = "passes" if limit.get("check_passes") else "fails"
-    return (f"{name}: check {check}; {sum(met(r) for r in runs)}/{len(runs)} seeds meet every target; at the end "
+    misses = sorted({f"{label} {m}" for r in runs for label, rows in (("held-out", r["points"][-1]),
+                     ("0:360:1", r["train_rolls"])) for m in missed(rows)})
+    return (f"{name}: check {check}; {sum(met(r) for r in runs)}/{len(runs)} seeds meet every target"
+            f"{' (missed: ' + '; '.join(misses) + ')' if misses else ''}; at the end "
             f"held-out {figs([r['points'][-1] for r in runs])}, 0:360:1 {figs([r['train_rolls'] for r in runs])} "
             f"(mean/p95/max deg); train {statistics.median(r['wall_s'] for r in runs):.0f} s, states "
             f"{'/'.join(str(r['states']) for r in runs)}")
@@ -124,15 +129,26 @@ def table(by_object: dict, limit: dict) -> str:
     """Two tables: the runs beside the check's verdict, and the limits the check measured."""
     def worst(rows):
         return max(rows, key=lambda r: r["max_error_deg"])
+    def pose(rows):      # the precise task's: position p95 / max against the floor's, converged (1 deg, 1 cm)
+        r = max(rows, key=lambda r: r["max_position_mm"])
+        floor = r.get("floor") or {}
+        return (f" {r['p95_position_mm']:.1f} / {r['max_position_mm']:.1f}"
+                + (f" (floor {floor['p95_position_mm']:.1f} / {floor['max_position_mm']:.1f})" if floor else "")
+                + f" | {min(x['converged']['1deg_10mm'] for x in rows):.0%} |")
+    precise = all("p95_position_mm" in r["train_rolls"] for runs in by_object.values() for r in runs)
     rows = ["| object | check | seeds meeting every target | worst 0:360:1 mean / p95 / max | "
-            "worst held-out mean / p95 / max | states |", "| --- | --- | ---: | --- | --- | --- |"]
+            "worst held-out mean / p95 / max |"
+            + (" worst position p95 / max, mm | converged 1 deg, 1 cm |" if precise else "") + " states |",
+            "| --- | --- | ---: | --- | --- |" + (" --- | ---: |" if precise else "") + " --- |"]
     for name, runs in by_object.items():
         train, held = worst([r["train_rolls"] for r in runs]), worst([r["points"][-1] for r in runs])
+        both = [r["train_rolls"] for r in runs] + [r["points"][-1] for r in runs]
         rows.append(f"| {name} | {'passes' if limit[name].get('check_passes') else 'fails'} | "
                     f"{sum(met(r) for r in runs)}/{len(runs)} | "
                     f"{train['mean_error_deg']:.2f} / {train['p95_error_deg']:.2f} / {train['max_error_deg']:.2f} | "
-                    f"{held['mean_error_deg']:.2f} / {held['p95_error_deg']:.2f} / {held['max_error_deg']:.2f} | "
-                    f"{min(r['states'] for r in runs)}-{max(r['states'] for r in runs)} |")
+                    f"{held['mean_error_deg']:.2f} / {held['p95_error_deg']:.2f} / {held['max_error_deg']:.2f} |"
+                    + (pose(both) if precise else "")
+                    + f" {min(r['states'] for r in runs)}-{max(r['states'] for r in runs)} |")
     rows += ["", "| object | one colour | 5-deg turn read off | goal's two sides apart | one pose's views apart "
              "| goal seen (real camera) |", "| --- | ---: | ---: | ---: | ---: | ---: |"]
     for name in by_object:
