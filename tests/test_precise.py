@@ -160,3 +160,25 @@ def test_a_top_of_stripes_fixes_no_shift_along_them_and_a_textured_top_every_shi
     turned = np.ascontiguousarray(np.transpose(stripes, (1, 0, 2)))
     assert abs(unseen_shift(turned, mask)[0]) > 0.99
     assert unseen_shift(precise.goal_image(30.0), mask) is None              # the milk pack's top
+
+
+def test_the_first_alignment_is_not_fooled_by_a_top_that_looks_alike_half_a_turn():
+    """A narrow box's outline looks alike turned half a turn, and the photometric ranking of the
+    start turns puts that turn first for many views (the spice box, seeded joint noise): ECC from
+    there settles at a shift that is not the object's (p95 4.0 mm off the truth's, here). From the
+    best start and the best one far from it, the better correlation wins."""
+    env = AcchServoEnv(object="spice-box", task="precise")
+    rng = np.random.default_rng(0)
+    errors = []
+    for seed, (roll, x, y) in enumerate([(252.5, -21.5, 18.2), (60.5, -17.7, 31.2), (84.5, -12.8, -27.9),
+                                         (10.0, 0.0, 0.0), (140.0, 25.0, 5.0)]):
+        env.reset(seed=seed, options={"object_roll_deg": roll, "placement_offset_mm": (x, y)})
+        goal, goal_roll = env.servo.goal_image(), env.goal_rolls(roll)[0]
+        for _ in range(30):
+            env.roll_deg, env.elevation_deg = goal_roll + rng.uniform(-2, 2), 90.0
+            env.servo.aim_mm = np.array([x, y]) + rng.uniform(-4, 4, 2)
+            image = env.read_as_the_episode(env._command_and_see())
+            read = env.servo._residual(image, goal, env.object.symmetry_deg)
+            errors.append(np.inf if read is None else abs(read[1] - env.physics.grasp_offset_m() * 1000.0))
+    env.close()
+    assert np.percentile(errors, 95) < 1.5, np.round(sorted(errors)[-10:], 2)

@@ -11,7 +11,8 @@ contrast), over the camera's disk:
 * the start turns (the fine phase's first view: every 10 deg of a turn; a later one: what the
   last command left), ranked by the grey images' correlation at a quarter of the resolution, in
   polar coordinates about the centre, where every whole-degree turn is a shift (one FFT);
-* the best of them aligned at half the resolution. ECC's sub-pixel warp there is good to 0.02 deg
+* the best of them, and the best at least ``FAR_DEG`` from it (a narrow top's outline looks
+  alike half a turn away), aligned at half the resolution, the better correlation kept. ECC's sub-pixel warp there is good to 0.02 deg
   and 0.04 px of the full image (p95 over views turned 3 deg and shifted 4 px under noise and a
   contrast change), where refining it at full resolution took 4.5x the time for 0.01 deg and
   0.02 px (measured on this machine: docs/precise.md, "The last fraction of a step").
@@ -34,6 +35,8 @@ ITERATIONS = 30         # ECC's iterations at half resolution
 EPSILON = 1e-4          # ... and the change in the correlation that ends them
 MIN_SCORE = 0.5         # a correlation below this is no alignment (another face, the object out of view)
 POLAR_ANGLES = 360      # the start turns are ranked to the whole degree
+ECC_STARTS = 2          # of many start turns, ECC runs from this many of the best-ranked ...
+FAR_DEG = 45.0          # ... each this far from the others' (the half turn a narrow top aliases)
 WEAK_SHIFT = 0.05       # a goal image fixes no shift along a direction its texture's gradients
                         # carry under this share of the other's (built-in tops: 0.28-0.99, but a
                         # top of stripes running out of view 0.0000)
@@ -113,11 +116,26 @@ def align(image: np.ndarray, goal: np.ndarray, mask: np.ndarray, starts_deg=(0.0
     """The turn and shift of ``image`` against ``goal`` (both RGB uint8 of one size) over
     ``mask`` (bool), from the best of ``starts_deg``; None when they do not align. The goal is
     turned by the start first and ECC finds the rest from no turn (OpenCV's Euclidean ECC meets
-    NaN from a start near a half turn)."""
+    NaN from a start near a half turn). Of many starts, ECC runs from the best-ranked one and
+    from the best one at least ``FAR_DEG`` from it, and the better correlation wins: a top whose
+    outline looks alike turned half a turn (a narrow box's) ranks that turn first as often as
+    not, and ECC from there settles at a shift that is not the object's."""
     view, reference = grey(image), grey(goal)
+    ranked = _rank(view, reference, mask, starts_deg)
+    tries = [ranked[0]]
+    for start in ranked[1:]:
+        if len(tries) >= ECC_STARTS:
+            break
+        if all(abs(((start - t + 180.0) % 360.0) - 180.0) >= FAR_DEG for t in tries):
+            tries.append(start)
+    found = [a for a in (_align_from(view, reference, mask, start) for start in tries) if a is not None]
+    return max(found, key=lambda a: a.score) if found else None
+
+
+def _align_from(view: np.ndarray, reference: np.ndarray, mask: np.ndarray, start: float) -> Alignment | None:
+    """ECC at half resolution from the goal turned by ``start``."""
     size = view.shape[1]
     centre = (size - 1) / 2.0
-    start = _rank(view, reference, mask, starts_deg)[0]
     turned = cv2.warpAffine(reference, _warp(start, centre), (size, size), flags=cv2.INTER_LINEAR)
     half = size // 2
     half_view, half_goal = (cv2.resize(x, (half, half), interpolation=cv2.INTER_AREA) for x in (view, turned))
