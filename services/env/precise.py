@@ -186,10 +186,11 @@ class PreciseServo:
         hand, unseen = self._goal_reading(goal)   # where the goal image shows the grasp centre
         a = math.radians(found.rotation_deg)
         turn = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
-        u, v = np.asarray(found.offset_px) + turn @ np.asarray(hand)
+        grasp_px = np.asarray(found.offset_px) + turn @ np.asarray(hand)   # the goal's grasp centre, in view
         if unseen is not None:       # along it the view says nothing of the shift: no correction
             along = turn @ unseen
-            u, v = np.array([u, v]) - float(np.dot([u - hand[0], v - hand[1]], along)) * along
+            grasp_px -= np.dot(grasp_px - hand, along) * along
+        u, v = grasp_px
         seen = ray_on_plane(frame, u, v, self.focal_px, physics.top_z)           # ... and this view
         under = ray_on_plane(frame, hand[0], hand[1], self.focal_px, physics.top_z)
         axis = ray_on_plane(frame, 0.0, 0.0, self.focal_px, physics.top_z)

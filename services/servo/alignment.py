@@ -12,10 +12,11 @@ contrast), over the camera's disk:
   last command left), ranked by the grey images' correlation at a quarter of the resolution, in
   polar coordinates about the centre, where every whole-degree turn is a shift (one FFT);
 * the best of them, and the best at least ``FAR_DEG`` from it (a narrow top's outline looks
-  alike half a turn away), aligned at half the resolution, the better correlation kept. ECC's sub-pixel warp there is good to 0.02 deg
-  and 0.04 px of the full image (p95 over views turned 3 deg and shifted 4 px under noise and a
-  contrast change), where refining it at full resolution took 4.5x the time for 0.01 deg and
-  0.02 px (measured on this machine: docs/precise.md, "The last fraction of a step").
+  alike half a turn away), aligned at half the resolution, the better correlation kept. ECC's
+  sub-pixel warp there is good to 0.02 deg and 0.04 px of the full image (p95 over views turned
+  3 deg and shifted 4 px under noise and a contrast change), where refining it at full
+  resolution took 4.5x the time for 0.01 deg and 0.02 px (measured on this machine:
+  docs/precise.md, "The last fraction of a step").
 
 The warp maps the goal's pixels to this view's: ``rotation_deg`` is how far the view is turned
 against the goal (the gripper's roll beyond the goal's, positive counter-clockwise), and
@@ -29,6 +30,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+from services.task import roll_error_deg
 
 SMOOTHING_PX = 1.0      # the grey images are smoothed this much first (noise, JPEG blocks)
 ITERATIONS = 30         # ECC's iterations at half resolution
@@ -126,7 +129,7 @@ def align(image: np.ndarray, goal: np.ndarray, mask: np.ndarray, starts_deg=(0.0
     for start in ranked[1:]:
         if len(tries) >= ECC_STARTS:
             break
-        if all(abs(((start - t + 180.0) % 360.0) - 180.0) >= FAR_DEG for t in tries):
+        if all(roll_error_deg(start, t, 360.0) >= FAR_DEG for t in tries):
             tries.append(start)
     found = [a for a in (_align_from(view, reference, mask, start) for start in tries) if a is not None]
     return max(found, key=lambda a: a.score) if found else None
