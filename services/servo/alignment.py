@@ -31,8 +31,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from services.task import roll_error_deg
-
 SMOOTHING_PX = 1.0      # the grey images are smoothed this much first (noise, JPEG blocks)
 ITERATIONS = 30         # ECC's iterations at half resolution
 EPSILON = 1e-4          # ... and the change in the correlation that ends them
@@ -129,7 +127,7 @@ def align(image: np.ndarray, goal: np.ndarray, mask: np.ndarray, starts_deg=(0.0
     for start in ranked[1:]:
         if len(tries) >= ECC_STARTS:
             break
-        if all(roll_error_deg(start, t, 360.0) >= FAR_DEG for t in tries):
+        if all(abs(((start - t + 180.0) % 360.0) - 180.0) >= FAR_DEG for t in tries):
             tries.append(start)
     found = [a for a in (_align_from(view, reference, mask, start) for start in tries) if a is not None]
     return max(found, key=lambda a: a.score) if found else None
