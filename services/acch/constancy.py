@@ -114,26 +114,29 @@ ROUGH_COLOURS = 24   # about how many colours the coarse grid's quick ranking lo
 
 @numba.njit(cache=True, nogil=True, inline="always")
 def _channel_lookup(values, n_levels, gain, shift, scale, out):  # pragma: no cover - jitted
-    for k in range(n_levels):
+    for k in range(np.uint64(n_levels)):
         out[k] = (min(255, int(values[k] * gain + 0.5)) >> shift) * scale
 
 
-@numba.njit(cache=True, nogil=True)
-def _sum_error(colours, counts, n, r1, g1, b1, r2, g2, b2, two, table, bound):  # pragma: no cover - jitted
-    """The mean error of a sample through one correction's channel lookups (``r1, g1, b1``: the
-    gains'; ``r2, g2, b2``, when ``two``: the clamped surface's), or any value above ``bound``
-    once the partial mean passes it."""
+@numba.njit(cache=True, nogil=True, inline="always")
+def _sum_error(colours, counts, n, lookups, r1, g1, b1, r2, g2, b2, two, table, bound):  # pragma: no cover - jitted
+    """The mean error of a sample through one correction's channel lookups (rows ``r1, g1, b1``
+    of ``lookups``: the gains'; rows ``r2, g2, b2``, when ``two``: the clamped surface's), or
+    any value above ``bound`` once the partial mean passes it. Indexed unsigned: numba then
+    leaves out its negative-index checks, which cost as much as the rest of the loop."""
     total = 0.0
     d = max(1.0, n)
     m = colours.shape[0]
+    lr, lg, lb = lookups[np.uint64(r1)], lookups[np.uint64(g1)], lookups[np.uint64(b1)]
+    hr, hg, hb = lookups[np.uint64(r2)], lookups[np.uint64(g2)], lookups[np.uint64(b2)]
     i = 0
     while i < m:
         stop = min(m, i + CHUNK)
-        for j in range(i, stop):
-            r, g, b = colours[j, 0], colours[j, 1], colours[j, 2]
-            e = table[r1[r] + g1[g] + b1[b]]
+        for j in range(np.uint64(i), np.uint64(stop)):
+            r, g, b = np.uint64(colours[j, 0]), np.uint64(colours[j, 1]), np.uint64(colours[j, 2])
+            e = table[np.uint64(lr[r] + lg[g] + lb[b])]
             if two:
-                e = min(e, table[r2[r] + g2[g] + b2[b]])
+                e = min(e, table[np.uint64(hr[r] + hg[g] + hb[b])])
             total += counts[j] * e
         i = stop
         if total / d > bound:
@@ -162,7 +165,7 @@ def _fit_error(colours, counts, n, values, n_levels, log_r, log_b, log_s, table,
         _channel_lookup(values[0], n_levels[0], h0, shift, levels * levels, work[3])
         _channel_lookup(values[1], n_levels[1], h1, shift, levels, work[4])
         _channel_lookup(values[2], n_levels[2], h2, shift, 1, work[5])
-    return _sum_error(colours, counts, n, work[0], work[1], work[2], work[3], work[4], work[5], two, table, bound)
+    return _sum_error(colours, counts, n, work, 0, 1, 2, 3, 4, 5, two, table, bound)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -292,7 +295,12 @@ def _coarse(colours, counts, n, values, n_levels, table, bits, floor, chroma_ran
     m = 4 * side * side
     rough = np.empty(m)
     step = max(1, colours.shape[0] // ROUGH_COLOURS)
-    sub_colours, sub_counts = colours[::step], counts[::step]
+    sub_colours, sub_counts = np.ascontiguousarray(colours[::step]), np.ascontiguousarray(counts[::step])
+    rows = bank.reshape(2 * 3 * 4 * side, values.shape[1])
+
+    def row(kind, channel, li, ratio):
+        return ((kind * 3 + channel) * 4 + li) * side + ratio
+
     sub_n = max(1.0, sub_counts.sum())
     for pass_ in range(2):
         order = np.arange(m) if pass_ == 0 else np.argsort(rough, kind="mergesort")
@@ -301,12 +309,12 @@ def _coarse(colours, counts, n, values, n_levels, table, bits, floor, chroma_ran
             li, rest = o // (side * side), o % (side * side)
             i, j = rest // side, rest % side
             two = clamps[0, li, i] or low_green[li] or clamps[1, li, j]
-            r1, g1, b1 = bank[0, 0, li, i], bank[0, 1, li, 0], bank[0, 2, li, j]
-            r2, g2, b2 = bank[1, 0, li, i], bank[1, 1, li, 0], bank[1, 2, li, j]
+            r1, g1, b1 = row(0, 0, li, i), row(0, 1, li, 0), row(0, 2, li, j)
+            r2, g2, b2 = row(1, 0, li, i), row(1, 1, li, 0), row(1, 2, li, j)
             if pass_ == 0:
-                rough[o] = _sum_error(sub_colours, sub_counts, sub_n, r1, g1, b1, r2, g2, b2, two, table, np.inf)
+                rough[o] = _sum_error(sub_colours, sub_counts, sub_n, rows, r1, g1, b1, r2, g2, b2, two, table, np.inf)
                 continue
-            e = _sum_error(colours, counts, n, r1, g1, b1, r2, g2, b2, two, table, best)
+            e = _sum_error(colours, counts, n, rows, r1, g1, b1, r2, g2, b2, two, table, best)
             if e < best or (e == best and chosen >= 0 and o < chosen):
                 best, chosen = e, o
     if chosen < 0:
