@@ -63,6 +63,7 @@ import numpy as np
 
 from services.acch.constancy import DEFAULT_METHOD as DEFAULT_CONSTANCY
 from services.acch.constancy import PaletteConstancy
+from services.acch.smoothing import gaussian_blur
 from services.acch import (DEFAULT_RADIUS, acch, acch_length, coherence, cross_color_part, disk_mask,
                            distance, rotation_deg)
 
@@ -211,7 +212,7 @@ class AcchServoEnv(gym.Env):
     def _smoothed(self, rgb: np.ndarray) -> np.ndarray:
         if not self.smoothing_px:
             return rgb
-        return cv2.GaussianBlur(rgb, (0, 0), self.smoothing_px, borderType=cv2.BORDER_REFLECT)
+        return gaussian_blur(rgb, self.smoothing_px)
 
     def observe(self, rgb: np.ndarray, gains: np.ndarray | None = None) -> np.ndarray:
         """The state: ACCH of the camera's disk of view, with this env's palette and settings."""
