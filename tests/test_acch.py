@@ -255,3 +255,21 @@ def test_a_view_that_repeats_every_quarter_turn_is_read_modulo_it(angle):
     expected = (angle + 45.0) % 90.0 - 45.0
     read = rotation_deg(a, b, 8, 36, period=90.0)
     assert -45.0 < read <= 45.0 and abs(abs(read) - abs(expected)) < 1.0, read   # 36 bins: the second harmonic alone
+
+
+def test_the_goal_checks_fine_acch_counted_per_angle_bin_is_the_definitions():
+    """Many offsets (radius 12, 36 bins: 220 offsets) are counted per angle bin, a few per offset;
+    both are the plain definition's ACCH, with and without a mask, also where the bins are as
+    many as the offsets."""
+    from services.acch.histogram import _slots, half_offsets
+    rng = np.random.default_rng(5)
+    labels = np.repeat(np.repeat(rng.integers(0, 20, (6, 6)), 4, axis=0), 4, axis=1).astype(np.uint8)
+    labels[rng.random(labels.shape) < 0.1] = 19
+    mask = disk_mask(24)
+    for radius, bins in ((12.0, 36), (12.0, 220), (4.2, 10)):
+        dys, _, angle_bins = half_offsets(radius, bins)
+        slots, _ = _slots(len(dys), angle_bins, bins, 21)
+        assert (len(set(slots.tolist())) < len(dys)) == (radius == 12.0)
+        assert (slots == np.arange(len(dys))).all() == (radius == 4.2)
+        for m in (None, mask):
+            assert np.allclose(acch(labels, 20, bins, radius, m), acch_reference(labels, 20, bins, radius, m), atol=1e-7)

@@ -109,14 +109,28 @@ def _window_kernel(pad: int) -> np.ndarray:
     return np.ones((pad + 1, 2 * pad + 1), dtype=np.uint8)
 
 
+COUNTS_BYTES = 64 * 1024   # the per-offset counts up to this size, else per angle bin
+
+
+def _slots(n_offsets: int, bins: np.ndarray, n_angle_bins: int, n1: int) -> tuple[np.ndarray, tuple[int, ...]]:
+    """Where each offset's pairs are counted, and each slot's angle bin. Counts per offset while
+    they fit in ``COUNTS_BYTES`` (the state's 27 offsets: 48 KB; separate counters keep two
+    offsets from waiting on one another's increments); per angle bin when they would not (the
+    goal check's 226 offsets would need 400 KB, its 36 bins need 64 KB, which the cache holds:
+    2.5-4x faster)."""
+    if n_offsets * n1 * n1 * 4 <= COUNTS_BYTES:
+        return np.arange(n_offsets, dtype=np.int64), tuple(int(b) for b in bins)
+    return bins.astype(np.int64), tuple(range(n_angle_bins))
+
+
 @functools.lru_cache(maxsize=64)
 def _fold_table(n_colors: int, n_angle_bins: int,
-                angle_bins: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """For the flat per-offset counts: the ACCH bin of each count that touches no sentinel
+                slot_bins: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """For the flat per-slot counts: the ACCH bin of each count that touches no sentinel
     colour, and the mask selecting those counts."""
     n1 = n_colors + 1
-    table = np.full((len(angle_bins), n1 * n1), -1, dtype=np.int64)
-    for k, b in enumerate(angle_bins):
+    table = np.full((len(slot_bins), n1 * n1), -1, dtype=np.int64)
+    for k, b in enumerate(slot_bins):
         for a in range(n_colors):
             for c in range(n_colors):
                 table[k, a * n1 + c] = pair_index(a, c, n_colors) * n_angle_bins + b
@@ -126,41 +140,62 @@ def _fold_table(n_colors: int, n_angle_bins: int,
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
-def _count_offsets(padded, uniform_window, height, width, pad, dys, dxs, n1):  # pragma: no cover
-    """counts[k * n1^2 + a * n1 + b]: pixels p of label a whose neighbour p + offset_k has label b.
+def _count_offsets(padded, uniform_window, height, width, pad, dys, dxs, slots, n_slots, n1):  # pragma: no cover
+    """counts[s * n1^2 + a * n1 + b]: pairs (p, p + offset_k) over the offsets k counted in
+    slot s (``_slots``), p of label a and its neighbour of label b.
 
-    A pixel whose whole (pad+1) x (2 pad+1) window below it is one colour a adds one to
-    (a, a) for every offset at once; only the others walk their offsets. Indices are
+    A pixel whose whole (pad+1) x (2 pad+1) window below it is one colour a adds to (a, a) in
+    each slot as many as the slot has offsets; only the others walk their offsets. Indices are
     unsigned so numba emits no negative-index wraparound code in the hot loop.
     """
     n_off = dys.shape[0]
     nb = np.uintp(n1 * n1)
     row_len = padded.shape[1]
-    counts = np.zeros(n_off * n1 * n1, dtype=np.int32)
+    counts = np.zeros(n_slots * n1 * n1, dtype=np.int32)
     uniform_count = np.zeros(n1, dtype=np.int32)
     shifts = np.empty(n_off, dtype=np.uintp)
+    starts = np.empty(n_off, dtype=np.uintp)
+    per_slot = np.zeros(n_slots, dtype=np.int32)
     for k in range(n_off):
         shifts[k] = np.uintp(dys[k] * row_len + dxs[k] + pad)
+        starts[k] = np.uintp(slots[k]) * nb
+        per_slot[slots[k]] += 1
     flat = padded.ravel()
     uniform_flat = uniform_window.ravel()
     upad = np.uintp(pad)
     un1 = np.uintp(n1)
-    for y in range(height):
-        base = np.uintp(y * row_len)
-        for x in range(width):
-            p = base + np.uintp(x)
-            a = flat[p + upad]
-            if uniform_flat[p + upad]:
-                uniform_count[a] += 1
-                continue
-            row = np.uintp(a) * un1
-            q = np.uintp(0)
-            for k in range(n_off):
-                counts[q + row + np.uintp(flat[p + shifts[k]])] += 1
-                q += nb
+    per_offset = True
+    for k in range(n_off):
+        per_offset = per_offset and slots[k] == k
+    if per_offset:    # slot k is offset k: its start by a running sum (a load per pair is 15% slower)
+        for y in range(height):
+            base = np.uintp(y * row_len)
+            for x in range(width):
+                p = base + np.uintp(x)
+                a = flat[p + upad]
+                if uniform_flat[p + upad]:
+                    uniform_count[a] += 1
+                    continue
+                row = np.uintp(a) * un1
+                q = np.uintp(0)
+                for k in range(n_off):
+                    counts[q + row + np.uintp(flat[p + shifts[k]])] += 1
+                    q += nb
+    else:
+        for y in range(height):
+            base = np.uintp(y * row_len)
+            for x in range(width):
+                p = base + np.uintp(x)
+                a = flat[p + upad]
+                if uniform_flat[p + upad]:
+                    uniform_count[a] += 1
+                    continue
+                row = np.uintp(a) * un1
+                for k in range(n_off):
+                    counts[starts[k] + row + np.uintp(flat[p + shifts[k]])] += 1
     for c in range(n1 - 1):
-        for k in range(n_off):
-            counts[k * n1 * n1 + c * n1 + c] += uniform_count[c]
+        for t in range(n_slots):
+            counts[t * n1 * n1 + c * n1 + c] += uniform_count[c] * per_slot[t]
     return counts
 
 
@@ -211,8 +246,9 @@ def acch(labels: np.ndarray, n_colors: int = DEFAULT_N_COLORS,
     window = _window_kernel(pad)
     uniform_window = cv2.dilate(padded, window, anchor=(pad, 0)) == cv2.erode(
         padded, window, anchor=(pad, 0))
-    counts = _count_offsets(padded, uniform_window, height, width, pad, dys, dxs, n1)
-    table, keep = _fold_table(n_colors, n_angle_bins, tuple(int(b) for b in bins))
+    slots, slot_bins = _slots(len(dys), bins, int(n_angle_bins), n1)
+    counts = _count_offsets(padded, uniform_window, height, width, pad, dys, dxs, slots, len(slot_bins), n1)
+    table, keep = _fold_table(int(n_colors), int(n_angle_bins), slot_bins)
     hist = np.bincount(table, weights=counts[keep], minlength=acch_length(n_colors, n_angle_bins))
     total = hist.sum()
     if total > 0:
