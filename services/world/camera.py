@@ -101,7 +101,7 @@ def _vignette(height: int, width: int, strength: float) -> np.ndarray:
 
 
 _NO_ARRAY = np.zeros((1, 1), np.float32)
-_NO_THRESHOLDS = (np.zeros(1), np.zeros(1, np.int64))
+_NO_THRESHOLDS = (np.zeros(1), np.zeros(1, np.int64), np.zeros(1))
 
 
 def apply(rgb: np.ndarray, settings: CameraSettings, rng: np.random.Generator) -> np.ndarray:
@@ -144,9 +144,9 @@ def apply(rgb: np.ndarray, settings: CameraSettings, rng: np.random.Generator) -
 def _sense(src: np.ndarray, scale, vignette: np.ndarray, s: CameraSettings, seed: int) -> np.ndarray:
     gains = np.tile(np.array([s.white_balance[0], 1.0, s.white_balance[1]], np.float32), src.shape[1] // 3)
     curved = s.gamma != 1.0
-    thresholds, index = sensor.tone_thresholds(float(s.gamma)) if curved else _NO_THRESHOLDS
+    tone = sensor.tone_thresholds(float(s.gamma)) if curved else _NO_THRESHOLDS
     return sensor.sensor(src, scale, vignette, float(s.exposure), float(s.shot_noise_e), float(s.read_noise / 255.0),
-                         seed, gains, curved, thresholds, index, np.empty(src.shape, np.uint8))
+                         seed, gains, curved, tone, np.empty(src.shape, np.uint8))
 
 
 @functools.lru_cache(maxsize=64)

@@ -13,7 +13,11 @@ Two things make it cheap without changing what it delivers:
   numpy's 13.6 (float32; 3.0x, one run).
 - The tone curve is read off 255 thresholds: the 8-bit level of ``v ^ (1 / gamma)`` is the
   number of levels ``k`` with ``v >= ((k - 0.5) / 255) ^ gamma``, so no power is taken per
-  pixel. The level is the rounded one, as ``rint(255 v ^ (1 / gamma))`` gives it.
+  pixel. The level is the rounded one, as ``rint(255 v ^ (1 / gamma))`` gives it. Each of
+  4,096 equal bins of ``v`` knows how many thresholds lie at or below its start and, when it
+  holds just one more (every bin for gammas 0.7-1.4), that one: a level is then one
+  comparison, with no walk whose length a noisy image makes unpredictable (0.67 -> 0.37 ms of
+  tone curve on a 200 x 200 image; the same levels on 300,000 values at each of 44 gammas).
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ import numba
 import numpy as np
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
-_INDEX_BINS = 1024    # the tone thresholds' index: where each of 1024 equal bins of v starts
+_INDEX_BINS = 4096    # the tone thresholds' index: where each of 4096 equal bins of v starts
 
 
 def _ziggurat_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -111,16 +115,22 @@ def normals(seed: int, n: int) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _level(v, thresholds, index):  # pragma: no cover - jitted
-    """The 8-bit level of ``v`` (0..1) through the tone curve whose thresholds these are."""
-    k = index[min(int(v * _INDEX_BINS), _INDEX_BINS)]
+def _level(v, thresholds, index, single):  # pragma: no cover - jitted
+    """The 8-bit level of ``v`` (0..1) through the tone curve whose thresholds these are: the
+    thresholds at or below its bin's start, plus the bin's one threshold if ``v`` reaches it (no
+    branch to mispredict on a noisy image); a walk only in a bin holding more than one."""
+    b = min(int(v * _INDEX_BINS), _INDEX_BINS)
+    k = index[b]
+    one = single[b]
+    if one >= 0.0:
+        return k + (v >= one)
     while k < 255 and v >= thresholds[k]:
         k += 1
     return k
 
 
 @numba.njit(cache=True, nogil=True)
-def _sensor(src, scale, vignette, exposure, full_well, read_sigma, seed, gains, curved, thresholds, index,
+def _sensor(src, scale, vignette, exposure, full_well, read_sigma, seed, gains, curved, thresholds, index, single,
             kn, wn, fn, out):  # pragma: no cover - jitted
     """``src`` (h, 3w, uint8 or float32) times ``scale`` (1/255 for 8-bit) and, when it is (h, 3w),
     ``vignette``; then the exposure, clipped to 0..1; then, when ``full_well`` or
@@ -161,25 +171,31 @@ def _sensor(src, scale, vignette, exposure, full_well, read_sigma, seed, gains, 
             x[j] = min(max(x[j] * gains[j], zero), one)
         if curved:
             for j in range(n):
-                o[j] = _level(x[j], thresholds, index)
+                o[j] = _level(x[j], thresholds, index, single)
         else:
             for j in range(n):
                 o[j] = np.uint8(np.rint(x[j] * top))
     return out
 
 
-def sensor(src, scale, vignette, exposure, full_well, read_sigma, seed, gains, curved, thresholds, index, out):
-    """The compiled pass (``_sensor``) with the ziggurat's tables."""
-    return _sensor(src, scale, vignette, exposure, full_well, read_sigma, seed, gains, curved, thresholds, index,
+def sensor(src, scale, vignette, exposure, full_well, read_sigma, seed, gains, curved, tone, out):
+    """The compiled pass (``_sensor``) with the ziggurat's tables; ``tone``: ``tone_thresholds``'s."""
+    thresholds, index, single = tone
+    return _sensor(src, scale, vignette, exposure, full_well, read_sigma, seed, gains, curved, thresholds, index, single,
                    _KN, _WN, _FN, out)
 
 
 @functools.lru_cache(maxsize=64)
-def tone_thresholds(gamma: float) -> tuple[np.ndarray, np.ndarray]:
+def tone_thresholds(gamma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The tone curve ``out = in ^ (1 / gamma)`` as 255 thresholds on ``in`` (level ``k`` from
-    ``((k - 0.5) / 255) ^ gamma`` on), and for each of ``_INDEX_BINS`` + 1 bin starts the
-    number of thresholds at or below it."""
+    ``((k - 0.5) / 255) ^ gamma`` on); for each of ``_INDEX_BINS`` + 1 bin starts the number of
+    thresholds at or below it; and each bin's one threshold above its start (inf: none; -1: more
+    than one, where the curve is steep: then ``_level`` walks them)."""
     thresholds = ((np.arange(1, 256) - 0.5) / 255.0) ** float(gamma)
     starts = np.arange(_INDEX_BINS + 1) / _INDEX_BINS
     index = np.searchsorted(thresholds, starts, side="right").astype(np.int64)
-    return thresholds, index
+    inside = np.diff(index, append=index[-1])       # thresholds in (start, next start]
+    single = np.where(inside == 0, np.inf, -1.0)
+    one = inside == 1
+    single[one] = thresholds[index[one]]
+    return thresholds, index, single
