@@ -95,9 +95,17 @@ def _motion_kernel(length_px: float, angle_rad: float) -> np.ndarray:
 @functools.lru_cache(maxsize=16)
 def _vignette(height: int, width: int, strength: float) -> np.ndarray:
     """The lens fall-off ``1 - v r^2`` (r: 1 at the image's corner), float32 (h, w)."""
+    return np.ascontiguousarray(1.0 - strength * _radius2(height, width))
+
+
+@functools.lru_cache(maxsize=4)
+def _radius2(height: int, width: int) -> np.ndarray:
+    """r^2 of each pixel, 1 at the image's corner (float32 (h, w)): once per image size, each
+    random camera's strength then one multiply."""
     yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
     r2 = ((xx - (width - 1) / 2) ** 2 + (yy - (height - 1) / 2) ** 2) / (((width - 1) / 2) ** 2 + ((height - 1) / 2) ** 2)
-    return np.ascontiguousarray(1.0 - strength * r2)
+    r2.flags.writeable = False
+    return r2
 
 
 _NO_ARRAY = np.zeros((1, 1), np.float32)
