@@ -114,10 +114,10 @@ COUNTS_BYTES = 64 * 1024   # the per-offset counts up to this size, else per ang
 
 def _slots(n_offsets: int, bins: np.ndarray, n_angle_bins: int, n1: int) -> tuple[np.ndarray, tuple[int, ...]]:
     """Where each offset's pairs are counted, and each slot's angle bin. Counts per offset while
-    they fit in ``COUNTS_BYTES`` (the state's 27 offsets: 48 KB; separate counters keep two
+    they fit in ``COUNTS_BYTES`` (the state's 28 offsets: 49 KB; separate counters keep two
     offsets from waiting on one another's increments); per angle bin when they would not (the
-    goal check's 226 offsets would need 400 KB, its 36 bins need 64 KB, which the cache holds:
-    2.5-4x faster)."""
+    goal check's 220 offsets would need 388 KB, its 36 bins need 64 KB, which the cache holds:
+    2.3-4x faster)."""
     if n_offsets * n1 * n1 * 4 <= COUNTS_BYTES:
         return np.arange(n_offsets, dtype=np.int64), tuple(int(b) for b in bins)
     return bins.astype(np.int64), tuple(range(n_angle_bins))
