@@ -18,13 +18,8 @@ os.environ[PARENT_ENV] = str(os.getpid())
 
 
 def pytest_collection_modifyitems(items):
-    """The compose stack's tests after half of the other test files: by then .ci/run's build of
-    their image (started before the suite) is done, and the files still to come keep the other
-    worker busy while the stack runs (run last, the other core sat idle for most of its 100 s)."""
-    files = list(dict.fromkeys(item.path for item in items if "compose" not in item.path.parent.name))
-    after = {path: i for i, path in enumerate(files)}
-    middle = len(files) // 2 - 0.5
-    items.sort(key=lambda item: middle if "compose" in item.path.parent.name else after[item.path])
+    """The compose stack's tests last (.ci/run builds their image while the others run)."""
+    items.sort(key=lambda item: "compose" in item.path.parent.name)
 
 
 @pytest.fixture
