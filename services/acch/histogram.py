@@ -117,7 +117,9 @@ def _slots(n_offsets: int, bins: np.ndarray, n_angle_bins: int, n1: int) -> tupl
     they fit in ``COUNTS_BYTES`` (the state's 28 offsets: 49 KB; separate counters keep two
     offsets from waiting on one another's increments); per angle bin when they would not (the
     goal check's 220 offsets would need 388 KB, its 36 bins need 64 KB, which the cache holds:
-    2.3-4x faster)."""
+    a median 2.3x faster over 7 whole-process runs, 0.64-3.9x: its speed is set per process,
+    for a reason not found). The two slot layouts walk their offsets in two copies of
+    the pixel loop: one loop that branched on the layout inside cost the state's ACCH 4-11%."""
     if n_offsets * n1 * n1 * 4 <= COUNTS_BYTES:
         return np.arange(n_offsets, dtype=np.int64), tuple(int(b) for b in bins)
     return bins.astype(np.int64), tuple(range(n_angle_bins))
