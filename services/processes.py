@@ -94,12 +94,15 @@ def zenoh_client(endpoint: str, login: dict | None = None):
     ``login``: a run's user and password (``secrets.credentials``)."""
     import zenoh
 
+    from services.session import block_config
+
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
     conf.insert_json5("scouting/multicast/enabled", "false")
     if login is not None:
         conf.insert_json5("transport/auth/usrpwd", json.dumps(login))
+    block_config(conf)      # as the services: a loaded machine's slow reader is not a dead one
     return zenoh.open(conf)
 
 

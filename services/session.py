@@ -30,6 +30,7 @@ from services.secrets import VIEWER, Identity
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 DROP_WAIT_US = 100
+BLOCK_WAIT_BEFORE_CLOSE_US = 60_000_000
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/.+$")
 
 
@@ -123,7 +124,19 @@ def session_config(args: argparse.Namespace):
         conf.insert_json5("transport/link/tx/queue/congestion_control/drop",
                           json.dumps({"wait_before_drop": DROP_WAIT_US,
                                       "max_wait_before_drop_fragments": DROP_WAIT_US}))
+        # lossless messages (transitions) toward a peer that is alive but not reading: zenoh
+        # closes the link after 5 s by default, and what its queue held is lost; a learner
+        # starved that long on a loaded machine lost 1,047 of 10,001 messages so. Wait a minute
+        # (a dead peer's link still ends at once, or at its 10 s lease)
+        block_config(conf)
     return conf
+
+
+def block_config(conf) -> None:
+    """How long a blocking (lossless) message may wait for a peer that does not read before
+    zenoh closes the link to it: a minute, where zenoh's default is 5 s."""
+    conf.insert_json5("transport/link/tx/queue/congestion_control/block",
+                      json.dumps({"wait_before_close": BLOCK_WAIT_BEFORE_CLOSE_US}))
 
 
 def identity(args: argparse.Namespace, role: str, name: str | None = None) -> Identity:

@@ -225,6 +225,58 @@ def test_router_restart_reconnects_everyone(tmp_path, endpoint, observe):
     assert resumed - restarted < 15
 
 
+
+@pytest.mark.timeout(300)
+def test_a_learner_that_stops_reading_for_longer_than_zenohs_5_s_loses_nothing(tmp_path, endpoint, observe):
+    """A learner stalled (here SIGSTOP; on a loaded machine, starved) while transitions keep
+    coming: the queues toward it fill and the publisher blocks. zenoh's default closes such a
+    link after 5 s, and what its queues held is lost; the services wait a minute."""
+    run = "t-stall"
+    stream = []
+    for payload in recorded_stream(1000, seed=5):    # ~100 MB: more than loopback's buffers hold (32 MB a side here)
+        raw = decode(payload)
+        stream.append(encode(raw.model_copy(update={"run_id": run})))
+    total = sum(len(decode(p)) for p in stream)
+    flags = ["-e", endpoint, "--run-id", run]
+    with router(endpoint, tmp_path), \
+            service("learner", "--out", tmp_path / "l", *flags, log_path=tmp_path / "learner.log") as learner:
+        obs = observe(endpoint, run)
+        wait_for(lambda: obs.learner, 30, message="learner up")
+        publisher = zenoh_client(endpoint)
+        import zenoh
+        pub = publisher.declare_publisher(keys.transitions(run, "a"), congestion_control=zenoh.CongestionControl.BLOCK,
+                                          reliability=zenoh.Reliability.RELIABLE)
+        put = [0]
+
+        def send():
+            for payload in stream:
+                pub.put(payload)
+                put[0] += 1
+        learner.send_signal(signal.SIGSTOP)
+        try:
+            sender = threading.Thread(target=send, daemon=True)
+            sender.start()
+            # wait until the publisher is blocked: no put returned for a second, the stream unsent
+            last, since = -1, time.monotonic()
+            while time.monotonic() - since < 1.0:
+                if put[0] != last:
+                    last, since = put[0], time.monotonic()
+                time.sleep(0.05)
+            blocked_at = put[0]
+            assert blocked_at < len(stream), "the stream fit in the buffers: the test would prove nothing"
+            time.sleep(6.0)                          # past zenoh's default of 5 s
+        finally:
+            learner.send_signal(signal.SIGCONT)
+        sender.join(120)
+        assert not sender.is_alive(), "the publisher is still blocked a minute after the learner woke"
+        wait_for(lambda: obs.learner.transitions_applied >= total, 120,
+                 message=f"all {total} transitions applied ({obs.learner.transitions_applied})")
+        assert obs.learner.transitions_applied == total and obs.learner.gaps == 0
+        pub.undeclare()
+        publisher.close()
+    print(f"\nstalled learner: the publisher blocked after {blocked_at} of {len(stream)} batches for 7 s; "
+          f"all {total} transitions applied, 0 gaps")
+
 def _learner_once(tmp_path, endpoint, run, out, *extra):
     """Start a learner, let it broadcast, SIGTERM it: one more checkpoint in ``out``."""
     with service("learner", "--out", out, *extra, "-e", endpoint, "--run-id", run) as proc:
@@ -462,18 +514,22 @@ def test_train_heals_a_killed_learner_actor_and_router(tmp_path):
     import os
     out = tmp_path / "run"
     endpoint = f"tcp/127.0.0.1:{processes.free_port()}"
-    train = subprocess.Popen([sys.executable, "-m", "services.cli", "train", "--steps", "600", "--actors", "2",
+    train = subprocess.Popen([sys.executable, "-m", "services.cli", "train", "--steps", "1200", "--actors", "2",
                               "--no-eval", "--out", str(out), "-l", endpoint, "--run-id", "t-heal",
                               "--learner-arg=--checkpoint-every=1"], cwd=processes.ROOT,
                              stdout=open(tmp_path / "train.log", "w"), stderr=subprocess.STDOUT)
     try:
         applied = lambda: json.loads((out / "status.jsonl").read_text().splitlines()[-1])["transitions_applied"] \
             if (out / "status.jsonl").is_file() and (out / "status.jsonl").read_text().strip() else 0  # noqa: E731
+        wait_for(lambda: applied() > 80 and (out / checkpoint.CHECKPOINT_NAME).is_file(), 240,
+                 message="training under way, a checkpoint written")
+        # the three kills one after the other, each as soon as train has restarted the one
+        # before: actors do not wait for a learner, and on a fast day they finish their shares
+        # in seconds, so waiting for more progress between kills could outlast the budget
         for k, role in enumerate(("learner", "actor", "router")):
-            wait_for(lambda: applied() > 80 * (k + 1) and (out / checkpoint.CHECKPOINT_NAME).is_file(), 240,
-                     message=f"training under way before killing the {role}")
-            pid = sorted(processes.children_by_role(train.pid)[role])[0]
-            os.kill(pid, signal.SIGKILL)
+            pids = wait_for(lambda: processes.children_by_role(train.pid).get(role), 30,
+                            message=f"a {role} to kill (train: {(tmp_path / 'train.log').read_text()[-500:]})")
+            os.kill(sorted(pids)[0], signal.SIGKILL)
             wait_for(lambda: role in (tmp_path / "train.log").read_text().split("exited unexpectedly")[-2]
                      if (tmp_path / "train.log").read_text().count("exited unexpectedly") > k else False, 60,
                      message=f"train restarting the {role}")
