@@ -281,7 +281,9 @@ def main(argv: list[str] | None = None) -> int:
     agree = [name for name in by_object if bool(limit[name].get("check_passes")) == (name in all_met)]
     worst = max(max(r["train_rolls"]["max_error_deg"], r["points"][-1]["max_error_deg"])
                 for runs in by_object.values() for r in runs)
-    print(f"objects ({len(by_object)} objects x {args.seeds} seeds, {args.steps} env steps, default recipe, task "
+    counts = sorted({len(runs) for runs in by_object.values()})     # the runs held, not --seeds (--reevaluate)
+    seeds = str(counts[0]) if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"
+    print(f"objects ({len(by_object)} objects x {seeds} seeds, {args.steps} env steps, default recipe, task "
           f"{args.task}): every target on every seed for {len(all_met)}/{len(by_object)} ({', '.join(all_met) or 'none'}); "
           f"worst max {worst:.2f} deg; the check's verdict matched the runs for {len(agree)}/{len(by_object)}; "
           f"{time.time() - started:.0f} s; table {args.out / 'objects.md'}, views {args.out / 'views.png'}", flush=True)

@@ -13,6 +13,7 @@ import pytest
 import services.env  # noqa: F401  (registers the two envs)
 from conftest import ROOT
 from services.env.acch_servo import AcchServoEnv
+from services.env.precise import FINE_TRIES
 from services.evaluation.grasp import pose_figures
 
 
@@ -80,7 +81,7 @@ def test_with_joint_noise_the_fine_phase_corrects_until_the_image_says_the_pose_
     env.close()
     aligned = [r for r in rows if r["aligned"]]
     assert aligned and all(r["roll_error_deg"] < 1.0 and r["position_error_mm"] < 4.0 for r in aligned), rows
-    assert all(r["fine_steps"] <= 4 for r in rows)
+    assert all(r["fine_steps"] <= FINE_TRIES for r in rows)
 
 
 def test_the_pose_figures_of_known_final_poses():
@@ -182,3 +183,59 @@ def test_the_first_alignment_is_not_fooled_by_a_top_that_looks_alike_half_a_turn
             errors.append(np.inf if read is None else abs(read[1] - env.physics.grasp_offset_m() * 1000.0))
     env.close()
     assert np.percentile(errors, 95) < 1.5, np.round(sorted(errors)[-10:], 2)
+
+
+def test_the_middle_of_an_object_is_read_between_its_two_ends_and_not_where_the_edge_cuts_it():
+    """``middle_along``: halfway between the object's two ends along a direction, over the whole
+    image; None where the image's edge cuts it; a stray patch away from the centre is not it."""
+    from services.servo.centring import Background, middle_along
+    background = Background(np.array([True, False]))       # label 0: the empty cell, 1: the object
+    import cv2
+    labels = np.zeros((200, 200), np.uint8)
+    diagonal = ((1 / math.sqrt(2)), (1 / math.sqrt(2)))
+    box = cv2.boxPoints(((99.5 + 14.0, 99.5 + 14.0), (220.0, 60.0), 45.0)).astype(np.int32)   # 220 x 60, 20 px along off
+    cv2.fillPoly(labels, [box], 1)
+    labels = labels.astype(np.intp)
+    labels[5:15, 170:190] = 1                                # a stray patch
+    assert middle_along(labels, background, diagonal) == pytest.approx(math.hypot(14.0, 14.0), abs=1.5)
+    cut = np.zeros_like(labels)
+    cut[70:130, :] = 1                                       # a strip across the whole image
+    assert middle_along(cut, background, (1.0, 0.0)) is None
+    assert middle_along(cut, background, (0.0, 1.0)) == pytest.approx(0.0, abs=1.0)
+
+
+def test_a_top_that_runs_out_of_view_is_centred_along_it_from_the_images_diagonal():
+    """The cereal box's top of two stripes is longer than the camera's disk at the grasp pose, so
+    its view there fixes no shift along it; the fine phase turns the camera until that direction
+    lies along the image's diagonal, reads the top's two ends there, and aims at their middle.
+    Seeded joint noise, a perfect coarse approach: every episode within 8 mm and 1 deg (before:
+    up to 10.7 mm, the approach's centring left as it was along the stripes)."""
+    env = AcchServoEnv(object="cereal-box", task="precise")
+    rows = []
+    for seed, (roll, x, y) in enumerate([(4.2, 3.6, 37.3), (21.3, -21.1, 2.4), (181.6, -22.7, -13.5),
+                                         (95.0, 10.0, -30.0), (300.0, 0.0, 0.0), (140.0, 30.0, 20.0)]):
+        env.reset(seed=seed, options={"object_roll_deg": roll, "placement_offset_mm": (x, y)})
+        rows.append(rise_at(env, round(env.goal_rolls(roll)[0] / 5.0) * 5.0))
+    env.close()
+    positions = [r["position_error_mm"] for r in rows]
+    assert max(positions) < 8.0 and np.mean(positions) < 5.0, np.round(positions, 1)
+    assert all(r["roll_error_deg"] < 1.0 and 2 <= r["fine_steps"] <= FINE_TRIES + 2 for r in rows), rows
+
+
+def test_ecc_failing_from_a_start_on_a_top_of_stripes_tries_again_turned():
+    """On a top of stripes running out of view ECC's Hessian is near singular: from some start
+    turns it meets NaN (here the cereal box's first view at the top of a seeded episode, from
+    turns of 0, 0.05 and 0.5 deg). A start it fails from is tried again slightly turned."""
+    from services.servo.alignment import align
+    env = AcchServoEnv(object="cereal-box", task="precise")
+    env.reset(seed=1032, options={"object_roll_deg": 4.245849195302109})      # placed (3.6, 37.3) mm off
+    env.roll_deg = 5.0
+    for _ in range(17):
+        env.step(2)
+    seen = []
+    env.servo.fine = lambda image: seen.append(image.copy()) or image          # the view the phase starts from
+    env.step(2)
+    found = [align(seen[0], env.servo.goal_image(), env.mask, [start]) for start in (0.0, 0.05, 0.5)]
+    env.close()
+    assert all(f is not None and f.score > 0.95 for f in found), found
+    assert max(f.rotation_deg for f in found) - min(f.rotation_deg for f in found) < 0.2, found

@@ -15,8 +15,14 @@ readings (``services.servo``), run below the learned controller:
   and the grasp centre seen are the next command, until the view says the pose is within
   ``FINE_ROLL_DEG`` and ``FINE_OFFSET_MM`` of the goal, at most ``FINE_TRIES`` commands; a view that does not align (the object too far off the middle for
   the warp to find it) is centred on the object's pixels once first. Each command draws its own
-  joint noise: correcting until the image says the pose is right goes below one command's
-  noise, at the cost of the commands it takes.
+  joint noise, and the last one ends unseen: after k commands a view within ``1 + RELAX k``
+  times those bounds ends the phase, and a turn read from a view that aligns poorly (below
+  ``TRUST_SCORE``) is not made. Correcting until the image says the pose is right goes below one
+  command's noise, at the cost of the commands it takes.
+* **Along a top that runs out of view** (stripes: the goal image fixes no shift along them,
+  ``alignment.unseen_shift``), the aim keeps what the last command aimed at, and the object's
+  middle there is read once, first, with the camera turned until that direction lies along the
+  image's diagonal, where the whole image shows both ends (``_read_along``).
 
 The learned approach's reward is the paper task's (the goal check of its last view at the top),
 so the same rules learn it; the errors an episode reports are those after the fine phase.
@@ -30,13 +36,17 @@ import math
 import numpy as np
 
 from services.servo.alignment import align, unseen_shift
-from services.servo.centring import Background, object_offset, outline_centre, ray_on_plane, seen_point
+from services.servo.centring import (Background, middle_along, object_offset, outline_centre, ray_on_plane,
+                                     seen_point)
 from services.task import GOAL_ELEVATION_DEG
 
-FINE_TRIES = 4           # the most commands of the fine phase
+FINE_TRIES = 6           # the most commands of the fine phase
 FINE_ROLL_DEG = 0.5      # ... which stops once the view is turned at most this much against the goal
 FINE_OFFSET_MM = 2.5     # ... and the grasp centre this near the gripper's axis
 FINE_MAX_TURN_DEG = 30.0  # ... each command turning at most this much
+RELAX = 0.5              # after k commands, a view within (1 + RELAX k) times those bounds ends the phase
+TRUST_SCORE = 0.85       # ... and only when the view aligns at least this well (turns read below it:
+                         # p95 error 2.4 deg, 0.1-0.6 above it; 341 views of the spice box's phase)
 START_STEP_DEG = 10.0   # the phase's first view: the turns its alignment may start from, every this many deg
 EMPTY_VIEWS = [(e, r) for e in (0.0, 30.0, 60.0, 90.0) for r in (0.0, 90.0)]   # the empty cell, recorded
 _BACKGROUNDS: dict[tuple, Background] = {}
@@ -142,8 +152,10 @@ class PreciseServo:
         goal = self.goal_image()
         period = env.object.symmetry_deg
         turned = self._residual(image, goal, period)
+        if turned is not None and self._goal_reading(goal)[1] is not None:
+            image, turned = self._read_along(image, goal, period, turned)
         centred = False
-        for _ in range(FINE_TRIES):
+        for tried in range(FINE_TRIES):
             if turned is None:          # the view does not align with the goal: centre on the object once
                 if centred:
                     return image
@@ -153,22 +165,32 @@ class PreciseServo:
                 self.fine_steps += 1
                 turned = self._residual(image, goal, period)
                 continue
-            rotation, offset_mm, target, seen = turned
-            if abs(rotation) <= FINE_ROLL_DEG and offset_mm <= FINE_OFFSET_MM:
+            rotation, offset_mm, target, seen, score = turned
+            trusted = score >= TRUST_SCORE
+            if trusted and abs(rotation) <= FINE_ROLL_DEG and offset_mm <= FINE_OFFSET_MM:
                 self.aligned = True
                 return image
-            turn = float(np.clip(rotation, -FINE_MAX_TURN_DEG, FINE_MAX_TURN_DEG))
+            # each command draws its own joint noise, and the last one ends unseen: the longer the
+            # phase, the nearer a pose it keeps rather than gamble on one more
+            wider = 1.0 + RELAX * tried
+            if tried and trusted and abs(rotation) <= FINE_ROLL_DEG * wider and offset_mm <= FINE_OFFSET_MM * wider:
+                return image
+            # a turn read from a view that aligns poorly is not made: only the centring, and the
+            # next, centred view reads the turn again
+            turn = float(np.clip(rotation, -FINE_MAX_TURN_DEG, FINE_MAX_TURN_DEG)) if trusted else 0.0
             roll = env.physics.achieved_pose().gripper_roll_deg - turn
             env.roll_deg, self.aim_mm = roll % 360.0, self._aim_of(target)
             image = env.read_as_the_episode(env._command_and_see())
             self.fine_steps += 1
             turned = self._residual(image, goal, period, expected_deg=seen - turn)
-        self.aligned = bool(turned is not None and abs(turned[0]) <= FINE_ROLL_DEG and turned[1] <= FINE_OFFSET_MM)
+        self.aligned = bool(turned is not None and turned[4] >= TRUST_SCORE and abs(turned[0]) <= FINE_ROLL_DEG
+                            and turned[1] <= FINE_OFFSET_MM)
         return image
 
     def _residual(self, image: np.ndarray, goal: np.ndarray, period: float, expected_deg: float | None = None):
         """(turn against the nearest grasp, deg; the grasp centre's distance from the axis, mm;
-        the grasp centre, world; the turn against the goal image itself) as this view shows them;
+        the grasp centre, world; the turn against the goal image itself; the alignment's
+        correlation) as this view shows them;
         None when it does not align. The first view of the phase starts from every
         ``START_STEP_DEG`` of a turn (ranked photometrically: ``services.servo.alignment``); a
         later one from what the last command left (``expected_deg``: the turn read less the turn
@@ -178,12 +200,13 @@ class PreciseServo:
             starts = list(np.arange(-180.0, 180.0, START_STEP_DEG))
         else:
             starts = [expected_deg]
-        found = align(image, goal, env.mask, starts)
+        hand, unseen = self._goal_reading(goal)   # where the goal image shows the grasp centre
+        seen_middle = outline_centre(env.labels(image, env._gains), env.mask, self.background)
+        found = align(image, goal, env.mask, starts, None if seen_middle is None else (seen_middle, hand))
         if found is None:
             return None
         physics = env.physics
         frame = physics.camera_frame()
-        hand, unseen = self._goal_reading(goal)   # where the goal image shows the grasp centre
         a = math.radians(found.rotation_deg)
         turn = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
         grasp_px = np.asarray(found.offset_px) + turn @ np.asarray(hand)   # the goal's grasp centre, in view
@@ -197,8 +220,72 @@ class PreciseServo:
         if seen is None or under is None or axis is None:
             return None
         target = axis + (seen - under)          # the gripper's axis moved as the grasp centre moved in view
+        if unseen is not None:
+            target = self._aimed_along(target, frame, hand, along, under)
         rotation = ((found.rotation_deg + period / 2.0) % period) - period / 2.0
-        return rotation, float(np.hypot(*(seen - under)[:2]) * 1000.0), target, found.rotation_deg
+        return rotation, float(np.hypot(*(seen - under)[:2]) * 1000.0), target, found.rotation_deg, found.score
+
+    def _read_along(self, image: np.ndarray, goal: np.ndarray, period: float, turned: tuple):
+        """Where the object's middle lies along the direction the goal image fixes no shift (a top
+        that runs out of the camera's disk there): the camera turned so that direction lies along
+        the image's diagonal, which is 1.41x the disk's width, and the object's two ends read from
+        the whole image (``centring.middle_along``); the aim takes that, and the camera turns back.
+        Two commands; returns (the view turned back, its residual). Nothing changes when the ends
+        are not both in view there (``turned``: the first view's residual)."""
+        env, physics = self.env, self.env.physics
+        hand, unseen = self._goal_reading(goal)
+        seen_turn = turned[3]
+        angle = math.degrees(math.atan2(unseen[1], unseen[0])) + seen_turn   # that direction, in this view
+        delta = ((45.0 - angle + 45.0) % 90.0) - 45.0                       # the nearest diagonal
+        before = physics.achieved_pose().gripper_roll_deg
+        env.roll_deg = (before + delta) % 360.0
+        diagonal = env.read_as_the_episode(env._command_and_see())
+        self.fine_steps += 1
+        made = ((physics.achieved_pose().gripper_roll_deg - before + 180.0) % 360.0) - 180.0
+        a = math.radians(angle + made)
+        direction = np.array([math.cos(a), math.sin(a)])
+        middle = middle_along(env.labels(diagonal, env._gains), self.background, direction)
+        if middle is not None:
+            frame = physics.camera_frame()
+            hand_px = np.asarray(hand, np.float64)
+            on = hand_px + (middle - float(hand_px @ direction)) * direction     # the middle, in line with the axis
+            seen = ray_on_plane(frame, on[0], on[1], self.focal_px, physics.top_z)
+            under = ray_on_plane(frame, hand_px[0], hand_px[1], self.focal_px, physics.top_z)
+            axis = ray_on_plane(frame, 0.0, 0.0, self.focal_px, physics.top_z)
+            w = None if seen is None or under is None or axis is None else \
+                self._world_direction(frame, hand_px, direction, under)
+            if w is not None:       # the aim along that direction only: across it the fine phase reads
+                target = (axis + (seen - under))[:2]
+                aimed = physics.pack_centre[:2] + self.aim_mm / 1000.0
+                self.aim_mm = self._aim_of(aimed + float(np.dot(target - aimed, w)) * w)
+        env.roll_deg = (physics.achieved_pose().gripper_roll_deg - made) % 360.0
+        image = env.read_as_the_episode(env._command_and_see())
+        self.fine_steps += 1
+        return image, self._residual(image, goal, period, expected_deg=seen_turn)
+
+    def _aimed_along(self, target: np.ndarray, frame, hand, along: np.ndarray, under: np.ndarray) -> np.ndarray:
+        """``target`` with its component along the direction the goal image fixes no shift
+        (``along``, this view's px) put back where the last command aimed, not where this view's
+        axis lies: the view's axis carries that command's joint noise, which the image cannot see
+        along there, and keeping it would add the next command's noise to it."""
+        w = self._world_direction(frame, hand, along, under)
+        if w is None:
+            return target
+        aimed = self.env.physics.pack_centre[:2] + self.aim_mm / 1000.0
+        out = np.array(target, np.float64)
+        out[:2] -= float(np.dot(out[:2] - aimed, w)) * w
+        return out
+
+    def _world_direction(self, frame, hand, along: np.ndarray, under: np.ndarray) -> np.ndarray | None:
+        """The table-plane direction (unit, world) that the view's direction ``along`` (px) from
+        the axis's pixel ``hand`` shows at the object's top (``under``: where ``hand`` shows it)."""
+        ahead = ray_on_plane(frame, hand[0] + 10.0 * along[0], hand[1] + 10.0 * along[1], self.focal_px,
+                             self.env.physics.top_z)
+        if ahead is None:
+            return None
+        w = (ahead - under)[:2]
+        norm = float(np.hypot(*w))
+        return None if norm <= 0.0 else w / norm
 
     def _goal_reading(self, goal: np.ndarray) -> tuple[tuple[float, float], np.ndarray | None]:
         """Where the goal image shows the grasp centre (px right and down of its centre), and the

@@ -38,6 +38,10 @@ MIN_SCORE = 0.5         # a correlation below this is no alignment (another face
 POLAR_ANGLES = 360      # the start turns are ranked to the whole degree
 ECC_STARTS = 2          # of many start turns, ECC runs from this many of the best-ranked ...
 FAR_DEG = 45.0          # ... each this far from the others' (the half turn a narrow top aliases)
+MAX_TRIES = 4           # ... trying at most this many (a start ECC fails from gives way to the next)
+RETRY_TURNS_DEG = (1.0, -1.0, 2.0)   # ECC failing from a start tries again this much turned: on a top
+                        # of stripes running out of view its Hessian is near singular, and it met NaN
+                        # from turns of 0, 0.05 and 0.5 deg of one view and converged from 0.2, 1 and 2
 WEAK_SHIFT = 0.05       # a goal image fixes no shift along a direction its texture's gradients
                         # carry under this share of the other's (built-in tops: 0.28-0.99, but a
                         # top of stripes running out of view 0.0000)
@@ -113,35 +117,76 @@ def _ecc(view: np.ndarray, goal: np.ndarray, mask: np.ndarray, warp: np.ndarray,
         return None
 
 
-def align(image: np.ndarray, goal: np.ndarray, mask: np.ndarray, starts_deg=(0.0,)) -> Alignment | None:
+def align(image: np.ndarray, goal: np.ndarray, mask: np.ndarray, starts_deg=(0.0,),
+          middles=None) -> Alignment | None:
     """The turn and shift of ``image`` against ``goal`` (both RGB uint8 of one size) over
     ``mask`` (bool), from the best of ``starts_deg``; None when they do not align. The goal is
     turned by the start first and ECC finds the rest from no turn (OpenCV's Euclidean ECC meets
     NaN from a start near a half turn). Of many starts, ECC runs from the best-ranked one and
     from the best one at least ``FAR_DEG`` from it, and the better correlation wins: a top whose
     outline looks alike turned half a turn (a narrow box's) ranks that turn first as often as
-    not, and ECC from there settles at a shift that is not the object's."""
+    not, and ECC from there settles at a shift that is not the object's.
+
+    ``middles``: where the object's middle lies in the view and in the goal (px right and down
+    of the centre; ``centring.outline_centre``), or None. ECC then starts from the shift that
+    puts the one on the other (at each start's turn), and the turns are ranked with the view so
+    shifted: a view a third of a top's width off made ECC from no shift settle where another
+    stripe of the goal met this one (a top of two stripes, 22 mm off, correlation 0.8)."""
     view, reference = grey(image), grey(goal)
-    ranked = _rank(view, reference, mask, starts_deg)
-    tries = [ranked[0]]
-    for start in ranked[1:]:
-        if len(tries) >= ECC_STARTS:
+    seen, held = ((0.0, 0.0), (0.0, 0.0)) if middles is None else middles
+    ranked = _rank(_shifted(view, -seen[0], -seen[1]) if middles is not None else view, reference, mask, starts_deg)
+    found, from_starts, tried = [], [], 0
+    for start in ranked:
+        if len(found) >= ECC_STARTS or tried >= MAX_TRIES:
             break
-        if all(abs(((start - t + 180.0) % 360.0) - 180.0) >= FAR_DEG for t in tries):
-            tries.append(start)
-    found = [a for a in (_align_from(view, reference, mask, start) for start in tries) if a is not None]
+        if any(abs(((start - t + 180.0) % 360.0) - 180.0) < FAR_DEG for t in from_starts):
+            continue
+        tried += 1
+        alignment = _align_from(view, reference, mask, start, _start_shift(start, seen, held))
+        if alignment is not None:       # a start ECC failed from does not stand for its neighbours
+            found.append(alignment)
+            from_starts.append(start)
     return max(found, key=lambda a: a.score) if found else None
 
 
-def _align_from(view: np.ndarray, reference: np.ndarray, mask: np.ndarray, start: float) -> Alignment | None:
-    """ECC at half resolution from the goal turned by ``start``."""
+def _shifted(image: np.ndarray, du: float, dv: float) -> np.ndarray:
+    """``image`` moved ``du`` px right and ``dv`` px down (the edges repeated)."""
+    move = np.array([[1.0, 0.0, du], [0.0, 1.0, dv]], np.float32)
+    return cv2.warpAffine(image, move, (image.shape[1], image.shape[0]), flags=cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_REPLICATE)
+
+
+def _nudged(warp: np.ndarray, turn_deg: float, centre: float) -> np.ndarray:
+    """``warp`` turned a further ``turn_deg`` about the image's centre."""
+    turn = np.vstack([_warp(turn_deg, centre), [0.0, 0.0, 1.0]]).astype(np.float32)
+    return (np.vstack([warp, [0.0, 0.0, 1.0]]).astype(np.float32) @ turn)[:2]
+
+
+def _start_shift(start_deg: float, seen, held) -> tuple[float, float]:
+    """Where the goal's centre lies in the view when its object's middle (``held``) turned by
+    ``start_deg`` about the centre meets the view's (``seen``)."""
+    a = math.radians(start_deg)
+    u = held[0] * math.cos(a) - held[1] * math.sin(a)
+    v = held[0] * math.sin(a) + held[1] * math.cos(a)
+    return seen[0] - u, seen[1] - v
+
+
+def _align_from(view: np.ndarray, reference: np.ndarray, mask: np.ndarray, start: float,
+                shift_px=(0.0, 0.0)) -> Alignment | None:
+    """ECC at half resolution from the goal turned by ``start`` and moved ``shift_px``."""
     size = view.shape[1]
     centre = (size - 1) / 2.0
     turned = cv2.warpAffine(reference, _warp(start, centre), (size, size), flags=cv2.INTER_LINEAR)
     half = size // 2
     half_view, half_goal = (cv2.resize(x, (half, half), interpolation=cv2.INTER_AREA) for x in (view, turned))
     half_mask = cv2.resize(mask.astype(np.uint8), (half, half), interpolation=cv2.INTER_NEAREST).astype(bool)
-    found = _ecc(half_view, half_goal, half_mask, _warp(0.0, (half - 1) / 2.0), ITERATIONS)
+    warp = _warp(0.0, (half - 1) / 2.0)
+    warp[:, 2] += np.array(shift_px, np.float32) * (half / size)
+    found = _ecc(half_view, half_goal, half_mask, warp, ITERATIONS)
+    for nudge in RETRY_TURNS_DEG:
+        if found is not None:
+            break
+        found = _ecc(half_view, half_goal, half_mask, _nudged(warp, nudge, (half - 1) / 2.0), ITERATIONS)
     if found is None or found[0] < MIN_SCORE:
         return None
     score, warp = found[0], found[1].copy()

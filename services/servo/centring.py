@@ -15,6 +15,7 @@ import numpy as np
 
 MIN_SHARE = 0.002       # a label of the empty cell: at least this share of its views' pixels
 MIN_OBJECT_PIXELS = 60  # fewer object pixels than this: the object is not in view
+END_PX = 1.5            # an end of the object: its pixels this near its outermost along a direction
 
 
 @dataclass(frozen=True)
@@ -65,6 +66,35 @@ def outline_centre(labels: np.ndarray, mask: np.ndarray, background: Background)
     if moments["m00"] <= 0:
         return None
     return float(moments["m10"] / moments["m00"] - centre_x), float(moments["m01"] / moments["m00"] - centre_y)
+
+
+def middle_along(labels: np.ndarray, background: Background, direction, margin_px: int = 2) -> float | None:
+    """Where the object's middle lies along ``direction`` (unit, px right and down): halfway
+    between its two ends, px from the image centre, over the whole image (its corners too, past
+    the camera's disk); None when an end is not in view (the object's pixels within
+    ``margin_px`` of the image's edge there) or too few pixels are. The object is the connected
+    region of its pixels nearest the centre (a stray patch of a colour the empty cell does not
+    show is not it)."""
+    found = ~background.labels[labels]
+    n, regions, stats, _ = cv2.connectedComponentsWithStats(found.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return None
+    h, w = labels.shape
+    centre_x, centre_y = (w - 1) / 2.0, (h - 1) / 2.0
+    ys, xs = np.nonzero(regions)
+    nearest = regions[ys, xs][np.argmin((xs - centre_x) ** 2 + (ys - centre_y) ** 2)]
+    if stats[nearest, cv2.CC_STAT_AREA] < MIN_OBJECT_PIXELS:
+        return None
+    ys, xs = np.nonzero(regions == nearest)
+    along = (xs - centre_x) * float(direction[0]) + (ys - centre_y) * float(direction[1])
+    inside = (np.minimum(xs, ys) >= margin_px) & (xs <= w - 1 - margin_px) & (ys <= h - 1 - margin_px)
+    low, high = float(along.min()), float(along.max())
+    # an end is in view where some of its outermost pixels lie off the image's edge; where the
+    # edge cuts the object, all of them lie on it
+    for end in (along <= low + END_PX, along >= high - END_PX):
+        if not inside[end].any():
+            return None
+    return (low + high) / 2.0
 
 
 def seen_point(camera_frame, u: float, v: float, focal_px: float, distance_m: float) -> np.ndarray:
