@@ -239,3 +239,26 @@ def test_ecc_failing_from_a_start_on_a_top_of_stripes_tries_again_turned():
     env.close()
     assert all(f is not None and f.score > 0.95 for f in found), found
     assert max(f.rotation_deg for f in found) - min(f.rotation_deg for f in found) < 0.2, found
+
+
+def test_a_view_that_aligns_poorly_is_read_for_neither_turn_nor_shift(monkeypatch):
+    """Below ``TRUST_SCORE`` the fine phase makes no turn and aims from the object's pixels, not
+    from the warp: here every alignment's correlation is taken as poor and its shift as 10 px off
+    (a poor alignment's shift led a pose 1.3 mm off to 25 mm off, the cereal box's seed 3); the
+    pose the approach left stays within a few millimetres and its roll unturned."""
+    from dataclasses import replace
+
+    from services.env import precise as module
+    real = module.align
+
+    def poor(*args, **kwargs):
+        found = real(*args, **kwargs)
+        return None if found is None else replace(found, score=module.TRUST_SCORE - 0.1,
+                                                  offset_px=(found.offset_px[0] + 10.0, found.offset_px[1]))
+    monkeypatch.setattr(module, "align", poor)
+    env = AcchServoEnv(task="precise", joint_noise_deg=0.0)
+    env.reset(seed=3, options={"object_roll_deg": 42.0, "placement_offset_mm": (10.0, -5.0)})
+    info = rise_at(env, 40.0)
+    env.close()
+    assert info["position_error_mm"] < 3.0 and not info["aligned"], info
+    assert abs(info["roll_error_deg"] - 2.0) < 0.2, info          # the grid's roll, unturned

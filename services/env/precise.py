@@ -16,8 +16,8 @@ readings (``services.servo``), run below the learned controller:
   ``FINE_ROLL_DEG`` and ``FINE_OFFSET_MM`` of the goal, at most ``FINE_TRIES`` commands; a view that does not align (the object too far off the middle for
   the warp to find it) is centred on the object's pixels once first. Each command draws its own
   joint noise, and the last one ends unseen: after k commands a view within ``1 + RELAX k``
-  times those bounds ends the phase, and a turn read from a view that aligns poorly (below
-  ``TRUST_SCORE``) is not made. Correcting until the image says the pose is right goes below one
+  times those bounds ends the phase, and a view that aligns poorly (below ``TRUST_SCORE``) is
+  read for neither its turn nor its shift: the aim comes from the object's pixels. Correcting until the image says the pose is right goes below one
   command's noise, at the cost of the commands it takes.
 * **Along a top that runs out of view** (stripes: the goal image fixes no shift along them,
   ``alignment.unseen_shift``), the aim keeps what the last command aimed at, and the object's
@@ -175,11 +175,15 @@ class PreciseServo:
             wider = 1.0 + RELAX * tried
             if tried and trusted and abs(rotation) <= FINE_ROLL_DEG * wider and offset_mm <= FINE_OFFSET_MM * wider:
                 return image
-            # a turn read from a view that aligns poorly is not made: only the centring, and the
-            # next, centred view reads the turn again
+            # a view that aligns poorly is read for neither: no turn, and the aim from the object's
+            # pixels (the turn and the shift of a poor alignment led a pose 1.3 mm off to 25 mm off)
             turn = float(np.clip(rotation, -FINE_MAX_TURN_DEG, FINE_MAX_TURN_DEG)) if trusted else 0.0
             roll = env.physics.achieved_pose().gripper_roll_deg - turn
-            env.roll_deg, self.aim_mm = roll % 360.0, self._aim_of(target)
+            env.roll_deg = roll % 360.0
+            if trusted:
+                self.aim_mm = self._aim_of(target)
+            else:
+                self.centre(env.labels(image, env._gains))
             image = env.read_as_the_episode(env._command_and_see())
             self.fine_steps += 1
             turned = self._residual(image, goal, period, expected_deg=seen - turn)
