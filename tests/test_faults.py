@@ -225,7 +225,6 @@ def test_router_restart_reconnects_everyone(tmp_path, endpoint, observe):
     assert resumed - restarted < 15
 
 
-
 @pytest.mark.timeout(300)
 def test_a_learner_that_stops_reading_for_longer_than_zenohs_5_s_loses_nothing(tmp_path, endpoint, observe):
     """A learner stalled (here SIGSTOP; on a loaded machine, starved) while transitions keep
@@ -276,6 +275,7 @@ def test_a_learner_that_stops_reading_for_longer_than_zenohs_5_s_loses_nothing(t
         publisher.close()
     print(f"\nstalled learner: the publisher blocked after {blocked_at} of {len(stream)} batches for 7 s; "
           f"all {total} transitions applied, 0 gaps")
+
 
 def _learner_once(tmp_path, endpoint, run, out, *extra):
     """Start a learner, let it broadcast, SIGTERM it: one more checkpoint in ``out``."""

@@ -188,11 +188,12 @@ def test_the_first_alignment_is_not_fooled_by_a_top_that_looks_alike_half_a_turn
 def test_the_middle_of_an_object_is_read_between_its_two_ends_and_not_where_the_edge_cuts_it():
     """``middle_along``: halfway between the object's two ends along a direction, over the whole
     image; None where the image's edge cuts it; a stray patch away from the centre is not it."""
+    import cv2
+
     from services.servo.centring import Background, middle_along
     background = Background(np.array([True, False]))       # label 0: the empty cell, 1: the object
-    import cv2
     labels = np.zeros((200, 200), np.uint8)
-    diagonal = ((1 / math.sqrt(2)), (1 / math.sqrt(2)))
+    diagonal = (1 / math.sqrt(2), 1 / math.sqrt(2))
     box = cv2.boxPoints(((99.5 + 14.0, 99.5 + 14.0), (220.0, 60.0), 45.0)).astype(np.int32)   # 220 x 60, 20 px along off
     cv2.fillPoly(labels, [box], 1)
     labels = labels.astype(np.intp)

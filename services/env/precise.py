@@ -60,6 +60,12 @@ def empty_view_name(elevation_deg: float, roll_deg: float) -> str:
 EMPTY_VIEW_NAMES = tuple(empty_view_name(e, r) for e, r in EMPTY_VIEWS)
 
 
+def _along_from(point: np.ndarray, source: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``point`` (table plane, x, y) with its component along the unit direction ``w`` taken
+    from ``source``."""
+    return point + float(np.dot(source - point, w)) * w
+
+
 class PreciseServo:
     """The task's additions to an ``AcchServoEnv`` (see the module docstring)."""
 
@@ -260,8 +266,7 @@ class PreciseServo:
                 self._world_direction(frame, hand_px, direction, under)
             if w is not None:       # the aim along that direction only: across it the fine phase reads
                 target = (axis + (seen - under))[:2]
-                aimed = physics.pack_centre[:2] + self.aim_mm / 1000.0
-                self.aim_mm = self._aim_of(aimed + float(np.dot(target - aimed, w)) * w)
+                self.aim_mm = self._aim_of(_along_from(self._aimed(), target, w))
         env.roll_deg = (physics.achieved_pose().gripper_roll_deg - made) % 360.0
         image = env.read_as_the_episode(env._command_and_see())
         self.fine_steps += 1
@@ -275,10 +280,13 @@ class PreciseServo:
         w = self._world_direction(frame, hand, along, under)
         if w is None:
             return target
-        aimed = self.env.physics.pack_centre[:2] + self.aim_mm / 1000.0
         out = np.array(target, np.float64)
-        out[:2] -= float(np.dot(out[:2] - aimed, w)) * w
+        out[:2] = _along_from(out[:2], self._aimed(), w)
         return out
+
+    def _aimed(self) -> np.ndarray:
+        """The table point (x, y, world) the last command aimed at."""
+        return self.env.physics.pack_centre[:2] + self.aim_mm / 1000.0
 
     def _world_direction(self, frame, hand, along: np.ndarray, under: np.ndarray) -> np.ndarray | None:
         """The table-plane direction (unit, world) that the view's direction ``along`` (px) from
