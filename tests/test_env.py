@@ -256,6 +256,29 @@ def test_greedy_controller_rules():
     assert greedy_action([0.1, 0.0, 0.3, 0.2, 1.0], after(3)) == 2
     assert greedy_action([0.1, 0.0, 0.3, 0.2, 1.0], after(4)) == 4 == greedy_action([0.1, 0.0, 0.3, 0.2, 1.0], after(3, 2))
     assert greedy_action([0.9, 0.0, 0.3, 0.2, 1.0], after(3)) == 0    # turning on in place is allowed
+    # ... but the rise that ends at the top is the table's best: no rise follows it to alternate with
+    assert greedy_action([0.9, 0.0, 0.3, 0.2, 1.0], after(3), last_rise=True) == 4
+
+
+def test_the_trained_controllers_last_rise_is_its_tables_best():
+    """The tea box's held-out roll 11.5 (paper task, seed 0), as its table had it at elevation 85
+    after rising with a turn of -5: rise+5 (the goal) was refused as undoing the last rise; the
+    controller turned in place until the loop rule made it rise, and crashed 11.1 deg off."""
+    from services.evaluation.policy import GreedyPolicy
+    from services.task.actions import InPlace
+
+    class Table:           # one state, its row at elevation 85
+        def match(self, acch):
+            return 0, 0.0
+
+        def row(self, state, elevation_deg):
+            return 0
+
+    policy = GreedyPolicy.__new__(GreedyPolicy)
+    policy.codebook, policy.q = Table(), np.array([[0.92, 0.87, -1.03, 0.97, -1.03]])
+    after_a_turning_rise = InPlace(rose_turning=-1)
+    assert policy.decide(None, after_a_turning_rise, elevation_deg=85.0)["action"] == 3
+    assert policy.decide(None, after_a_turning_rise, elevation_deg=80.0)["action"] == 0   # a rise follows: as before
 
 
 def test_the_trained_controller_turns_rather_than_rise_into_an_expected_crash():

@@ -8,7 +8,8 @@ import numpy as np
 
 from services.learner import Trained, load_trained
 from services.records import sim
-from services.task.actions import InPlace, greedy_action, must_rise
+from services.task import GOAL_ELEVATION_DEG
+from services.task.actions import RISE_DEG, InPlace, greedy_action, must_rise
 
 
 class GreedyPolicy:
@@ -38,8 +39,9 @@ class GreedyPolicy:
         state = self.state(acch)
         row = self.codebook.row(state, elevation_deg)
         q = self.q[row]
+        last_rise = elevation_deg is not None and elevation_deg + RISE_DEG >= GOAL_ELEVATION_DEG
         return {"state": state, "row": row, "q_values": q,
-                "action": greedy_action(q, in_place, rise, no_rise_into_crash=True)}
+                "action": greedy_action(q, in_place, rise, no_rise_into_crash=True, last_rise=last_rise)}
 
     def q_values(self, acch: np.ndarray, elevation_deg: float | None = None) -> np.ndarray:
         return self.q[self.codebook.row(self.state(acch), elevation_deg)]

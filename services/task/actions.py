@@ -64,7 +64,7 @@ RISE_TURN_DIRECTION = {3: +1, 4: -1}   # the actions that rise and turn, and whi
 
 
 def greedy_action(q_values: np.ndarray, in_place: InPlace = InPlace(), rise: bool = False,
-                  no_rise_into_crash: bool = False) -> int:
+                  no_rise_into_crash: bool = False, last_rise: bool = False) -> int:
     """argmax Q over the actions the greedy controller allows.
 
     Three rules about turning in place (actions 0 and 1), from the arm's own commanded poses:
@@ -78,7 +78,11 @@ def greedy_action(q_values: np.ndarray, in_place: InPlace = InPlace(), rise: boo
       every episode reaches elevation 90 within the step limit.
 
     And one about rising: a rise does not turn back the way the rise just before it turned (the
-    next best action instead), so two aliased low views cannot alternate rise+5 and rise-5.
+    next best action instead), so two aliased low views cannot alternate rise+5 and rise-5; but
+    the rise that ends at the top (``last_rise``: the arm's commanded elevation one rise below it,
+    the trained controller's) is the table's best, for no rise follows it to alternate with (the
+    tea box's held-out roll 11.5 was refused rise+5 at elevation 85, the goal, turned about in
+    place until the loop rule made it rise, and crashed 11.1 deg off).
 
     ``no_rise_into_crash`` (the trained controller's, ``GreedyPolicy``; not the exploring actor's):
     a rise whose Q-value is below 0 (the table expects a crash more than a goal after it) gives
@@ -90,7 +94,7 @@ def greedy_action(q_values: np.ndarray, in_place: InPlace = InPlace(), rise: boo
     if rise or in_place.turns >= MAX_TURNS_IN_PLACE:
         q[0] = q[1] = -np.inf
     action = int(np.argmax(q))
-    if in_place.undoes_the_last_rise(action):
+    if not last_rise and in_place.undoes_the_last_rise(action):
         q[action] = -np.inf
         action = int(np.argmax(q))
     if in_place.turns_back_again(action):
