@@ -50,13 +50,13 @@ from services.evaluation.targets import meets, missed  # noqa: E402
 HELD_OUT = "0.5:360:1"
 
 
-def limits(name: str) -> dict:
-    """What limits the ACCH on an object (the module docstring): ``acch-servo check-object``'s
-    measurements (services/env/object_check.py), with its verdict."""
+def limits(name: str, task: str) -> dict:
+    """What limits ``task`` on an object (the module docstring): ``acch-servo check-object
+    --task TASK``'s measurements (services/env/object_check.py), with its verdict."""
     from services.env.object_check import findings, measure
 
-    measured = measure(name)
-    return {**measured, "check_passes": all(f.ok for f in findings(measured))}
+    measured = measure(name, task=task)
+    return {**measured, "check_passes": all(f.ok for f in findings(measured, task))}
 
 
 def views(names: list[str], path: Path) -> Path:
@@ -149,13 +149,16 @@ def table(by_object: dict, limit: dict) -> str:
                     f"{held['mean_error_deg']:.2f} / {held['p95_error_deg']:.2f} / {held['max_error_deg']:.2f} |"
                     + (pose(both) if precise else "")
                     + f" {min(r['states'] for r in runs)}-{max(r['states'] for r in runs)} |")
+    fine = all("fine_converged" in limit[name] for name in by_object)     # the precise task's check
     rows += ["", "| object | one colour | 5-deg turn read off | goal's two sides apart | one pose's views apart "
-             "| goal seen (real camera) |", "| --- | ---: | ---: | ---: | ---: | ---: |"]
+             "| goal seen (real camera) |" + (" fine phase: after approaches within, converged |" if fine else ""),
+             "| --- | ---: | ---: | ---: | ---: | ---: |" + (" ---: |" if fine else "")]
     for name in by_object:
         lim = limit[name]
         rows.append(f"| {name} | {lim['one_colour_share']:.0%} | {lim['rotation_read_error_5deg']:.2f} deg | "
                     f"{lim['goal_sides_apart']:.1f}x | {lim['top_pose_spread']:.1f}x | "
-                    f"{lim['goal_seen_real_camera']:.0%} |")
+                    f"{lim['goal_seen_real_camera']:.0%} |"
+                    + (f" {lim['fine_after_deg']:g} deg, {lim['fine_converged']:.0%} |" if fine else ""))
     return "\n".join(rows) + "\n"
 
 
@@ -263,13 +266,15 @@ def main(argv: list[str] | None = None) -> int:
         if not store.is_file():
             parser.error(f"{flag}: {store} does not exist; run without {flag} first")
         saved = json.loads(store.read_text())
-        limit = {name: limits(spec) for name, spec in names.items()}   # measured again: what the code is now
+        if saved.get("task", args.task) != args.task:
+            parser.error(f"{flag}: {store} holds runs of the {saved['task']} task; give --task {saved['task']}")
+        limit = {name: limits(spec, args.task) for name, spec in names.items()}   # measured again: the code as it is
         saved["limits"] = {**saved.get("limits", {}), **limit}
         store.write_text(json.dumps(saved, indent=1))
         results = rerun(args, parser, saved) if args.reevaluate else saved["runs"]
     else:
         kept = json.loads(store.read_text()) if args.resume and store.is_file() else {"runs": [], "limits": {}}
-        limit = {name: kept["limits"].get(name) or limits(spec) for name, spec in names.items()}
+        limit = {name: limits(spec, args.task) for name, spec in names.items()}     # seconds each: the code as it is
         results = train_all(args, limit, kept)
     by_object = {name: sorted((r for r in results if r["name"] == name), key=lambda r: r["seed"]) for name in names}
     by_object = {name: runs for name, runs in by_object.items() if runs}

@@ -283,20 +283,50 @@ def test_the_codebook_reads_rotations_from_the_harmonic_the_objects_top_carries(
 
 
 def test_check_object_says_before_training_whether_an_object_can_be_learned():
-    """``acch-servo check-object``: one sentence per finding; exit 0 for an object it passes (the
-    milk pack), 1 for one it fails, with why and what would help (a plain top over textured
-    sides: the views either side of the goal are one state)."""
+    """``acch-servo check-object``: one sentence per finding of the task; exit 0 for an object it
+    passes (the milk pack, the default's precise task), 1 for one it fails, with why and what
+    would help: for the paper's task a plain top over textured sides (the views either side of
+    the goal are one state), for the precise task a plain square box declared by half turns (its
+    fine phase finds the goal half the time: nothing tells a quarter turn apart)."""
     passed = cli("check-object", "milk-pack", timeout=300)
     assert passed.returncode == 0, passed.stderr
     lines = passed.stdout.strip().splitlines()
-    assert len(lines) == 6 and all(line.startswith("ok ") for line in lines[:5])
-    assert "milk-pack can be learned to every target" in lines[-1]
-    failed = cli("check-object", str(EXAMPLES / "blank-top"), "--json", timeout=300)
+    assert len(lines) == 4 and all(line.startswith("ok ") for line in lines[:3])
+    assert lines[0].startswith("ok   the fine phase: after approaches that end within 10 deg of the goal")
+    assert "milk-pack can be learned to every target of the precise task" in lines[-1]
+    failed = cli("check-object", str(EXAMPLES / "blank-top"), "--task", "paper", "--json", timeout=300)
     assert failed.returncode == 1, failed.stderr
     assert "MISS which way to turn" in failed.stdout and "another grasp axis" in failed.stdout
     report = json.loads(failed.stdout.strip().splitlines()[-1])
-    assert report["object"] == "blank-top" and report["limits"]["goal_sides_apart"] < 1.0
+    assert report["object"] == "blank-top" and report["task"] == "paper" and report["limits"]["goal_sides_apart"] < 1.0
     assert [f["ok"] for f in report["findings"]] == [False, True, False, True, True]   # its plain top: texture, which way
+    cube = cli("check-object", str(EXAMPLES / "plain-cube"), "--json", timeout=300)
+    assert cube.returncode == 1, cube.stderr
+    assert "MISS the fine phase: after approaches that end anywhere" in cube.stdout
+    report = json.loads(cube.stdout.strip().splitlines()[-1])
+    assert report["limits"]["fine_converged"] < 0.85 and report["findings"][0]["ok"] is False
+
+
+def test_check_objects_findings_follow_the_task():
+    """The paper's task: five findings. The precise task: the fine phase after where the learned
+    approach ends (near the goal when the texture, the turn read and the goal's two sides let the
+    ACCH guide it; anywhere when not), one pose and the goal through a real camera."""
+    from services.env.object_check import findings, guides_the_approach, verdict
+
+    textured = {"one_colour_share": 0.6, "rotation_read_error_5deg": 0.3, "goal_tolerance_deg": 2.5,
+                "goal_sides_apart": 5.0, "top_pose_spread": 0.3, "goal_seen_real_camera": 1.0,
+                "fine_after_deg": 10.0, "fine_converged": 0.96, "fine_max_roll_deg": 0.9, "fine_max_position_mm": 5.0}
+    plain = {**textured, "one_colour_share": 1.0, "goal_sides_apart": 0.5, "fine_after_deg": 90.0}
+    assert guides_the_approach(textured) and not guides_the_approach(plain)
+    assert [f.ok for f in findings(plain, "paper")] == [False, True, False, True, True]
+    precise = findings(plain, "precise")
+    assert [f.ok for f in precise] == [True, True, True]          # the fine phase finds the goal from anywhere
+    assert "after approaches that end anywhere (the ACCH cannot guide the approach near the goal: texture, " \
+           "which way to turn)" in precise[0].sentence
+    assert "precise task" in verdict(precise, "precise") and "paper's task" in verdict(findings(textured, "paper"), "paper")
+    lost = findings({**plain, "fine_converged": 0.5}, "precise")
+    assert not lost[0].ok and "the grasp's true symmetry" in lost[0].sentence
+    assert verdict(lost, "precise") == "may miss the targets: the fine phase"
 
 
 def test_check_object_on_a_folder_it_cannot_read_is_one_sentence(tmp_path):

@@ -1,10 +1,12 @@
 """Writes the example objects (run from the repository's root; the files are committed, so nobody
 needs to): ``biscuit-box/`` (a box by its size and six face images), ``flask/`` (a textured OBJ: a
 flask whose footprint is a D, one flat label side, in mm), ``tea-caddy/`` (a squat box of square
-footprint with six faces drawn: leaves, stripes, a label), and two that ``acch-servo
-check-object`` fails, each for its own reason: ``plain-box/`` (one colour all over: nothing to tell
-rolls apart) and ``blank-top/`` (textured sides under a plain top: the top view looks alike at
-every roll)."""
+footprint with six faces drawn: leaves, stripes, a label), two that ``acch-servo check-object
+--task paper`` fails, each for its own reason, and the precise task learns (its fine phase aligns
+their outlines): ``plain-box/`` (one colour all over: nothing to tell rolls apart) and
+``blank-top/`` (textured sides under a plain top: the top view looks alike at every roll), and one
+neither task can learn, ``plain-cube/`` (a square box of one colour declared with a half-turn
+grasp: nothing in its views tells a quarter turn apart)."""
 
 from __future__ import annotations
 
@@ -105,7 +107,7 @@ def tea_caddy() -> None:
 def plain_box() -> None:
     plain = np.full((64, 64, 3), (150, 170, 180), np.uint8)
     _box("plain-box", (0.10, 0.07, 0.16), {face: plain for face in ("front", "back", "left", "right", "top", "bottom")},
-         "a box of one colour all over (check-object fails it: nothing to tell rolls apart)")
+         "a box of one colour all over (check-object --task paper fails it: nothing to tell rolls apart)")
 
 
 def blank_top() -> None:
@@ -115,7 +117,14 @@ def blank_top() -> None:
         ("right", (60, 150, 90), "leaves"), ("bottom", (90, 60, 40), "stripes"))}
     sides["top"] = np.full((64, 64, 3), (200, 200, 200), np.uint8)
     _box("blank-top", (0.10, 0.07, 0.16), sides,
-         "textured sides under a plain top (check-object fails it: the top looks alike at every roll)")
+         "textured sides under a plain top (check-object --task paper fails it: the top looks alike at every roll)")
+
+
+def plain_cube() -> None:
+    plain = np.full((64, 64, 3), (60, 120, 200), np.uint8)
+    _box("plain-cube", (0.08, 0.08, 0.12), {face: plain for face in ("front", "back", "left", "right", "top", "bottom")},
+         "a square box of one colour, its grasp declared by half turns: nothing in its views tells a quarter turn "
+         "apart (check-object fails it for either task)")
 
 
 if __name__ == "__main__":
@@ -124,3 +133,4 @@ if __name__ == "__main__":
     tea_caddy()
     plain_box()
     blank_top()
+    plain_cube()

@@ -1,7 +1,7 @@
-"""``acch-servo check-object NAME|FOLDER``: before training, can this object be learned to every
-target, and if not, why and what would help.
+"""``acch-servo check-object NAME|FOLDER [--task precise|paper]``: before training, can this
+object be learned to every target of the task, and if not, why and what would help.
 
-What it measures (``measure``) is what limits the ACCH on an object, on its own rendered views
+What it measures (``measure``) is what limits the task on an object, on its own rendered views
 (``bench/objects.py`` prints the same figures beside every training run):
 
 * on its goal views (18 object rolls): the largest share of the object's top (the colours the
@@ -15,10 +15,18 @@ What it measures (``measure``) is what limits the ACCH on an object, on its own 
   noise 0.5 deg), in units of its threshold (past 1: each is a new state); the views on either
   side of the goal (gripper roll goal +- 10, 20, 30 deg, elevations 60-85; below 2 they share
   states, which cannot tell which way to turn); one gripper roll at elevations 85 and 75; and how far a
-  random real camera moves the top view's state against a 5-degree turn.
+  random real camera moves the top view's state against a 5-degree turn;
+* for the precise task, its fine phase (services/env/precise.py) after 24 approaches that end off
+  the goal, each through a random real camera with the object anywhere in its disk: within 10 deg
+  of it when the texture, the turn read and the goal's two sides let the ACCH guide the learned
+  approach there (the paper task's targets), anywhere when they do not; the share ending within
+  1 deg and 1 cm.
 
-``findings`` turns them into one sentence each, with the bounds that separate the objects that
-met every target from those that did not (docs/objects.md has the runs behind each bound).
+``findings`` turns them into one sentence each, for the task: the paper's task is limited by the
+texture, the turn read, which way to turn, one pose and the goal through a real camera; the
+precise task, which turns and centres from the goal image at the top, by the fine phase, one
+pose and the goal through a real camera (its approach's reward). The bounds separate the objects
+that met every target from those that did not (docs/objects.md has the runs behind each bound).
 """
 
 from __future__ import annotations
@@ -29,6 +37,8 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+
+FINE_EPISODES = 24     # the precise task's fine phase: episodes measured (about 0.2 s each)
 
 
 def _goal_views(env) -> dict:
@@ -168,9 +178,48 @@ def _near_the_goal(env, rng) -> dict:
             "elevations_apart": float(np.median(heights)), "elevations_one_state": float(np.mean(np.array(heights) < 1.0))}
 
 
-def measure(task_object, progress=None) -> dict:
-    """The object's limits (the module docstring) under the default recipe's view; ``progress``
-    (a callable taking a short phrase) hears each part as it starts."""
+def _approach(env, gripper_roll_deg: float) -> dict:
+    """A coarse approach to ``gripper_roll_deg``: rising all the way, turning on the way up (the
+    diagonal actions) until within half a roll step of it; the last step's info."""
+    while True:
+        d = ((gripper_roll_deg - env.roll_deg + 180.0) % 360.0) - 180.0
+        action = 3 if d > 2.5 else (4 if d < -2.5 else 2)
+        _, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            return info
+
+
+def _fine_phase(task_object, cameras, rng, within_deg: float | None) -> dict:
+    """The precise task's fine phase after ``FINE_EPISODES`` approaches, each the object at a
+    random roll and place in its disk, through a random real camera, the approach ending off the
+    goal by a turn drawn within ``within_deg`` either way (None: half the grasp's symmetry, so
+    anywhere), on the 5-deg grid; the share ending within 1 deg and 1 cm (the field's test) and
+    the worst roll and position errors."""
+    from services.env.acch_servo import AcchServoEnv
+    from services.recipes import DEFAULT_ALGO, RECIPES
+
+    env = AcchServoEnv(object=task_object, task="precise", **RECIPES[DEFAULT_ALGO].view())
+    rolls, positions = [], []
+    try:
+        spread = env.object.symmetry_deg / 2.0 if within_deg is None else within_deg
+        for k in range(FINE_EPISODES):
+            env.set_camera(cameras.sample(rng)[0])
+            roll = float(rng.uniform(0.0, 360.0))
+            env.reset(seed=k, options={"object_roll_deg": roll})
+            info = _approach(env, round((env.goal_rolls(roll)[0] + rng.uniform(-spread, spread)) / 5.0) * 5.0)
+            rolls.append(info["roll_error_deg"])
+            positions.append(info["position_error_mm"])
+    finally:
+        env.close()
+    rolls, positions = np.array(rolls), np.array(positions)
+    return {"fine_after_deg": spread, "fine_converged": float(np.mean((rolls <= 1.0) & (positions <= 10.0))),
+            "fine_max_roll_deg": float(rolls.max()), "fine_max_position_mm": float(positions.max())}
+
+
+def measure(task_object, progress=None, task: str = "precise") -> dict:
+    """The object's limits (the module docstring) under the default recipe's view, for ``task``
+    (the precise task's fine phase too); ``progress`` (a callable taking a short phrase) hears
+    each part as it starts."""
     from services.env.acch_servo import AcchServoEnv
     from services.recipes import DEFAULT_ALGO, RECIPES
     from services.world.camera import CameraRandomizer
@@ -194,6 +243,10 @@ def measure(task_object, progress=None) -> dict:
         out.update(_near_the_goal(env, rng))
     finally:
         env.close()
+    if task == "precise":
+        near = guides_the_approach(out)
+        say("the fine phase after approaches that end " + ("near the goal" if near else "anywhere"))
+        out.update(_fine_phase(task_object, cameras, rng, NEAR_DEG if near else None))
     return out
 
 
@@ -208,11 +261,45 @@ MAX_ONE_COLOUR = 0.92        # share of the object's top, in the goal view, in o
 MIN_GOAL_SIDES = 2.0         # the views either side of the goal, x threshold
 MAX_POSE_SPREAD = 1.0        # two views of one top pose, x threshold
 MIN_GOAL_SEEN = 0.75         # the right top view judged goal through a real camera
+MIN_FINE_CONVERGED = 0.85    # the precise task: the fine phase's episodes within 1 deg and 1 cm
+NEAR_DEG = 10.0              # ... after approaches within this of the goal (the paper task's max) when
+                             # the ACCH guides them, else anywhere
 
 
-def findings(limits: dict) -> list[Finding]:
-    """One sentence per limit, each saying whether it lets the object be learned to every target,
-    and if not, what would help."""
+def findings(limits: dict, task: str = "precise") -> list[Finding]:
+    """One sentence per limit of ``task``, each saying whether it lets the object be learned to
+    every target of that task, and if not, what would help. The paper's task: the texture, the
+    goal check's read of a turn, which way to turn near the goal, one pose, the goal through a real
+    camera. The precise task turns from the goal image at the top, so what limits it is the fine
+    phase after where the learned approach ends (near the goal when the first three let the ACCH
+    guide it, else anywhere), one pose and the goal through a real camera (the approach's reward)."""
+    paper = _paper_findings(limits)
+    if task == "paper":
+        return paper
+    return [_fine_finding(limits, paper[:3])] + paper[3:]
+
+
+def guides_the_approach(limits: dict) -> bool:
+    """The texture, the goal check's read of a turn and the views either side of the goal let the
+    learned approach end within a step or two of the goal (the paper's task's targets)."""
+    return all(f.ok for f in _paper_findings(limits)[:3])
+
+
+def _fine_finding(limits: dict, approach: list[Finding]) -> Finding:
+    converged, near = limits["fine_converged"], all(f.ok for f in approach)
+    where = (f"within {limits['fine_after_deg']:g} deg of the goal (the ACCH guides the approach there)" if near else
+             "anywhere (the ACCH cannot guide the approach near the goal: "
+             + ", ".join(f.sentence.split(":")[0] for f in approach if not f.ok) + ")")
+    ok = converged >= MIN_FINE_CONVERGED
+    return Finding(ok, f"the fine phase: after approaches that end {where}, {converged:.0%} of {FINE_EPISODES} "
+                   f"episodes end within 1 deg and 1 cm (worst {limits['fine_max_roll_deg']:.2f} deg, "
+                   f"{limits['fine_max_position_mm']:.1f} mm)" + (
+                       f" (at least {MIN_FINE_CONVERGED:.0%})" if ok else
+                       f", under {MIN_FINE_CONVERGED:.0%}: the top and its outline look alike at rolls the grasp "
+                       "tells apart; a texture on the top, the grasp's true symmetry, or a larger object"))
+
+
+def _paper_findings(limits: dict) -> list[Finding]:
     share, sides = limits["one_colour_share"], limits["goal_sides_apart"]
     spread, seen = limits["top_pose_spread"], limits["goal_seen_real_camera"]
     read, tolerance = limits["rotation_read_error_5deg"], limits["goal_tolerance_deg"]
@@ -244,34 +331,42 @@ def findings(limits: dict) -> list[Finding]:
     ]
 
 
-def verdict(found: list[Finding]) -> str:
+def verdict(found: list[Finding], task: str = "precise") -> str:
     if all(f.ok for f in found):
-        return "can be learned to every target (mean <= 2, p95 <= 5, max <= 10 deg)"
+        return "can be learned to every target of the " + (
+            "paper's task (mean <= 2, p95 <= 5, max <= 10 deg)" if task == "paper" else
+            "precise task (mean <= 0.5, p95 <= 1.2, max <= 2.5 deg, 95% within 1 deg and 1 cm)")
     return "may miss the targets: " + "; ".join(f.sentence.split(":")[0] for f in found if not f.ok)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from services.env.tasks import TASKS
+    from services.recipes import DEFAULT_ALGO, RECIPES
+
+    default = RECIPES[DEFAULT_ALGO].task
     parser.add_argument("object", metavar="NAME|FOLDER", help="a built-in object, or a folder with object.json "
                         "(docs/objects.md)")
+    parser.add_argument("--task", choices=TASKS, default=default,
+                        help=f"the task whose targets the object is checked against (default {default}, the default's)")
     parser.add_argument("--json", action="store_true", help="print the limits and findings as one JSON line too")
 
 
 def run(args: argparse.Namespace) -> int:
-    """Exit 0 when the object can be learned to every target, 1 when a finding says it may not,
-    2 when it cannot be read."""
+    """Exit 0 when the object can be learned to every target of the task, 1 when a finding says
+    it may not, 2 when it cannot be read."""
     import json
 
     from services.world.catalog import resolve
 
     task_object = resolve(args.object)          # UsageError (one sentence, exit 2) when unreadable
     t0 = time.perf_counter()
-    print(f"check-object {task_object.name}: measuring its views...", file=sys.stderr, flush=True)
-    limits = measure(task_object, lambda phrase: print(f"  {phrase}", file=sys.stderr, flush=True))
-    found = findings(limits)
+    print(f"check-object {task_object.name} ({args.task} task): measuring its views...", file=sys.stderr, flush=True)
+    limits = measure(task_object, lambda phrase: print(f"  {phrase}", file=sys.stderr, flush=True), args.task)
+    found = findings(limits, args.task)
     for finding in found:
         print(f"{'ok  ' if finding.ok else 'MISS'} {finding.sentence}")
-    print(f"{task_object.name} {verdict(found)} ({time.perf_counter() - t0:.0f} s)")
+    print(f"{task_object.name} {verdict(found, args.task)} ({time.perf_counter() - t0:.0f} s)")
     if args.json:
-        print(json.dumps({"object": task_object.name, "limits": limits,
+        print(json.dumps({"object": task_object.name, "task": args.task, "limits": limits,
                           "findings": [{"ok": f.ok, "sentence": f.sentence} for f in found]}))
     return 0 if all(f.ok for f in found) else 1

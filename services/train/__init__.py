@@ -57,11 +57,11 @@ def check_object(run_plan: TrainPlan, args) -> None:
         return
     name = run_plan.task_object.name
     print(f"train: checking {name} first (acch-servo check-object; --no-check-object skips it)", flush=True)
-    found = findings(measure(run_plan.task_object))
+    found = findings(measure(run_plan.task_object, task=run_plan.task), run_plan.task)
     for finding in found:
         if not finding.ok:
             print(f"train: {name}: {finding.sentence}", flush=True)
-    print(f"train: {name} {verdict(found)}", flush=True)
+    print(f"train: {name} {verdict(found, run_plan.task)}", flush=True)
 
 
 def train(run_plan: TrainPlan, args) -> tuple:
