@@ -37,8 +37,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-IDEAL_TARGETS = {"mean_error_deg": 0.5, "p95_error_deg": 1.2, "max_error_deg": 2.5, "position": 1.3}
-CONDITION_TARGETS = {"mean_error_deg": 0.8, "p95_error_deg": 1.5, "position": 1.5}
+from services.evaluation import targets  # noqa: E402
+
+IDEAL_TARGETS = {**targets.PRECISE, "position": targets.FLOOR_POSITION}
+CONDITION_TARGETS = {**targets.PRECISE_UNDER_CONDITION, "position": targets.CONDITION_POSITION}
 FIGURES = ("mean_error_deg", "p95_error_deg", "max_error_deg", "p95_position_mm", "max_position_mm", "mean_steps")
 _worker: dict = {}
 

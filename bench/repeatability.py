@@ -1,18 +1,23 @@
 """Every time: the README's first command N times, each run held to every target.
 
     python bench/repeatability.py [--runs 5] [--first-seed 0] [--out runs/repeatability]
-                                  [--workers 2] [--train-arg=--steps=5000 ...] [--reevaluate]
+                                  [--workers 2] [--train-arg=--steps=5000 ...] [--reevaluate | --rejudge]
 
 Each run is ``acch-servo train --seed K`` exactly as a user types it (the default recipe,
 through the services: router, learner, two actors, monitor, on their own loopback port), which
 ends with its evaluation over the 360 rolls; then the same checkpoint on the held-out rolls
 (``--rolls 0.5:360:1 --seed 1``) and under three lights (a warm cast, a cool cast, 0.35x; the
-360 rolls). Targets (services/evaluation/targets.py): mean <= 2 deg, p95 <= 5, max <= 10, every
-episode at the top; under the lights the mean may be 2.5. Prints one line per run and one
+360 rolls). Targets: the task's (services/evaluation/targets.py). The precise task (the
+default's) on the two roll sets: roll mean <= 0.5 deg, p95 <= 1.2, max <= 2.5, the position's
+p95 and max within 1.3x the floor's, 95% within 1 deg and 1 cm; under the lights roll mean <=
+0.8 and p95 <= 1.5, the position's p95 within 1.5x the floor's (bench/precision.py's
+conditions). The paper's task (``--train-arg=--task=paper``): mean <= 2 deg, p95 <= 5, max <=
+10, under the lights a mean of 2.5. Every episode at the top. Prints one line per run and one
 summary line (how many runs met every target); writes OUT/repeatability.json and the docs'
 table, OUT/repeatability.md. A run that fails is reported with why, and the others go on.
 ``--reevaluate`` evaluates OUT's checkpoints again with the controller as the code has it now
-(every condition; the training and its time as OUT/repeatability.json recorded them).
+(every condition; the training and its time as OUT/repeatability.json recorded them);
+``--rejudge`` holds OUT's stored evaluations to the targets as the code has them now.
 """
 
 from __future__ import annotations
@@ -32,7 +37,8 @@ sys.path.insert(0, str(ROOT))
 from services.evaluation import targets  # noqa: E402
 
 LIGHTS = {"warm": "1.1,0.85,0.6", "cool": "0.7,0.9,1.26", "0.35x": "0.35,0.35,0.35"}
-FIGURES = ("mean_error_deg", "p95_error_deg", "max_error_deg", "reached_top_rate", "success_rate")
+FIGURES = ("mean_error_deg", "p95_error_deg", "max_error_deg", "reached_top_rate", "success_rate", "task",
+           "p95_position_mm", "max_position_mm", "converged", "floor")     # the last four: the precise task's
 
 
 def machine() -> str:
@@ -60,35 +66,41 @@ def train(seed: int, out: Path, extra: list[str]) -> dict:
             "evaluated": eval_started is not None}
 
 
-def evaluate(checkpoint: Path, out: Path, workers: int, again: bool = False) -> dict:
-    """Every condition's figures; ``again``: none taken from the train's own evaluation."""
+def evaluate(checkpoint: Path, out: Path, workers: int, again: bool = False, stored: bool = False) -> dict:
+    """Every condition's figures; ``again``: none taken from the train's own evaluation;
+    ``stored``: each taken from the evaluation OUT holds (none made)."""
     from services.evaluation.run_eval import evaluate_checkpoint
     conditions = {"360 rolls": (None if again else out / "eval" / "eval.json", None),
                   "held-out": (None, dict(rolls_spec="0.5:360:1", seed=1))}
     conditions.update({f"light {name}": (None, dict(light=rgb)) for name, rgb in LIGHTS.items()})
     figures = {}
     for name, (done, kwargs) in conditions.items():
+        if stored:
+            done = out / "eval" / "eval.json" if done is not None else out / "evals" / name.replace(" ", "-") / "eval.json"
+            if not done.is_file():
+                raise RuntimeError(f"{done} does not exist; run --reevaluate to evaluate again")
         if done is not None and done.is_file():
             report = json.loads(done.read_text())
         else:
             report = evaluate_checkpoint(checkpoint, out / "evals" / name.replace(" ", "-"), workers=workers,
                                          figures=False, **(kwargs or {}))
-        figures[name] = {k: report[k] for k in FIGURES}
+        figures[name] = {k: report[k] for k in FIGURES if k in report}
         figures[name]["worst_rolls"] = sorted(report["per_roll"], key=lambda r: -r["error_deg"])[:3]
     return figures
 
 
 def states(checkpoint: Path) -> int:
     from services.learner import load_trained
-    return int(len(load_trained(checkpoint).q))
+    return int(len(load_trained(checkpoint).codebook))     # the views stored (a state's rows: its elevation bands)
 
 
 def verdicts(figures: dict) -> list[str]:
-    """What a run missed: every target on the two roll sets, the lights' own."""
+    """What a run missed: its task's targets on the two roll sets, under the lights their own
+    (services/evaluation/targets.py)."""
     missed = []
     for name, report in figures.items():
-        wanted = targets.UNDER_LIGHT if name.startswith("light") else targets.QUALITY
-        missed += [f"{name} {m}" for m in targets.missed(report, wanted)]
+        misses = targets.missed_under_condition(report) if name.startswith("light") else targets.missed(report)
+        missed += [f"{name} {m}" for m in misses]
     return missed
 
 
@@ -96,7 +108,9 @@ def run_line(seed: int, row: dict) -> str:
     if "error" in row:
         return f"seed {seed}: FAILED: {row['error']}"
     parts = [f"{name} {f['mean_error_deg']:.2f}/{f['p95_error_deg']:.2f}/{f['max_error_deg']:.2f}"
-             f"{'' if f['reached_top_rate'] == 1 else ' top ' + format(f['reached_top_rate'], '.0%')}"
+             + (f" pos {f['p95_position_mm']:.1f}/{f['max_position_mm']:.1f} mm conv {f['converged']['1deg_10mm']:.0%}"
+                if "converged" in f else "")
+             + f"{'' if f['reached_top_rate'] == 1 else ' top ' + format(f['reached_top_rate'], '.0%')}"
              for name, f in row["figures"].items()]
     return (f"seed {seed}: train {row['train_s']:.0f} s, {row['states']} states; " + "; ".join(parts) + " (mean/p95/max deg); "
             + ("every target met" if not row["missed"] else "missed: " + ", ".join(row["missed"])))
@@ -110,8 +124,9 @@ def table(rows: dict) -> str:
         if "error" in row:
             lines.append(f"| {seed} | failed: {row['error']} |" + " |" * (len(names) + 1))
             continue
-        cells = [f"{row['figures'][n]['mean_error_deg']:.2f} / {row['figures'][n]['p95_error_deg']:.2f} / "
-                 f"{row['figures'][n]['max_error_deg']:.2f}" for n in names]
+        cells = [f"{f['mean_error_deg']:.2f} / {f['p95_error_deg']:.2f} / {f['max_error_deg']:.2f}"
+                 + (f", position p95 {f['p95_position_mm']:.1f} mm" if "p95_position_mm" in f else "")
+                 for f in (row["figures"][n] for n in names)]
         lines.append(f"| {seed} | {row['train_s']:.0f} | " + " | ".join(cells) + " | "
                      + ("yes" if not row["missed"] else "no: " + ", ".join(row["missed"])) + " |")
     return "\n".join(lines) + "\n"
@@ -128,6 +143,8 @@ def main(argv: list[str] | None = None) -> int:
                              "none: the README's first command")
     parser.add_argument("--reevaluate", action="store_true", help="evaluate OUT's checkpoints again with the "
                         "controller as it is now (no training)")
+    parser.add_argument("--rejudge", action="store_true", help="hold OUT's stored evaluations to the targets as "
+                        "they are now (no training, no evaluation)")
     args = parser.parse_args(argv)
     if not 1 <= args.runs <= 100:
         parser.error(f"--runs must lie in 1..100, got {args.runs}")
@@ -141,13 +158,15 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--out {args.out} cannot be created: {exc.strerror}")
     seeds = range(args.first_seed, args.first_seed + args.runs)
     kept = {}
-    if args.reevaluate:
+    if args.reevaluate and args.rejudge:
+        parser.error("give --reevaluate (evaluate again) or --rejudge (judge the stored evaluations), not both")
+    if args.reevaluate or args.rejudge:
         store = args.out / "repeatability.json"
         kept = json.loads(store.read_text())["runs"] if store.is_file() else {}
         missing = [s for s in seeds if str(s) not in kept or "error" in kept[str(s)]
                    or not (args.out / f"seed-{s}" / "checkpoint.msgpack").is_file()]
         if missing:
-            parser.error(f"--reevaluate: {args.out} holds no finished run of seed {', '.join(map(str, missing))} "
+            parser.error(f"--{'reevaluate' if args.reevaluate else 'rejudge'}: {args.out} holds no finished run of seed {', '.join(map(str, missing))} "
                          f"(repeatability.json and seed-K/checkpoint.msgpack); run those without --reevaluate")
     else:
         for seed in seeds:
@@ -160,8 +179,9 @@ def main(argv: list[str] | None = None) -> int:
         for seed in seeds:
             out = args.out / f"seed-{seed}"
             try:
-                row = kept[str(seed)] if args.reevaluate else train(seed, out, args.train_arg)
-                row["figures"] = evaluate(out / "checkpoint.msgpack", out, args.workers, again=args.reevaluate)
+                row = kept[str(seed)] if args.reevaluate or args.rejudge else train(seed, out, args.train_arg)
+                row["figures"] = evaluate(out / "checkpoint.msgpack", out, args.workers, again=args.reevaluate,
+                                          stored=args.rejudge)
                 row["states"] = states(out / "checkpoint.msgpack")
                 row["missed"] = verdicts(row["figures"])
             except Exception as exc:  # noqa: BLE001 - a failed run is reported, the others go on

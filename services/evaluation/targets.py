@@ -62,6 +62,26 @@ def meets(report: dict, targets: dict | None = None) -> bool:
     return not missed(report, targets)
 
 
+# the precise task under a changed light or camera (bench/precision.py's conditions, bench/repeatability.py's
+# lights): roll mean and p95, the position's p95 within 1.5x the floor's, every episode at the top
+PRECISE_UNDER_CONDITION = {"mean_error_deg": 0.8, "p95_error_deg": 1.5}
+CONDITION_POSITION = 1.5
+
+
+def missed_under_condition(report: dict) -> list[str]:
+    """What ``report`` misses of its task's targets under a changed light or camera: the paper
+    task's ``UNDER_LIGHT``; the precise task's ``PRECISE_UNDER_CONDITION`` and position."""
+    if report.get("task") != "precise":
+        return missed(report, UNDER_LIGHT)
+    out = [f"{_SHORT[k]} {report[k]:.2f} > {v:.3g} deg" for k, v in PRECISE_UNDER_CONDITION.items() if report[k] > v]
+    floor = report.get("floor")
+    if floor and report["p95_position_mm"] > CONDITION_POSITION * floor["p95_position_mm"]:
+        out.append(f"position p95 {report['p95_position_mm']:.2f} > {CONDITION_POSITION * floor['p95_position_mm']:.2f} mm")
+    if report["reached_top_rate"] < 1.0:
+        out.append(f"{report['reached_top_rate']:.1%} at the top < 100%")
+    return out
+
+
 def verdict(report: dict, targets: dict | None = None) -> str:
     """One phrase: every target met, or which were missed."""
     bound = bounds(report, targets)
