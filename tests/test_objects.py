@@ -335,3 +335,20 @@ def test_check_object_on_a_folder_it_cannot_read_is_one_sentence(tmp_path):
         proc = cli("check-object", spec)
         assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
         assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+def test_train_checks_the_object_for_the_task_it_trains(tmp_path, capsys):
+    """``train --object``: check-object's findings for the task it trains, before it trains; the
+    plain cube, on the default's precise task, misses the fine phase (nothing tells a quarter
+    turn apart), and the run goes on."""
+    import argparse
+
+    from services.train import add_arguments, check_object, plan
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--object", str(EXAMPLES / "plain-cube"), "--out", str(tmp_path)])
+    check_object(plan(args), args)
+    said = capsys.readouterr().out
+    assert "train: plain-cube: the fine phase: after approaches that end anywhere" in said
+    assert "train: plain-cube may miss the targets: the fine phase" in said
