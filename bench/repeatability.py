@@ -70,20 +70,20 @@ def evaluate(checkpoint: Path, out: Path, workers: int, again: bool = False, sto
     """Every condition's figures; ``again``: none taken from the train's own evaluation;
     ``stored``: each taken from the evaluation OUT holds (none made)."""
     from services.evaluation.run_eval import evaluate_checkpoint
-    conditions = {"360 rolls": (None if again else out / "eval" / "eval.json", None),
-                  "held-out": (None, dict(rolls_spec="0.5:360:1", seed=1))}
-    conditions.update({f"light {name}": (None, dict(light=rgb)) for name, rgb in LIGHTS.items()})
+    conditions = {"360 rolls": {}, "held-out": dict(rolls_spec="0.5:360:1", seed=1)}
+    conditions.update({f"light {name}": dict(light=rgb) for name, rgb in LIGHTS.items()})
     figures = {}
-    for name, (done, kwargs) in conditions.items():
-        if stored:
-            done = out / "eval" / "eval.json" if done is not None else out / "evals" / name.replace(" ", "-") / "eval.json"
-            if not done.is_file():
-                raise RuntimeError(f"{done} does not exist; run --reevaluate to evaluate again")
-        if done is not None and done.is_file():
+    for name, kwargs in conditions.items():
+        # where each condition's evaluation is kept: the train's own for the 360 rolls, else evals/NAME
+        kept = out / "eval" if name == "360 rolls" else out / "evals" / name.replace(" ", "-")
+        done = kept / "eval.json"
+        if stored and not done.is_file():
+            raise RuntimeError(f"{done} does not exist; run --reevaluate to evaluate again")
+        if stored or (name == "360 rolls" and not again and done.is_file()):
             report = json.loads(done.read_text())
         else:
             report = evaluate_checkpoint(checkpoint, out / "evals" / name.replace(" ", "-"), workers=workers,
-                                         figures=False, **(kwargs or {}))
+                                         figures=False, **kwargs)
         figures[name] = {k: report[k] for k in FIGURES if k in report}
         figures[name]["worst_rolls"] = sorted(report["per_roll"], key=lambda r: -r["error_deg"])[:3]
     return figures
