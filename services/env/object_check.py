@@ -332,18 +332,10 @@ def _paper_findings(limits: dict) -> list[Finding]:
 
 
 def verdict(found: list[Finding], task: str = "precise") -> str:
-    """One phrase: the task's targets (services/evaluation/targets.py) reachable, or the findings
-    that say they may not be."""
-    from services.evaluation import targets
-
     if all(f.ok for f in found):
-        roll = targets.QUALITY if task == "paper" else targets.PRECISE
-        wanted = (f"mean <= {roll['mean_error_deg']:g}, p95 <= {roll['p95_error_deg']:g}, "
-                  f"max <= {roll['max_error_deg']:g} deg")
-        if task == "paper":
-            return f"can be learned to every target of the paper's task ({wanted})"
-        return (f"can be learned to every target of the precise task ({wanted}, "
-                f"{targets.MIN_CONVERGED[1]:.0%} within 1 deg and 1 cm)")
+        return "can be learned to every target of the " + (
+            "paper's task (mean <= 2, p95 <= 5, max <= 10 deg)" if task == "paper" else
+            "precise task (mean <= 0.5, p95 <= 1.2, max <= 2.5 deg, 95% within 1 deg and 1 cm)")
     return "may miss the targets: " + "; ".join(f.sentence.split(":")[0] for f in found if not f.ok)
 
 
