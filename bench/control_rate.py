@@ -142,9 +142,9 @@ def main() -> int:
         for step, (image, elevation) in enumerate(frames):
             t0 = time.perf_counter()
             obs = env.perceive(image)
-            action = policy.action(obs, in_place, elevation_deg=elevation)
+            decided = policy.decide(obs, in_place, elevation_deg=elevation)
             t1 = time.perf_counter()
-            in_place = in_place.after(action)
+            in_place = policy.next_in_place(in_place, decided, elevation)
             (first if step == 0 else later).append((t1 - t0) * 1e3)
         env.new_view()
         for step, (image, elevation) in enumerate(frames):       # the stages of the same frames

@@ -245,7 +245,7 @@ def test_greedy_controller_rules():
     assert greedy_action(q, after(*[0] * MAX_TURNS_IN_PLACE)) == 4   # enough turning in place: rise
     assert greedy_action(q, rise=True) == 4              # the steps left are needed for rising
     assert must_rise(82, 100, 0.0) and not must_rise(81, 100, 0.0) and must_rise(99, 100, 85.0)
-    assert after(0, 0, 3, 1) == InPlace(1, -1, False)    # a rise starts a new count
+    assert after(0, 0, 3, 1) == InPlace(1, -1, False, offset=-1)    # a rise starts a new count
     # turning back once is allowed (an overshoot's correction), a second time is not
     assert greedy_action(q, after(0, 0)) == 0 and greedy_action([0.9, 1.0, 0, 0, 0], after(0, 0)) == 1
     assert after(0, 1).turned_back and greedy_action(q, after(0, 1)) == 4   # not back to +5 again: rise
@@ -279,6 +279,60 @@ def test_the_trained_controllers_last_rise_is_its_tables_best():
     after_a_turning_rise = InPlace(rose_turning=-1)
     assert policy.decide(None, after_a_turning_rise, elevation_deg=85.0)["action"] == 3
     assert policy.decide(None, after_a_turning_rise, elevation_deg=80.0)["action"] == 0   # a rise follows: as before
+
+
+def test_the_trained_controller_goes_back_to_the_best_rise_rather_than_rise_where_it_stands():
+    """The tea box's held-out roll 169.5 (paper task, seed 4) at elevation 85, as its table had
+    each pose: rise+5 valued 0.57 at the first; the views after it valued rising less; wanting to
+    turn back a second time, the loop rule rose from the last pose (10.3 deg off). The trained
+    controller goes back to the first pose and takes its rise+5 (the goal, 0.65 deg)."""
+    from services.task.actions import InPlace, greedy_action
+
+    rows = {0: [0.9202, 0.8783, -0.63, 0.57, -1.03], 1: [0.908, 0.9191, 0.5489, -1.03, -0.6089],
+            -1: [0.9102, 0.8108, -1.03, -1.03, -1.03]}
+    second_view_of_0 = [0.9078, 0.9158, 0.4048, -0.8996, -0.5952]
+
+    def run(remember: bool):
+        in_place, offset, seen, taken = InPlace(), 0, set(), []
+        for _ in range(12):
+            q = rows[offset] if offset not in seen or offset != 0 else (rows[0] if taken[-1:] == [0] else second_view_of_0)
+            seen.add(offset)
+            action = greedy_action(q, in_place, no_rise_into_crash=True, last_rise=True)
+            taken.append(action)
+            in_place = in_place.after(action, q, last_rise=True) if remember else in_place.after(action)
+            if action not in (0, 1):
+                return taken
+            offset += 1 if action == 0 else -1
+        raise AssertionError(f"no rise after {taken}")
+
+    assert run(remember=False) == [0, 1, 1, 2]         # the loop rule: rise where it stands
+    assert run(remember=True) == [0, 1, 1, 0, 3]       # back to the first pose, and its rise+5
+    # nothing better behind it: the loop rule's rise stands
+    assert greedy_action(rows[0], InPlace(2, -1, True, best=(-2.0, 0, 2)), no_rise_into_crash=True) == 3
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_trained_controllers_way_back_ends_every_elevation(seed):
+    """Whatever the Q-values say, with the trained controller's record (the Q-values it acted on)
+    no pose of an elevation is visited a fourth time, two rises in a row never turn opposite
+    ways, and every episode reaches the top within the step limit."""
+    from services.task.actions import ACTIONS_DEG, InPlace, greedy_action, must_rise
+
+    rng = np.random.default_rng(seed)
+    for _ in range(300):
+        q_by_pose, in_place, elevation, roll, visits, previous = {}, InPlace(), 0.0, 0.0, {(0.0, 0.0): 1}, None
+        for step in range(60):
+            q = q_by_pose.setdefault((elevation, roll, visits[(elevation, roll)]), rng.normal(size=5))   # a new view each visit
+            last = elevation + 5.0 >= 90.0
+            action = greedy_action(q, in_place, must_rise(step, 60, elevation), no_rise_into_crash=True, last_rise=last)
+            assert (previous, action) not in ((3, 4), (4, 3)) or last
+            in_place, previous = in_place.after(action, q, last), action
+            elevation, roll = elevation + ACTIONS_DEG[action][0], roll + ACTIONS_DEG[action][1]
+            visits[(elevation, roll)] = visits.get((elevation, roll), 0) + 1
+            assert visits[(elevation, roll)] <= 3
+            if elevation >= 90.0:
+                break
+        assert elevation >= 90.0
 
 
 def test_the_trained_controller_turns_rather_than_rise_into_an_expected_crash():

@@ -69,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
             differ.append(f"step {step.step} at elevation {step.commanded_elevation_deg:g}, roll "
                           f"{step.commanded_roll_deg:g}: recorded action {step.action} (state {step.state}), "
                           f"now {now['action']} (state {now['state']})")
-        in_place = in_place.after(int(step.action))      # as the recorded run went on
+        # as the recorded run went on
+        in_place = policy.next_in_place(in_place, {**now, "action": int(step.action)}, step.commanded_elevation_deg)
     env.close()
     for line in differ[:args.show]:
         print(f"replay: {line}")

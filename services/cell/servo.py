@@ -148,7 +148,7 @@ def episode(env, policy, cell, listeners: list, index: int) -> dict:
         for listener in listeners:
             listener.on_step(record, time.time_ns(), **({"labels": env._labels, "acch": obs}
                                                            if hasattr(listener, "on_learning") else {}))
-        in_place = in_place.after(decided["action"])
+        in_place = policy.next_in_place(in_place, decided, elevation)
         obs, _, terminated, truncated, info = env.step(decided["action"])
         steps += 1
         if terminated or truncated:

@@ -43,6 +43,13 @@ class GreedyPolicy:
         return {"state": state, "row": row, "q_values": q,
                 "action": greedy_action(q, in_place, rise, no_rise_into_crash=True, last_rise=last_rise)}
 
+    @staticmethod
+    def next_in_place(in_place: InPlace, decided: dict, elevation_deg: float | None) -> InPlace:
+        """The controller's record of its turns after the action it ``decided`` (``decide``'s),
+        with the rises its table valued at the pose it leaves (the loop rule's way back)."""
+        last_rise = elevation_deg is not None and elevation_deg + RISE_DEG >= GOAL_ELEVATION_DEG
+        return in_place.after(decided["action"], decided["q_values"], last_rise)
+
     def q_values(self, acch: np.ndarray, elevation_deg: float | None = None) -> np.ndarray:
         return self.q[self.codebook.row(self.state(acch), elevation_deg)]
 
@@ -63,7 +70,7 @@ def rollout(env, policy: GreedyPolicy, roll: float, seed: int, placement_offset_
         action = decided["action"]
         if listeners:
             sim.before_step(listeners, env, {**decided, "acch": obs}, steps, episode, info)
-        in_place = in_place.after(action)
+        in_place = policy.next_in_place(in_place, decided, info["commanded_elevation_deg"])
         obs, _, terminated, truncated, info = env.step(action)
         if listeners:
             sim.after_step(listeners, env)

@@ -36,19 +36,40 @@ def must_rise(steps_taken: int, max_steps: int, elevation_deg: float, goal_eleva
 @dataclass(frozen=True)
 class InPlace:
     """The arm's own turns in place since its last rise (its joint state's recent history): how
-    many, the last one's direction (+1, -1; 0 for none) and whether they turned back already."""
+    many, the last one's direction (+1, -1; 0 for none) and whether they turned back already;
+    and, for the trained controller (``after`` given the Q-values it acted on), where it stands
+    against the elevation's first pose (``offset``, in turns), the best rise the table valued at
+    the poses it left (``best``: value, offset, action) and whether it is going back there
+    (``returning``)."""
     turns: int = 0
     last: int = 0
     turned_back: bool = False
     rose_turning: int = 0     # the last action rose and turned: which way (+1, -1; 0 otherwise)
+    offset: int = 0
+    best: tuple | None = None
+    returning: bool = False
 
-    def after(self, action: int) -> "InPlace":
+    def after(self, action: int, q_values=None, last_rise: bool = False) -> "InPlace":
         direction = TURN_DIRECTION.get(int(action), 0)
         if direction == 0:
             # a rise: a new elevation, a new count
             return InPlace(rose_turning=RISE_TURN_DIRECTION.get(int(action), 0))
         back = self.last != 0 and direction != self.last
-        return InPlace(self.turns + 1, direction, self.turned_back or back)
+        # only the way back to the best rise turns back a second time (``greedy_action``); on it,
+        # the rise it goes back to stays the one it set out for
+        returning = self.returning or self.turns_back_again(action)
+        best = self.best
+        if q_values is not None and not returning:
+            value, rise = self.best_rise(q_values, last_rise)
+            if best is None or value > best[0]:
+                best = (value, self.offset, rise)
+        return InPlace(self.turns + 1, direction, self.turned_back or back, 0, self.offset + direction, best, returning)
+
+    def best_rise(self, q_values, last_rise: bool = False) -> tuple[float, int]:
+        """(Q-value, action) of the best rise allowed here."""
+        allowed = [a for a in RISE_ACTIONS if last_rise or not self.undoes_the_last_rise(a)]
+        action = max(allowed, key=lambda a: q_values[a])
+        return float(q_values[action]), action
 
     def undoes_the_last_rise(self, action: int) -> bool:
         """True when ``action`` rises turning back the way the last rise turned."""
@@ -61,6 +82,7 @@ class InPlace:
 
 TURN_DIRECTION = {0: +1, 1: -1}    # the actions that turn in place, and which way
 RISE_TURN_DIRECTION = {3: +1, 4: -1}   # the actions that rise and turn, and which way
+RISE_ACTIONS = (2, 3, 4)
 
 
 def greedy_action(q_values: np.ndarray, in_place: InPlace = InPlace(), rise: bool = False,
@@ -73,7 +95,13 @@ def greedy_action(q_values: np.ndarray, in_place: InPlace = InPlace(), rise: boo
       aliased views believes that turning again draws a fresh view; the views follow the pose);
     * turning back is allowed once at each elevation (an overshoot's correction); wanting to
       turn back a second time means two views disagree about which way the goal lies, and the
-      controller rises there instead, so no pose is visited more than twice: it cannot loop;
+      controller rises there instead, so no pose is visited more than twice: it cannot loop.
+      The trained controller (``no_rise_into_crash``, its record kept with the Q-values it acted
+      on: ``InPlace.after``) goes back instead to the pose of this elevation whose best rise its
+      table valued above every rise here, and takes that rise: no turn is decided on the way, so
+      a pose is visited at most three times and the elevation still ends (the tea box's seed 4,
+      the paper's task, at elevation 85: rise+5 valued 0.57 at the first pose, turned on to
+      views that valued rising less, rose from the last one 10.3 deg off; now 0.65);
     * none when ``rise`` (``must_rise``: the steps left are all needed for the rises left), so
       every episode reaches elevation 90 within the step limit.
 
@@ -91,6 +119,11 @@ def greedy_action(q_values: np.ndarray, in_place: InPlace = InPlace(), rise: boo
     Why each rule, measured: docs/default.md, "Why the tail went away".
     """
     q = np.array(q_values, dtype=np.float64)
+    if in_place.returning and in_place.best is not None:
+        _, offset, best_rise = in_place.best
+        if rise or in_place.offset == offset:
+            return best_rise
+        return 0 if offset > in_place.offset else 1
     if rise or in_place.turns >= MAX_TURNS_IN_PLACE:
         q[0] = q[1] = -np.inf
     action = int(np.argmax(q))
@@ -98,6 +131,10 @@ def greedy_action(q_values: np.ndarray, in_place: InPlace = InPlace(), rise: boo
         q[action] = -np.inf
         action = int(np.argmax(q))
     if in_place.turns_back_again(action):
+        if no_rise_into_crash and in_place.best is not None and \
+                in_place.best[0] > in_place.best_rise(q_values, last_rise)[0]:
+            _, offset, best_rise = in_place.best     # back to the best rise this elevation showed
+            return best_rise if offset == in_place.offset else (0 if offset > in_place.offset else 1)
         q[0] = q[1] = -np.inf
         action = int(np.argmax(q))
     if no_rise_into_crash and action not in TURN_DIRECTION and q[action] < 0.0:
