@@ -12,6 +12,11 @@ from services.task import GOAL_ELEVATION_DEG
 from services.task.actions import RISE_DEG, InPlace, greedy_action, must_rise
 
 
+def _last_rise(elevation_deg: float | None) -> bool:
+    """The arm's commanded elevation is one rise below the top (None: the states do not know it)."""
+    return elevation_deg is not None and elevation_deg + RISE_DEG >= GOAL_ELEVATION_DEG
+
+
 class GreedyPolicy:
     def __init__(self, trained: Trained):
         self.trained = trained
@@ -39,7 +44,7 @@ class GreedyPolicy:
         state = self.state(acch)
         row = self.codebook.row(state, elevation_deg)
         q = self.q[row]
-        last_rise = elevation_deg is not None and elevation_deg + RISE_DEG >= GOAL_ELEVATION_DEG
+        last_rise = _last_rise(elevation_deg)
         return {"state": state, "row": row, "q_values": q,
                 "action": greedy_action(q, in_place, rise, no_rise_into_crash=True, last_rise=last_rise)}
 
@@ -47,8 +52,7 @@ class GreedyPolicy:
     def next_in_place(in_place: InPlace, decided: dict, elevation_deg: float | None) -> InPlace:
         """The controller's record of its turns after the action it ``decided`` (``decide``'s),
         with the rises its table valued at the pose it leaves (the loop rule's way back)."""
-        last_rise = elevation_deg is not None and elevation_deg + RISE_DEG >= GOAL_ELEVATION_DEG
-        return in_place.after(decided["action"], decided["q_values"], last_rise)
+        return in_place.after(decided["action"], decided["q_values"], _last_rise(elevation_deg))
 
     def q_values(self, acch: np.ndarray, elevation_deg: float | None = None) -> np.ndarray:
         return self.q[self.codebook.row(self.state(acch), elevation_deg)]

@@ -65,6 +65,14 @@ class InPlace:
                 best = (value, self.offset, rise)
         return InPlace(self.turns + 1, direction, self.turned_back or back, 0, self.offset + direction, best, returning)
 
+    def way_back(self, rise: bool = False) -> int:
+        """The next action back to the best rise (``best``): a turn towards its pose, or the rise
+        there (at once when ``rise``: the steps left are all needed for rising)."""
+        _, offset, best_rise = self.best
+        if rise or self.offset == offset:
+            return best_rise
+        return 0 if offset > self.offset else 1
+
     def best_rise(self, q_values, last_rise: bool = False) -> tuple[float, int]:
         """(Q-value, action) of the best rise allowed here."""
         allowed = [a for a in RISE_ACTIONS if last_rise or not self.undoes_the_last_rise(a)]
@@ -118,12 +126,9 @@ def greedy_action(q_values: np.ndarray, in_place: InPlace = InPlace(), rise: boo
     is the arm's one chance to find where rising is expected to reach the goal.
     Why each rule, measured: docs/default.md, "Why the tail went away".
     """
-    q = np.array(q_values, dtype=np.float64)
     if in_place.returning and in_place.best is not None:
-        _, offset, best_rise = in_place.best
-        if rise or in_place.offset == offset:
-            return best_rise
-        return 0 if offset > in_place.offset else 1
+        return in_place.way_back(rise)
+    q = np.array(q_values, dtype=np.float64)
     if rise or in_place.turns >= MAX_TURNS_IN_PLACE:
         q[0] = q[1] = -np.inf
     action = int(np.argmax(q))
@@ -133,8 +138,7 @@ def greedy_action(q_values: np.ndarray, in_place: InPlace = InPlace(), rise: boo
     if in_place.turns_back_again(action):
         if no_rise_into_crash and in_place.best is not None and \
                 in_place.best[0] > in_place.best_rise(q_values, last_rise)[0]:
-            _, offset, best_rise = in_place.best     # back to the best rise this elevation showed
-            return best_rise if offset == in_place.offset else (0 if offset > in_place.offset else 1)
+            return in_place.way_back()     # back to the best rise this elevation showed
         q[0] = q[1] = -np.inf
         action = int(np.argmax(q))
     if no_rise_into_crash and action not in TURN_DIRECTION and q[action] < 0.0:
