@@ -1,6 +1,7 @@
 """Actor-learner over Zenoh: real router, learner, actor and monitor processes on loopback."""
 
 import json
+import re
 import signal
 import shlex
 import subprocess
@@ -35,7 +36,11 @@ def test_short_train_with_two_actors(short_run):
     applied = meta["counters"]["applied_per_actor"]
     for actor, eps in by_actor.items():
         assert applied[actor] == max(e["transitions_sent"] for e in eps)
-    assert meta["counters"]["gaps"] == 0 and meta["counters"]["duplicates"] == 0
+    # nothing lost; rows received twice only where an actor sent them again (a learner that did not
+    # move on for RESEND_AFTER_S, as a loaded machine can stall it), and those skipped (applied == sent)
+    resent = sum(int(n) for log in (out / "logs").glob("actor-*.log")
+                 for n in re.findall(r"sent (\d+) transitions again", log.read_text()))
+    assert meta["counters"]["gaps"] == 0 and meta["counters"]["duplicates"] <= resent
     # a row per state and commanded elevation (the default's states know it: services/acch/codebook.py)
     assert arrays["q"].shape == (arrays["codebook"].shape[0] * 19, 5) and arrays["codebook"].shape[1] == 2100
     # actors cover different rolls: actor k takes roll mod 2 == k
