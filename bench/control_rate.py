@@ -156,7 +156,7 @@ def main() -> int:
             t2 = time.perf_counter()
             state_acch = acch(labels, env.n_colors, env.n_angle_bins, env.radius, env.mask)
             t3 = time.perf_counter()
-            state = policy.state(state_acch)
+            state = policy.state(state_acch, elevation)
             t4 = time.perf_counter()
             greedy_action(policy.q[policy.codebook.row(state, elevation)], InPlace(), False,
                           no_rise_into_crash=True)   # as policy.action

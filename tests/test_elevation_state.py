@@ -101,6 +101,8 @@ def test_replicas_and_checkpoints_read_the_rows_alike(tmp_path):
     path = checkpoint.save(tmp_path / "checkpoint.msgpack", arrays, {**meta, "version": 1})
     trained = load_trained(path)
     assert trained.codebook.elevations == ELEVATION_BANDS and trained.q.shape == (ELEVATION_BANDS, 5)
+    # training learned the rows of the elevations the view was acted from: 80 and 85
+    assert trained.learned is not None and np.flatnonzero(trained.learned).tolist() == [16, 17]
     policy = GreedyPolicy(trained)
     assert np.array_equal(policy.q_values(VIEW, 85.0), learner.q[17])
     resumed = TabularLearner(LearnerSettings(seed=0))
@@ -115,6 +117,37 @@ def test_replicas_and_checkpoints_read_the_rows_alike(tmp_path):
     resumed = TabularLearner(LearnerSettings(seed=0))
     resumed.load_state_dict(old_arrays, old)
     assert resumed.codebook.elevations == 1 and resumed.n_rows == 1
+
+
+def test_the_controller_acts_on_the_nearest_state_learned_at_its_elevation():
+    from services.evaluation.policy import GreedyPolicy
+    from services.learner import Trained
+
+    other = np.zeros(2100, np.float32)
+    other[[10, 700, 1900]] = (0.5, 0.3, 0.2)
+    near = np.zeros(2100, np.float32)        # nearer the second view than the first
+    near[[10, 700, 1500]] = (0.5, 0.3, 0.2)
+    book = Codebook(2100, elevations=ELEVATION_BANDS)
+    book.add(VIEW)
+    book.add(other)
+    assert book.match(near)[0] == 1
+    q = np.zeros((2 * ELEVATION_BANDS, 5))
+    q[:, 2] = np.arange(2 * ELEVATION_BANDS)
+    learned = np.zeros(2 * ELEVATION_BANDS, bool)
+    learned[[17, ELEVATION_BANDS + 8]] = True   # the first view learned at 85, the second at 40
+    policy = GreedyPolicy(Trained(book, q, {}, learned))
+    assert policy.state(near, 40.0) == 1 and policy.decide(near, elevation_deg=40.0)["row"] == ELEVATION_BANDS + 8
+    assert policy.state(near, 85.0) == 0 and policy.decide(near, elevation_deg=85.0)["row"] == 17
+    assert np.array_equal(policy.q_values(near, 85.0), q[17])
+    assert policy.state(near, 60.0) == 1          # no state learned at 60: the nearest, as ever
+    assert GreedyPolicy(Trained(book, q, {})).state(near, 85.0) == 1     # nothing recorded: every row counts
+    # the search among some states only, and its refusals
+    assert book.match(near, np.array([True, False]))[0] == 0
+    assert book.match(near, np.array([False, False])) == (-1, float("inf"))
+    with pytest.raises(ValueError, match="a boolean per stored state"):
+        book.match(near, np.array([1, 0]))
+    book.add(near)                                 # a state stored after the record: learned nowhere
+    assert policy.state(near, 85.0) == 0 and policy.state(near, 60.0) == 2
 
 
 def test_a_batch_with_elevations_out_of_range_is_refused_by_name():

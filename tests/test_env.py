@@ -265,17 +265,17 @@ def test_the_trained_controllers_last_rise_is_its_tables_best():
     after rising with a turn of -5: rise+5 (the goal) was refused as undoing the last rise; the
     controller turned in place until the loop rule made it rise, and crashed 11.1 deg off."""
     from services.evaluation.policy import GreedyPolicy
+    from services.learner import Trained
     from services.task.actions import InPlace
 
     class Table:           # one state, its row at elevation 85
-        def match(self, acch):
+        def match(self, acch, among=None):
             return 0, 0.0
 
         def row(self, state, elevation_deg):
             return 0
 
-    policy = GreedyPolicy.__new__(GreedyPolicy)
-    policy.codebook, policy.q = Table(), np.array([[0.92, 0.87, -1.03, 0.97, -1.03]])
+    policy = GreedyPolicy(Trained(Table(), np.array([[0.92, 0.87, -1.03, 0.97, -1.03]]), {}))
     after_a_turning_rise = InPlace(rose_turning=-1)
     assert policy.decide(None, after_a_turning_rise, elevation_deg=85.0)["action"] == 3
     assert policy.decide(None, after_a_turning_rise, elevation_deg=80.0)["action"] == 0   # a rise follows: as before

@@ -28,7 +28,9 @@ update, so replicas and checkpoints file their rows alike.
 Search: L1 of non-negative vectors is ``|a| + |b| - 2 sum min(a, b)``, and the sum needs only
 the query's non-zero bins, so the stored features are kept bin-major and the kernel walks the
 query's non-zeros across all states at once; the rotation term is computed only for states
-whose L1 alone is below the best score found so far.
+whose L1 alone is below the best score found so far. ``match(acch, among)`` searches only the
+states a mask marks, in the same single pass (the greedy controller's: the states whose row at
+the arm's elevation training learned, ``services/evaluation/policy.py``).
 """
 
 from __future__ import annotations
@@ -69,9 +71,9 @@ def elevation_band(elevation_deg: float) -> int:
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
-def _nearest(features_t, sums, size, idx, vals, q_sum, h_re, h_im, q_re, q_im, weight, harmonic):  # pragma: no cover
+def _nearest(features_t, sums, size, idx, vals, q_sum, h_re, h_im, q_re, q_im, weight, harmonic, among):  # pragma: no cover
     """Nearest stored state by L1 of the cross-colour parts plus ``weight`` x |rotation| (deg),
-    the rotation read from the ``harmonic``-th angular harmonic."""
+    the rotation read from the ``harmonic``-th angular harmonic, of the states ``among`` holds."""
     overlap = np.zeros(size, dtype=np.float32)    # float32: the loop below runs 8 states a vector (1.4 -> 1.1 ms at 8,192)
     for j in range(idx.shape[0]):
         row = features_t[idx[j]]
@@ -84,13 +86,13 @@ def _nearest(features_t, sums, size, idx, vals, q_sum, h_re, h_im, q_re, q_im, w
     for k in range(size):
         d = q_sum + sums[k] - 2.0 * overlap[k]
         l1[k] = d if d > 0.0 else 0.0
-        if d < first_d:
+        if d < first_d and among[k]:
             first_d, first = d, k
     if weight == 0.0 or first < 0:
         return first, max(first_d, 0.0)
     best, best_d = -1, np.inf
     for k in range(size):      # the rotation term only where the L1 alone is below the best score
-        if l1[k] >= best_d:
+        if l1[k] >= best_d or not among[k]:
             continue
         re, im = 0.0, 0.0
         for p in range(q_re.shape[0]):
@@ -122,6 +124,7 @@ class Codebook:
         n_cross_pairs = n_features // n_angle_bins
         self._h_re = np.zeros((capacity, n_cross_pairs), dtype=np.float64)
         self._h_im = np.zeros((capacity, n_cross_pairs), dtype=np.float64)
+        self._everyone = np.ones(capacity, dtype=np.bool_)
         if acchs is not None and len(acchs):
             self.extend(0, acchs)
 
@@ -157,8 +160,13 @@ class Codebook:
     def features(self, acch: np.ndarray) -> np.ndarray:
         return cross_color_part(acch, self.n_colors, self.n_angle_bins)
 
-    def match(self, acch: np.ndarray) -> tuple[int, float]:
-        """(id, distance) of the nearest stored ACCH; (-1, inf) when the codebook is empty."""
+    def match(self, acch: np.ndarray, among: np.ndarray | None = None) -> tuple[int, float]:
+        """(id, distance) of the nearest stored ACCH (of the states ``among`` marks, a boolean per
+        state, when given); (-1, inf) when the codebook, or ``among``, is empty."""
+        if among is None:
+            among = self._everyone
+        elif among.shape != (self.size,) or among.dtype != np.bool_:
+            raise ValueError(f"among must be a boolean per stored state ({self.size}), got {among.dtype} {among.shape}")
         if self.size == 0:
             return -1, float("inf")
         f = self.features(acch)
@@ -167,7 +175,7 @@ class Codebook:
         index, dist = _nearest(self._features_t, self._sums, self.size, idx,
                                f[idx].astype(np.float32), float(f.sum(dtype=np.float64)),
                                self._h_re, self._h_im, h.real.copy(), h.imag.copy(), self.weight,
-                               self.harmonic)
+                               self.harmonic, among)
         return int(index), float(dist)
 
     def set_rule(self, metric: str, threshold: float, budget: int, harmonic: int,
@@ -214,6 +222,7 @@ class Codebook:
             self._sums = np.concatenate([self._sums, np.zeros(self.size)])
             self._h_re = np.concatenate([self._h_re, np.zeros_like(self._h_re)])
             self._h_im = np.concatenate([self._h_im, np.zeros_like(self._h_im)])
+            self._everyone = np.ones(capacity, dtype=np.bool_)
         f = self.features(acch)
         self._acchs[self.size] = acch
         self._features_t[:, self.size] = f

@@ -71,7 +71,7 @@ def q_grid(policy, object_roll_deg: float = 50.0, step_deg: float = 5.0,
     for i, elevation in enumerate(angles):
         for j, roll in enumerate(angles):
             physics.set_joints(physics.inverse_kinematics(elevation, roll))
-            states[i, j] = policy.state(env.observe(physics.render()))
+            states[i, j] = policy.state(env.observe(physics.render()), elevation)
             grid[i, j] = policy.q[policy.codebook.row(int(states[i, j]), elevation), action]
     env.close()
     return grid, states

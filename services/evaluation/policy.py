@@ -1,4 +1,13 @@
-"""The greedy controller of a trained codebook and Q-table: nearest stored ACCH, then argmax Q."""
+"""The greedy controller of a trained codebook and Q-table: nearest stored ACCH, then argmax Q.
+
+Training teaches only some rows: a state that knows the arm's elevation has a row for each of the
+19 commanded elevations, and only those of the elevations it was seen at are taught (an action
+taken there or a hindsight label: the checkpoint records both); the rest hold what the learner
+filled in (the same view's values at its nearest seen elevation, or its nearest state's when it
+was made). Where the nearest state's row at the arm's elevation was never learned, the
+controller acts on the nearest state whose row there was: views seen at this height rather than
+values carried from another (docs/objects.md, "The nearest learned row"). A checkpoint that
+records neither counts every row as learned."""
 
 from __future__ import annotations
 
@@ -21,15 +30,34 @@ class GreedyPolicy:
     def __init__(self, trained: Trained):
         self.trained = trained
         self.codebook, self.q, self.meta = trained.codebook, np.asarray(trained.q), trained.meta
+        learned = trained.learned
+        self._learned = None if learned is None or learned.all() else np.asarray(learned, bool)
+        self._among: dict[tuple[int, int], np.ndarray | None] = {}   # per (band, states): those learned there
 
     @classmethod
     def load(cls, path: Path) -> "GreedyPolicy":
         """From a checkpoint; ``services.learner.CheckpointError`` when it cannot be used."""
         return cls(load_trained(path))
 
-    def state(self, acch: np.ndarray) -> int:
-        """The closest stored ACCH, however far (the paper's rule for acting)."""
-        return self.codebook.match(acch)[0]
+    def state(self, acch: np.ndarray, elevation_deg: float | None = None) -> int:
+        """The closest stored ACCH, however far (the paper's rule for acting), of the states whose
+        row at the arm's commanded ``elevation_deg`` training learned (of every state when no
+        state's row there was learned, or the checkpoint does not say). One search: the closest
+        state when its row there was learned, else the closest that was."""
+        return self.codebook.match(acch, self._learned_at(self.codebook.row(0, elevation_deg)))[0]
+
+    def _learned_at(self, band: int) -> np.ndarray | None:
+        """The states whose row at elevation ``band`` (0 for states without one) training
+        learned; None for every state."""
+        if self._learned is None:
+            return None
+        size = len(self.codebook)
+        if (band, size) not in self._among:     # states stored after the record (none learned) count as not
+            among = np.zeros(size, bool)
+            rows = self._learned[band::self.codebook.elevations][:size]
+            among[:len(rows)] = rows
+            self._among[band, size] = among if among.any() else None
+        return self._among[band, size]
 
     def action(self, acch: np.ndarray, in_place: InPlace = InPlace(), rise: bool = False,
                elevation_deg: float | None = None) -> int:
@@ -41,7 +69,7 @@ class GreedyPolicy:
     def decide(self, acch: np.ndarray, in_place: InPlace = InPlace(), rise: bool = False,
                elevation_deg: float | None = None) -> dict:
         """``action`` and what it came from: the state, its Q-table row, the Q-values."""
-        state = self.state(acch)
+        state = self.state(acch, elevation_deg)
         row = self.codebook.row(state, elevation_deg)
         q = self.q[row]
         last_rise = _last_rise(elevation_deg)
@@ -55,7 +83,7 @@ class GreedyPolicy:
         return in_place.after(decided["action"], decided["q_values"], _last_rise(elevation_deg))
 
     def q_values(self, acch: np.ndarray, elevation_deg: float | None = None) -> np.ndarray:
-        return self.q[self.codebook.row(self.state(acch), elevation_deg)]
+        return self.q[self.codebook.row(self.state(acch, elevation_deg), elevation_deg)]
 
 
 def rollout(env, policy: GreedyPolicy, roll: float, seed: int, placement_offset_mm=None, listeners=(),

@@ -87,10 +87,13 @@ def load(path: Path) -> tuple[dict[str, np.ndarray], dict]:
 
 @dataclass
 class Trained:
-    """What a checkpoint holds for acting: the codebook of states, the Q-table, the record."""
+    """What a checkpoint holds for acting: the codebook of states, the Q-table, the record, and
+    which rows training learned (``learned``: a boolean per row, an action taken there or a
+    hindsight label; None: not recorded, every row counts as learned)."""
     codebook: Codebook
     q: np.ndarray
     meta: dict
+    learned: np.ndarray | None = None
 
     @property
     def settings(self) -> dict:
@@ -138,4 +141,19 @@ def load_trained(path: Path) -> Trained:
         raise
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"checkpoint {path} does not hold a codebook and Q-table ({exc})") from None
-    return Trained(codebook, np.asarray(q), meta)
+    return Trained(codebook, np.asarray(q), meta, learned_rows(arrays, q.shape[0]))
+
+
+def learned_rows(arrays: dict, n_rows: int) -> np.ndarray | None:
+    """The rows of a checkpoint's Q-table that training learned: an action was taken there
+    (``visits``) or hindsight labelled it (``label_n``); None when it records neither."""
+    learned = None
+    for name, taught in (("visits", lambda a: a.sum(axis=1) > 0), ("label_n", lambda a: a > 0)):
+        found = arrays.get(name)
+        if found is None:
+            continue
+        rows = np.zeros(n_rows, bool)       # rows past what it records: none learned there
+        taught_rows = taught(np.asarray(found[:n_rows]))
+        rows[:len(taught_rows)] = taught_rows
+        learned = rows if learned is None else learned | rows
+    return learned
