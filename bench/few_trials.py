@@ -34,9 +34,8 @@ from services.evaluation.targets import QUALITY as TARGETS, meets  # noqa: E402
 
 def evaluate(env, learner, rolls: list[float], seed: int) -> dict:
     from services.evaluation.policy import GreedyPolicy
-    from services.learner import Trained
 
-    return evaluate_policy(env, GreedyPolicy(Trained(learner.codebook, learner.q, {})), rolls, seed)
+    return evaluate_policy(env, GreedyPolicy(learner.trained()), rolls, seed)
 
 
 def evaluate_policy(env, policy, rolls: list[float], seed: int) -> dict:

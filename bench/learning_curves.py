@@ -33,7 +33,6 @@ def run_one(job: tuple[str, int, int, int, int]) -> dict:
     from services.evaluation.policy import GreedyPolicy, rollout
     from services.evaluation.run_eval import by_turning
     from services.learner.core import LearnerSettings, TabularLearner
-    from services.learner import Trained
 
     learner = TabularLearner(LearnerSettings(algo=algo, seed=seed, **extra))
     actor = connected_actor(learner, f"curve-{algo}-{seed}", seed, **actor_extra)
@@ -48,7 +47,7 @@ def run_one(job: tuple[str, int, int, int, int]) -> dict:
     def evaluate(steps: int) -> None:
         if learner.n_states == 0:
             return
-        policy = GreedyPolicy(Trained(learner.codebook, learner.q, {}))
+        policy = GreedyPolicy(learner.trained())
         ends = [rollout(eval_env, policy, r, 1000 + i) for i, r in enumerate(rolls)]
         errors = [e["error_deg"] for e in ends]
         points.append({"env_steps": steps, "mean_error_deg": float(np.mean(errors)),

@@ -103,6 +103,7 @@ def test_replicas_and_checkpoints_read_the_rows_alike(tmp_path):
     assert trained.codebook.elevations == ELEVATION_BANDS and trained.q.shape == (ELEVATION_BANDS, 5)
     # training learned the rows of the elevations the view was acted from: 80 and 85
     assert trained.learned is not None and np.flatnonzero(trained.learned).tolist() == [16, 17]
+    assert np.array_equal(learner.trained().learned, trained.learned)     # the learner's own, as its checkpoint's
     policy = GreedyPolicy(trained)
     assert np.array_equal(policy.q_values(VIEW, 85.0), learner.q[17])
     resumed = TabularLearner(LearnerSettings(seed=0))

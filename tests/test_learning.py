@@ -10,7 +10,6 @@ import pytest
 
 from services.evaluation.policy import GreedyPolicy, rollout
 from services.in_process import connected_actor, evaluation_env, train_steps
-from services.learner import Trained
 from services.learner.core import LearnerSettings, TabularLearner
 
 STEPS = 3_000      # a short budget: mean 1.83, max 4.12 deg on the held-out rolls (measured; the paper task)
@@ -32,7 +31,7 @@ def train(seed: int, learner: TabularLearner | None = None, steps: int = STEPS, 
 
 def held_out_errors(learner: TabularLearner, actor) -> list[float]:
     env = evaluation_env(actor)          # labelling as the actor did
-    policy = GreedyPolicy(Trained(learner.codebook, learner.q, {}))
+    policy = GreedyPolicy(learner.trained())
     errors = [rollout(env, policy, roll, 1000 + i)["error_deg"] for i, roll in enumerate(HELD_OUT)]
     env.close()
     return errors

@@ -141,19 +141,19 @@ def load_trained(path: Path) -> Trained:
         raise
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"checkpoint {path} does not hold a codebook and Q-table ({exc})") from None
-    return Trained(codebook, np.asarray(q), meta, learned_rows(arrays, q.shape[0]))
+    return Trained(codebook, np.asarray(q), meta, learned_rows(q.shape[0], arrays.get("visits"), arrays.get("label_n")))
 
 
-def learned_rows(arrays: dict, n_rows: int) -> np.ndarray | None:
-    """The rows of a checkpoint's Q-table that training learned: an action was taken there
-    (``visits``) or hindsight labelled it (``label_n``); None when it records neither."""
-    learned = None
-    for name, taught in (("visits", lambda a: a.sum(axis=1) > 0), ("label_n", lambda a: a > 0)):
-        found = arrays.get(name)
-        if found is None:
-            continue
-        rows = np.zeros(n_rows, bool)       # rows past what it records: none learned there
-        taught_rows = taught(np.asarray(found[:n_rows]))
-        rows[:len(taught_rows)] = taught_rows
-        learned = rows if learned is None else learned | rows
+def learned_rows(n_rows: int, visits: np.ndarray | None, label_n: np.ndarray | None) -> np.ndarray | None:
+    """The rows of a Q-table of ``n_rows`` rows that training learned: an action was taken there
+    (``visits``, a count per row and action) or hindsight labelled it (``label_n``, a count per
+    row); rows past what they record were not. None when neither is recorded."""
+    if visits is None and label_n is None:
+        return None
+    learned = np.zeros(n_rows, bool)
+    for taught in ((np.asarray(visits).sum(axis=1) > 0) if visits is not None else None,
+                   (np.asarray(label_n) > 0) if label_n is not None else None):
+        if taught is not None:
+            taught = taught[:n_rows]
+            learned[:len(taught)] |= taught
     return learned

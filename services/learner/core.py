@@ -41,6 +41,7 @@ from services.recipes import DEFAULT_ALGO
 from services.task import GOAL_ELEVATION_DEG
 from services.task.actions import ACTIONS_DEG
 
+from .checkpoint import Trained, learned_rows
 from .hindsight import HindsightLabels
 from .model import TransitionModel
 
@@ -371,6 +372,12 @@ class TabularLearner:
         cost = self.step_cost or 0.0
         self.hindsight.episode(np.array(states), np.array(actions), rewards[-1] + cost > 0, views[-1],
                                cost, self.settings.gamma)
+
+    def trained(self) -> Trained:
+        """What the greedy controller acts on, as a checkpoint of this learner would load: the
+        codebook, the Q-table and the rows training learned (no record)."""
+        label_n = None if self.hindsight is None else self.hindsight.label_n[:self.n_rows]
+        return Trained(self.codebook, self.q, {}, learned_rows(self.n_rows, self.visits, label_n))
 
     @property
     def labelled(self) -> np.ndarray:
