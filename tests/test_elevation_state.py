@@ -142,13 +142,18 @@ def test_the_controller_acts_on_the_nearest_state_learned_at_its_elevation():
     assert np.array_equal(policy.q_values(near, 85.0), q[17])
     assert policy.state(near, 60.0) == 1          # no state learned at 60: the nearest, as ever
     assert GreedyPolicy(Trained(book, q, {})).state(near, 85.0) == 1     # nothing recorded: every row counts
-    # the search among some states only, and its refusals
-    assert book.match(near, np.array([True, False]))[0] == 0
-    assert book.match(near, np.array([False, False])) == (-1, float("inf"))
+    # a learned state more than a state's width farther from the view than the nearest: another view
+    far = GreedyPolicy(Trained(Codebook(2100, threshold=0.05, acchs=book.acchs, elevations=ELEVATION_BANDS), q, {},
+                               learned))
+    assert far.state(near, 85.0) == 1
+    # the search: the nearest, and the nearest of some states, in one pass; and its refusals
+    nearest, dist, among, among_dist = book.match_among(near, np.array([True, False]))
+    assert (nearest, among) == (1, 0) and dist < among_dist and (nearest, dist) == book.match(near)
+    assert book.match_among(near, np.array([False, False]))[2:] == (-1, float("inf"))
     with pytest.raises(ValueError, match="a boolean per stored state"):
-        book.match(near, np.array([1, 0]))
-    book.add(near)                                 # a state stored after the record: learned nowhere
-    assert policy.state(near, 85.0) == 0 and policy.state(near, 60.0) == 2
+        book.match_among(near, np.array([1, 0]))
+    book.add(near)            # a state stored after the record (learned nowhere), the view itself:
+    assert policy.state(near, 85.0) == 2 and policy.state(near, 60.0) == 2     # the learned one lies too far
 
 
 def test_a_batch_with_elevations_out_of_range_is_refused_by_name():

@@ -28,9 +28,9 @@ update, so replicas and checkpoints file their rows alike.
 Search: L1 of non-negative vectors is ``|a| + |b| - 2 sum min(a, b)``, and the sum needs only
 the query's non-zero bins, so the stored features are kept bin-major and the kernel walks the
 query's non-zeros across all states at once; the rotation term is computed only for states
-whose L1 alone is below the best score found so far. ``match(acch, among)`` searches only the
-states a mask marks, in the same single pass (the greedy controller's: the states whose row at
-the arm's elevation training learned, ``services/evaluation/policy.py``).
+whose L1 alone is below the best score found so far. ``match_among(acch, among)`` finds, in the
+same single pass, the nearest of the states a mask marks too (the greedy controller's: the
+states whose row at the arm's elevation training learned, ``services/evaluation/policy.py``).
 """
 
 from __future__ import annotations
@@ -73,7 +73,8 @@ def elevation_band(elevation_deg: float) -> int:
 @numba.njit(cache=True, nogil=True, boundscheck=False)
 def _nearest(features_t, sums, size, idx, vals, q_sum, h_re, h_im, q_re, q_im, weight, harmonic, among):  # pragma: no cover
     """Nearest stored state by L1 of the cross-colour parts plus ``weight`` x |rotation| (deg),
-    the rotation read from the ``harmonic``-th angular harmonic, of the states ``among`` holds."""
+    the rotation read from the ``harmonic``-th angular harmonic; and the nearest of the states
+    ``among`` marks: (state, distance, state among, distance)."""
     overlap = np.zeros(size, dtype=np.float32)    # float32: the loop below runs 8 states a vector (1.4 -> 1.1 ms at 8,192)
     for j in range(idx.shape[0]):
         row = features_t[idx[j]]
@@ -82,17 +83,19 @@ def _nearest(features_t, sums, size, idx, vals, q_sum, h_re, h_im, q_re, q_im, w
             p = row[k]
             overlap[k] += p if p < v else v
     l1 = np.empty(size, dtype=np.float64)
-    first, first_d = -1, np.inf
+    first, first_d, first_in, first_in_d = -1, np.inf, -1, np.inf
     for k in range(size):
         d = q_sum + sums[k] - 2.0 * overlap[k]
         l1[k] = d if d > 0.0 else 0.0
-        if d < first_d and among[k]:
+        if d < first_d:
             first_d, first = d, k
+        if d < first_in_d and among[k]:
+            first_in_d, first_in = d, k
     if weight == 0.0 or first < 0:
-        return first, max(first_d, 0.0)
-    best, best_d = -1, np.inf
-    for k in range(size):      # the rotation term only where the L1 alone is below the best score
-        if l1[k] >= best_d or not among[k]:
+        return first, max(first_d, 0.0), first_in, max(first_in_d, 0.0)
+    best, best_d, best_in, best_in_d = -1, np.inf, -1, np.inf
+    for k in range(size):      # the rotation term only where the L1 alone is below a best score
+        if l1[k] >= best_d and (l1[k] >= best_in_d or not among[k]):
             continue
         re, im = 0.0, 0.0
         for p in range(q_re.shape[0]):
@@ -101,7 +104,9 @@ def _nearest(features_t, sums, size, idx, vals, q_sum, h_re, h_im, q_re, q_im, w
         d = l1[k] + weight * abs(np.degrees(np.arctan2(im, re)) / (2.0 * harmonic))
         if d < best_d:
             best_d, best = d, k
-    return best, best_d
+        if d < best_in_d and among[k]:
+            best_in_d, best_in = d, k
+    return best, best_d, best_in, best_in_d
 
 
 class Codebook:
@@ -160,23 +165,24 @@ class Codebook:
     def features(self, acch: np.ndarray) -> np.ndarray:
         return cross_color_part(acch, self.n_colors, self.n_angle_bins)
 
-    def match(self, acch: np.ndarray, among: np.ndarray | None = None) -> tuple[int, float]:
-        """(id, distance) of the nearest stored ACCH (of the states ``among`` marks, a boolean per
-        state, when given); (-1, inf) when the codebook, or ``among``, is empty."""
-        if among is None:
-            among = self._everyone
-        elif among.shape != (self.size,) or among.dtype != np.bool_:
+    def match(self, acch: np.ndarray) -> tuple[int, float]:
+        """(id, distance) of the nearest stored ACCH; (-1, inf) when the codebook is empty."""
+        return self.match_among(acch, self._everyone)[:2]
+
+    def match_among(self, acch: np.ndarray, among: np.ndarray) -> tuple[int, float, int, float]:
+        """(id, distance) of the nearest stored ACCH and (id, distance) of the nearest of the
+        states ``among`` marks (a boolean per state), in one search; -1 and inf where there is none."""
+        if among is not self._everyone and (among.shape != (self.size,) or among.dtype != np.bool_):
             raise ValueError(f"among must be a boolean per stored state ({self.size}), got {among.dtype} {among.shape}")
         if self.size == 0:
-            return -1, float("inf")
+            return -1, float("inf"), -1, float("inf")
         f = self.features(acch)
         idx = np.flatnonzero(f)
         h = part_harmonics(f, self.n_angle_bins, self.harmonic) if self.weight else np.zeros(0, np.complex128)
-        index, dist = _nearest(self._features_t, self._sums, self.size, idx,
-                               f[idx].astype(np.float32), float(f.sum(dtype=np.float64)),
-                               self._h_re, self._h_im, h.real.copy(), h.imag.copy(), self.weight,
-                               self.harmonic, among)
-        return int(index), float(dist)
+        index, dist, index_in, dist_in = _nearest(
+            self._features_t, self._sums, self.size, idx, f[idx].astype(np.float32), float(f.sum(dtype=np.float64)),
+            self._h_re, self._h_im, h.real.copy(), h.imag.copy(), self.weight, self.harmonic, among)
+        return int(index), float(dist), int(index_in), float(dist_in)
 
     def set_rule(self, metric: str, threshold: float, budget: int, harmonic: int,
                  elevations: int | None = None) -> None:

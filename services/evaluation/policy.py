@@ -5,9 +5,11 @@ Training teaches only some rows: a state that knows the arm's elevation has a ro
 taken there or a hindsight label: the checkpoint records both); the rest hold what the learner
 filled in (the same view's values at its nearest seen elevation, or its nearest state's when it
 was made). Where the nearest state's row at the arm's elevation was never learned, the
-controller acts on the nearest state whose row there was: views seen at this height rather than
-values carried from another (docs/objects.md, "The nearest learned row"). A checkpoint that
-records neither counts every row as learned."""
+controller acts on the nearest state whose row there was, when that lies at most a state's width
+(the codebook's threshold) farther from the view: views seen at this height rather than values
+carried from another. Farther, it is another view, and the nearest state's row stands
+(docs/objects.md, "The nearest learned row"). A checkpoint that records neither counts every
+row as learned."""
 
 from __future__ import annotations
 
@@ -40,11 +42,16 @@ class GreedyPolicy:
         return cls(load_trained(path))
 
     def state(self, acch: np.ndarray, elevation_deg: float | None = None) -> int:
-        """The closest stored ACCH, however far (the paper's rule for acting), of the states whose
-        row at the arm's commanded ``elevation_deg`` training learned (of every state when no
-        state's row there was learned, or the checkpoint does not say). One search: the closest
-        state when its row there was learned, else the closest that was."""
-        return self.codebook.match(acch, self._learned_at(self.codebook.row(0, elevation_deg)))[0]
+        """The closest stored ACCH, however far (the paper's rule for acting); where training never
+        learned its row at the arm's commanded ``elevation_deg``, the closest state whose row there
+        it learned, when that lies at most a state's width (the codebook's threshold) farther from
+        the view. One search."""
+        codebook = self.codebook
+        among = self._learned_at(codebook.row(0, elevation_deg))
+        if among is None:
+            return codebook.match(acch)[0]
+        state, dist, learned, learned_dist = codebook.match_among(acch, among)
+        return learned if learned >= 0 and learned_dist <= dist + codebook.threshold else state
 
     def _learned_at(self, band: int) -> np.ndarray | None:
         """The states whose row at elevation ``band`` (0 for states without one) training
