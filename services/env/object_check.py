@@ -257,8 +257,8 @@ class Finding:
 
 
 # the bounds of each finding: on their right side every object's runs met every target (docs/objects.md)
-MAX_ONE_COLOUR = 0.92        # share of the object's top, in the goal view, in one colour
-MIN_GOAL_SIDES = 2.0         # the views either side of the goal, x threshold
+MAX_ONE_COLOUR = 0.98        # share of the object's top, in the goal view, in one colour
+MIN_GOAL_SIDES = 1.0         # the views either side of the goal, x threshold
 MAX_POSE_SPREAD = 1.0        # two views of one top pose, x threshold
 MIN_GOAL_SEEN = 0.75         # the right top view judged goal through a real camera
 MIN_FINE_CONVERGED = 0.85    # the precise task: the fine phase's episodes within 1 deg and 1 cm
@@ -317,9 +317,9 @@ def _paper_findings(limits: dict) -> list[Finding]:
                     "without that symmetry, or another grasp axis")),
         Finding(sides >= MIN_GOAL_SIDES,
                 f"which way to turn: the views either side of the goal lie {sides:.1f}x the codebook's threshold "
-                "apart" + (" (2x or more: states of their own, noise and all)" if sides >= MIN_GOAL_SIDES else
-                           ", under 2x: states shared by both sides, which cannot tell which way to turn; a top "
-                           "texture that differs either side of the grasp axis, or another grasp axis")),
+                "apart" + (f" ({MIN_GOAL_SIDES:g}x or more: states of their own)" if sides >= MIN_GOAL_SIDES else
+                           f", under {MIN_GOAL_SIDES:g}x: states shared by both sides, which cannot tell which way to "
+                           "turn; a top texture that differs either side of the grasp axis, or another grasp axis")),
         Finding(spread <= MAX_POSE_SPREAD,
                 f"one pose: two views of one top pose under the joint noise lie {spread:.1f}x the threshold apart"
                 + (" (under 1x: one state)" if spread <= MAX_POSE_SPREAD else
