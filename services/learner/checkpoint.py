@@ -151,9 +151,10 @@ def learned_rows(n_rows: int, visits: np.ndarray | None, label_n: np.ndarray | N
     if visits is None and label_n is None:
         return None
     learned = np.zeros(n_rows, bool)
-    for taught in ((np.asarray(visits).sum(axis=1) > 0) if visits is not None else None,
-                   (np.asarray(label_n) > 0) if label_n is not None else None):
-        if taught is not None:
-            taught = taught[:n_rows]
-            learned[:len(taught)] |= taught
+    if visits is not None:
+        taught = np.asarray(visits)[:n_rows].sum(axis=1) > 0
+        learned[:len(taught)] |= taught
+    if label_n is not None:
+        taught = np.asarray(label_n)[:n_rows] > 0
+        learned[:len(taught)] |= taught
     return learned

@@ -90,7 +90,7 @@ class InPlace:
 
 TURN_DIRECTION = {0: +1, 1: -1}    # the actions that turn in place, and which way
 RISE_TURN_DIRECTION = {3: +1, 4: -1}   # the actions that rise and turn, and which way
-RISE_ACTIONS = (2, 3, 4)
+RISE_ACTIONS = tuple(a for a, (d_elevation, _) in enumerate(ACTIONS_DEG) if d_elevation > 0)   # 2, 3, 4
 
 
 def greedy_action(q_values: np.ndarray, in_place: InPlace = InPlace(), rise: bool = False,
