@@ -121,7 +121,7 @@ def test_replicas_and_checkpoints_read_the_rows_alike(tmp_path):
 
 
 def test_the_controller_acts_on_the_nearest_state_learned_at_its_elevation():
-    from services.evaluation.policy import GreedyPolicy
+    from services.evaluation.policy import KNOWN_VIEW, GreedyPolicy
     from services.learner import Trained
 
     other = np.zeros(2100, np.float32)
@@ -146,6 +146,11 @@ def test_the_controller_acts_on_the_nearest_state_learned_at_its_elevation():
     far = GreedyPolicy(Trained(Codebook(2100, threshold=0.05, acchs=book.acchs, elevations=ELEVATION_BANDS), q, {},
                                learned))
     assert far.state(near, 85.0) == 1
+    # a view more than KNOWN_VIEW widths from every state (0.4 from the nearest, the width 0.25): a
+    # view training never saw, the nearest state's row, though the learned one lies within a width
+    unknown = GreedyPolicy(Trained(Codebook(2100, threshold=0.25, acchs=book.acchs, elevations=ELEVATION_BANDS),
+                                   q, {}, learned))
+    assert 0.4 > KNOWN_VIEW * 0.25 and unknown.state(near, 85.0) == 1
     # the search: the nearest, and the nearest of some states, in one pass; and its refusals
     nearest, dist, among, among_dist = book.match_among(near, np.array([True, False]))
     assert (nearest, among) == (1, 0) and dist < among_dist and (nearest, dist) == book.match(near)

@@ -7,9 +7,10 @@ filled in (the same view's values at its nearest seen elevation, or its nearest 
 was made). Where the nearest state's row at the arm's elevation was never learned, the
 controller acts on the nearest state whose row there was, when that lies at most a state's width
 (the codebook's threshold) farther from the view: views seen at this height rather than values
-carried from another. Farther, it is another view, and the nearest state's row stands
-(docs/objects.md, "The nearest learned row"). A checkpoint that records neither counts every
-row as learned."""
+carried from another. Farther, it is another view, and the nearest state's row stands; so it
+does where the view lies more than ``KNOWN_VIEW`` state widths from every state, a view training
+never saw, which no state describes better than its nearest (docs/objects.md, "The nearest
+learned row"). A checkpoint that records neither counts every row as learned."""
 
 from __future__ import annotations
 
@@ -21,6 +22,8 @@ from services.learner import Trained, load_trained
 from services.records import sim
 from services.task import GOAL_ELEVATION_DEG
 from services.task.actions import RISE_DEG, InPlace, greedy_action, must_rise
+
+KNOWN_VIEW = 1.5   # state widths (codebook thresholds): a view farther from every state is unknown
 
 
 def _last_rise(elevation_deg: float | None) -> bool:
@@ -45,13 +48,16 @@ class GreedyPolicy:
         """The closest stored ACCH, however far (the paper's rule for acting); where training never
         learned its row at the arm's commanded ``elevation_deg``, the closest state whose row there
         it learned, when that lies at most a state's width (the codebook's threshold) farther from
-        the view. One search."""
+        the view and the view itself at most ``KNOWN_VIEW`` widths from the nearest. One search."""
         codebook = self.codebook
         among = self._learned_at(codebook.row(0, elevation_deg))
         if among is None:
             return codebook.match(acch)[0]
         state, dist, learned, learned_dist = codebook.match_among(acch, among)
-        return learned if learned >= 0 and learned_dist <= dist + codebook.threshold else state
+        width = codebook.threshold
+        if learned < 0 or dist > KNOWN_VIEW * width or learned_dist > dist + width:
+            return state
+        return learned
 
     def _learned_at(self, band: int) -> np.ndarray | None:
         """The states whose row at elevation ``band`` (0 for states without one) training
