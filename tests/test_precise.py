@@ -242,6 +242,27 @@ def test_ecc_failing_from_a_start_on_a_top_of_stripes_tries_again_turned():
     assert max(f.rotation_deg for f in found) - min(f.rotation_deg for f in found) < 0.2, found
 
 
+def test_an_alignment_that_runs_off_the_view_is_no_alignment():
+    """On a top of stripes ECC can slide out of the view and still report a high correlation: a
+    view of the cereal box 0.2 deg and 6 mm off its goal (its seed 2's training roll 87, the fine
+    phase's third view; saved as rendered, with the goal image it was aligned with) ran off from
+    the turn the last command left (none) to 159 deg, the goal's centre 867 px away (the disk's
+    radius: 100), at a correlation of 0.999, and the fine phase turned the arm 21 deg off. A reading
+    whose shift, where the goal fixes one, puts the two disks apart is no alignment: the phase
+    centres on the object and reads the view afresh. Along the stripes any shift stays allowed
+    (the goal fixes none there: ``test_a_top_that_runs_out_of_view_...``)."""
+    import cv2
+
+    view, goal = (np.ascontiguousarray(cv2.imread(str(ROOT / "tests" / "data" / name))[..., ::-1])
+                  for name in ("cereal-box-fine-view.png", "cereal-box-goal.png"))
+    from services.recipes import DEFAULT_ALGO, RECIPES
+    env = AcchServoEnv(object="cereal-box", task="precise", **RECIPES[DEFAULT_ALGO].view())   # as it trained
+    env.reset(seed=0, options={"object_roll_deg": 0.0, "placement_offset_mm": (0.0, 0.0)})
+    read = env.servo._residual(view, goal, env.object.symmetry_deg, expected_deg=0.0)
+    env.close()
+    assert read is None or (abs(read[0]) < 2.0 and read[1] < 15.0), read
+
+
 def test_a_view_that_aligns_poorly_is_read_for_neither_turn_nor_shift(monkeypatch):
     """Below ``TRUST_SCORE`` the fine phase makes no turn and aims from the object's pixels, not
     from the warp: here every alignment's correlation is taken as poor and its shift as 10 px off

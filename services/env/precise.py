@@ -17,7 +17,8 @@ readings (``services.servo``), run below the learned controller:
   the warp to find it) is centred on the object's pixels once first. Each command draws its own
   joint noise, and the last one ends unseen: after k commands a view within ``1 + RELAX k``
   times those bounds ends the phase, and a view that aligns poorly (below ``TRUST_SCORE``) is
-  read for neither its turn nor its shift: the aim comes from the object's pixels. Correcting until the image says the pose is right goes below one
+  read for neither its turn nor its shift: the aim comes from the object's pixels; one whose
+  shift puts the goal's disk clear of the view's (``FAR_SHIFT``: ECC ran off) does not align. Correcting until the image says the pose is right goes below one
   command's noise, at the cost of the commands it takes.
 * **Along a top that runs out of view** (stripes: the goal image fixes no shift along them,
   ``alignment.unseen_shift``), the aim keeps what the last command aimed at, and the object's
@@ -48,6 +49,9 @@ RELAX = 0.5              # after k commands, a view within (1 + RELAX k) times t
 TRUST_SCORE = 0.85       # ... and only when the view aligns at least this well (turns read below it:
                          # p95 error 2.4 deg, 0.1-0.6 above it; 341 views of the spice box's phase)
 START_STEP_DEG = 10.0   # the phase's first view: the turns its alignment may start from, every this many deg
+FAR_SHIFT = 2.0          # a view read shifted this many disk radii from the goal (across a direction it
+                         # fixes no shift along) does not align: the two disks do not meet (a cereal box's
+                         # view 0.2 deg and 6 mm off its goal read 159 deg and 5 radii off, correlation 0.999)
 EMPTY_VIEWS = [(e, r) for e in (0.0, 30.0, 60.0, 90.0) for r in (0.0, 90.0)]   # the empty cell, recorded
 _BACKGROUNDS: dict[tuple, Background] = {}
 
@@ -206,10 +210,7 @@ class PreciseServo:
         later one from what the last command left (``expected_deg``: the turn read less the turn
         made)."""
         env = self.env
-        if expected_deg is None:
-            starts = list(np.arange(-180.0, 180.0, START_STEP_DEG))
-        else:
-            starts = [expected_deg]
+        starts = list(np.arange(-180.0, 180.0, START_STEP_DEG)) if expected_deg is None else [expected_deg]
         hand, unseen = self._goal_reading(goal)   # where the goal image shows the grasp centre
         seen_middle = outline_centre(env.labels(image, env._gains), env.mask, self.background)
         found = align(image, goal, env.mask, starts, None if seen_middle is None else (seen_middle, hand))
@@ -223,6 +224,8 @@ class PreciseServo:
         if unseen is not None:       # along it the view says nothing of the shift: no correction
             along = turn @ unseen
             grasp_px -= np.dot(grasp_px - hand, along) * along
+        if math.hypot(*(grasp_px - hand)) >= FAR_SHIFT * math.sqrt(float(env.mask.sum()) / math.pi):
+            return None             # ECC ran off: where the goal fixes a shift, the two disks do not meet
         u, v = grasp_px
         seen = ray_on_plane(frame, u, v, self.focal_px, physics.top_z)           # ... and this view
         under = ray_on_plane(frame, hand[0], hand[1], self.focal_px, physics.top_z)
