@@ -18,7 +18,8 @@ readings (``services.servo``), run below the learned controller:
   joint noise, and the last one ends unseen: after k commands a view within ``1 + RELAX k``
   times those bounds ends the phase, and a view that aligns poorly (below ``TRUST_SCORE``) is
   read for neither its turn nor its shift: the aim comes from the object's pixels; one whose
-  shift puts the goal's disk clear of the view's (``FAR_SHIFT``: ECC ran off) does not align. Correcting until the image says the pose is right goes below one
+  shift puts the goal's disk clear of the view's (``FAR_SHIFT``), or whose turn lies farther from
+  what the last command left than its noise can make (``SLIP_DEG``), does not align: ECC ran off. Correcting until the image says the pose is right goes below one
   command's noise, at the cost of the commands it takes.
 * **Along a top that runs out of view** (stripes: the goal image fixes no shift along them,
   ``alignment.unseen_shift``), the aim keeps what the last command aimed at, and the object's
@@ -49,6 +50,9 @@ RELAX = 0.5              # after k commands, a view within (1 + RELAX k) times t
 TRUST_SCORE = 0.85       # ... and only when the view aligns at least this well (turns read below it:
                          # p95 error 2.4 deg, 0.1-0.6 above it; 341 views of the spice box's phase)
 START_STEP_DEG = 10.0   # the phase's first view: the turns its alignment may start from, every this many deg
+SLIP_DEG = 10.0          # a later view read turned this much from what the last command left (20x the
+                         # default joint noise) does not align: ECC ran off (the cereal box: 35 deg at a
+                         # correlation of 0.997, from a view 0.25 deg and 0.7 mm off its goal)
 FAR_SHIFT = 2.0          # a view read shifted this many disk radii from the goal (across a direction it
                          # fixes no shift along) does not align: the two disks do not meet (a cereal box's
                          # view 0.2 deg and 6 mm off its goal read 159 deg and 5 radii off, correlation 0.999)
@@ -214,8 +218,9 @@ class PreciseServo:
         hand, unseen = self._goal_reading(goal)   # where the goal image shows the grasp centre
         seen_middle = outline_centre(env.labels(image, env._gains), env.mask, self.background)
         found = align(image, goal, env.mask, starts, None if seen_middle is None else (seen_middle, hand))
-        if found is None:
-            return None
+        if found is None or (expected_deg is not None and
+                             abs(((found.rotation_deg - expected_deg + 180.0) % 360.0) - 180.0) > SLIP_DEG):
+            return None             # ... or ECC ran off the turn the last command left
         physics = env.physics
         frame = physics.camera_frame()
         a = math.radians(found.rotation_deg)
