@@ -242,23 +242,35 @@ def test_ecc_failing_from_a_start_on_a_top_of_stripes_tries_again_turned():
     assert max(f.rotation_deg for f in found) - min(f.rotation_deg for f in found) < 0.2, found
 
 
-def test_an_alignment_that_runs_off_the_view_is_no_alignment():
-    """On a top of stripes ECC can slide out of the view and still report a high correlation: a
-    view of the cereal box 0.2 deg and 6 mm off its goal (its seed 2's training roll 87, the fine
-    phase's third view; saved as rendered, with the goal image it was aligned with) ran off from
-    the turn the last command left (none) to 159 deg, the goal's centre 867 px away (the disk's
-    radius: 100), at a correlation of 0.999, and the fine phase turned the arm 21 deg off. A reading
-    whose shift, where the goal fixes one, puts the two disks apart is no alignment: the phase
-    centres on the object and reads the view afresh. Along the stripes any shift stays allowed
-    (the goal fixes none there: ``test_a_top_that_runs_out_of_view_...``)."""
+@pytest.mark.parametrize("view_file, expected_deg, gains", [
+    ("cereal-box-fine-view.png", 0.0, (1.0, 1.0, 1.0, 0.0)),
+    ("cereal-box-fine-view-turned.png", 180.0, (0.95887, 0.85044, 0.58743, 0.95525))])
+def test_an_alignment_that_runs_off_is_no_alignment(view_file, expected_deg, gains):
+    """On a top of stripes ECC can run off and still report a high correlation. Two views of the
+    cereal box at its goal pose, each the fine phase's third (its precise seed 2; saved as
+    rendered, with the goal image and the light's gains the episode read them with):
+
+    * 0.2 deg and 6 mm off (training roll 87): from the turn the last command left (none) ECC
+      ran to 159 deg, the goal's centre 867 px away (the disk's radius: 100), correlation 0.999,
+      and the phase turned the arm 21 deg off. A shift that puts the two disks apart, where the
+      goal fixes one, is no alignment (``FAR_SHIFT``).
+    * 0.25 deg and 0.7 mm off (held-out roll 166.5): ECC ran 35 deg from 180, correlation 0.997,
+      and the phase ended 14.7 mm off. A turn farther from what the last command left than its
+      noise can make is no alignment (``SLIP_DEG``).
+
+    Either way the phase centres on the object and reads the next view afresh. Along the stripes
+    any shift stays allowed (the goal fixes none there: ``test_a_top_that_runs_out_of_view_...``)."""
     import cv2
 
-    view, goal = (np.ascontiguousarray(cv2.imread(str(ROOT / "tests" / "data" / name))[..., ::-1])
-                  for name in ("cereal-box-fine-view.png", "cereal-box-goal.png"))
     from services.recipes import DEFAULT_ALGO, RECIPES
+    view, goal = (np.ascontiguousarray(cv2.imread(str(ROOT / "tests" / "data" / name))[..., ::-1])
+                  for name in (view_file, "cereal-box-goal.png"))
     env = AcchServoEnv(object="cereal-box", task="precise", **RECIPES[DEFAULT_ALGO].view())   # as it trained
     env.reset(seed=0, options={"object_roll_deg": 0.0, "placement_offset_mm": (0.0, 0.0)})
-    read = env.servo._residual(view, goal, env.object.symmetry_deg, expected_deg=0.0)
+    env.roll_deg, env.elevation_deg = env.goal_rolls(0.0)[0], 90.0       # the arm at the top
+    env._command_and_see()
+    env._gains = np.array(gains)
+    read = env.servo._residual(view, goal, env.object.symmetry_deg, expected_deg=expected_deg)
     env.close()
     assert read is None or (abs(read[0]) < 2.0 and read[1] < 15.0), read
 
