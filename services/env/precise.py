@@ -82,6 +82,7 @@ class PreciseServo:
         physics = env.physics
         self.radius_mm = physics.layout.placement_radius_m * 1000.0
         self.focal_px = (physics.image_size / 2.0) / math.tan(math.radians(float(physics.model.cam_fovy[physics._cam_id])) / 2.0)
+        self.disk_px = math.sqrt(float(env.mask.sum()) / math.pi)   # the camera's disk's radius
         self.aim_mm = np.zeros(2)
         self.background = self._background()
         self.fine_steps = 0
@@ -229,7 +230,7 @@ class PreciseServo:
         if unseen is not None:       # along it the view says nothing of the shift: no correction
             along = turn @ unseen
             grasp_px -= np.dot(grasp_px - hand, along) * along
-        if math.hypot(*(grasp_px - hand)) >= FAR_SHIFT * math.sqrt(float(env.mask.sum()) / math.pi):
+        if math.hypot(*(grasp_px - hand)) >= FAR_SHIFT * self.disk_px:
             return None             # ECC ran off: where the goal fixes a shift, the two disks do not meet
         u, v = grasp_px
         seen = ray_on_plane(frame, u, v, self.focal_px, physics.top_z)           # ... and this view
