@@ -185,9 +185,11 @@ def test_the_first_alignment_is_not_fooled_by_a_top_that_looks_alike_half_a_turn
     assert np.percentile(errors, 95) < 1.5, np.round(sorted(errors)[-10:], 2)
 
 
-def test_the_middle_of_an_object_is_read_between_its_two_ends_and_not_where_the_edge_cuts_it():
+def test_the_middle_of_an_object_is_read_between_its_two_ends_or_bounded_where_the_edge_cuts_one():
     """``middle_along``: halfway between the object's two ends along a direction, over the whole
-    image; None where the image's edge cuts it; a stray patch away from the centre is not it."""
+    image; where the image's edge cuts one end, halfway between the other and the edge, and the
+    way the middle may lie farther; None where the edge cuts both; a stray patch away from the
+    centre is not it."""
     import cv2
 
     from services.servo.centring import Background, middle_along
@@ -198,11 +200,19 @@ def test_the_middle_of_an_object_is_read_between_its_two_ends_and_not_where_the_
     cv2.fillPoly(labels, [box], 1)
     labels = labels.astype(np.intp)
     labels[5:15, 170:190] = 1                                # a stray patch
-    assert middle_along(labels, background, diagonal) == pytest.approx(math.hypot(14.0, 14.0), abs=1.5)
+    middle, beyond = middle_along(labels, background, diagonal)
+    assert middle == pytest.approx(math.hypot(14.0, 14.0), abs=1.5) and beyond == 0
     cut = np.zeros_like(labels)
     cut[70:130, :] = 1                                       # a strip across the whole image
     assert middle_along(cut, background, (1.0, 0.0)) is None
-    assert middle_along(cut, background, (0.0, 1.0)) == pytest.approx(0.0, abs=1.0)
+    middle, beyond = middle_along(cut, background, (0.0, 1.0))
+    assert middle == pytest.approx(0.0, abs=1.0) and beyond == 0
+    one = np.zeros_like(labels)
+    one[70:130, 40:] = 1                                     # its right end runs past the image's edge
+    middle, beyond = middle_along(one, background, (1.0, 0.0))
+    assert middle == pytest.approx((40.0 + 199.0) / 2.0 - 99.5, abs=1.0) and beyond == 1
+    middle, beyond = middle_along(one, background, (-1.0, 0.0))
+    assert middle == pytest.approx(-((40.0 + 199.0) / 2.0 - 99.5), abs=1.0) and beyond == -1
 
 
 def test_a_top_that_runs_out_of_view_is_centred_along_it_from_the_images_diagonal():
@@ -221,6 +231,23 @@ def test_a_top_that_runs_out_of_view_is_centred_along_it_from_the_images_diagona
     positions = [r["position_error_mm"] for r in rows]
     assert max(positions) < 8.0 and np.mean(positions) < 5.0, np.round(positions, 1)
     assert all(r["roll_error_deg"] < 1.0 and 2 <= r["fine_steps"] <= FINE_TRIES + 2 for r in rows), rows
+
+
+def test_a_top_whose_end_runs_past_the_images_corner_is_still_centred_along_it():
+    """The cereal box's precise seed 4, held-out roll 17.5, replayed command by command (its
+    episode seed, its approach's actions): the approach left the top 7 mm off along its stripes;
+    at the image's diagonal one end ran past the image's edge, and the aim stayed: 12.9 mm off at
+    the end. The end in view and the edge bound the middle: the aim moves at least that far."""
+    from services.recipes import DEFAULT_ALGO, RECIPES
+    env = AcchServoEnv(object="cereal-box", task="precise", **RECIPES[DEFAULT_ALGO].view())
+    env.reset(seed=534095829, options={"object_roll_deg": 17.5})
+    for action in [3, 3, 3, 3, 2, 4, 2, 3, 2, 2, 4, 2, 3, 2, 2, 4, 2, 0, 1, 0, 2]:
+        _, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    env.close()
+    assert terminated and info["commanded_elevation_deg"] == 90.0, info
+    assert info["position_error_mm"] < 8.0 and info["roll_error_deg"] < 1.5, info
 
 
 def test_ecc_failing_from_a_start_on_a_top_of_stripes_tries_again_turned():

@@ -24,7 +24,8 @@ readings (``services.servo``), run below the learned controller:
 * **Along a top that runs out of view** (stripes: the goal image fixes no shift along them,
   ``alignment.unseen_shift``), the aim keeps what the last command aimed at, and the object's
   middle there is read once, first, with the camera turned until that direction lies along the
-  image's diagonal, where the whole image shows both ends (``_read_along``).
+  image's diagonal, where the whole image shows both ends (``_read_along``; where it shows one,
+  the end and the image's edge bound the middle).
 
 The learned approach's reward is the paper task's (the goal check of its last view at the top),
 so the same rules learn it; the errors an episode reports are those after the fine phase.
@@ -249,8 +250,10 @@ class PreciseServo:
         that runs out of the camera's disk there): the camera turned so that direction lies along
         the image's diagonal, which is 1.41x the disk's width, and the object's two ends read from
         the whole image (``centring.middle_along``); the aim takes that, and the camera turns back.
-        Two commands; returns (the view turned back, its residual). Nothing changes when the ends
-        are not both in view there (``turned``: the first view's residual)."""
+        Where the image's edge cuts one end, the middle lies at least halfway between the other
+        and the edge: the aim moves that far when it aims short of it, and stays otherwise.
+        Two commands; returns (the view turned back, its residual). Nothing changes when neither
+        end is in view there (``turned``: the first view's residual)."""
         env, physics = self.env, self.env.physics
         hand, unseen = self._goal_reading(goal)
         seen_turn = turned[3]
@@ -263,8 +266,9 @@ class PreciseServo:
         made = ((physics.achieved_pose().gripper_roll_deg - before + 180.0) % 360.0) - 180.0
         a = math.radians(angle + made)
         direction = np.array([math.cos(a), math.sin(a)])
-        middle = middle_along(env.labels(diagonal, env._gains), self.background, direction)
-        if middle is not None:
+        read = middle_along(env.labels(diagonal, env._gains), self.background, direction)
+        if read is not None:
+            middle, beyond = read
             frame = physics.camera_frame()
             hand_px = np.asarray(hand, np.float64)
             on = hand_px + (middle - float(hand_px @ direction)) * direction     # the middle, in line with the axis
@@ -273,9 +277,12 @@ class PreciseServo:
             axis = ray_on_plane(frame, 0.0, 0.0, self.focal_px, physics.top_z)
             w = None if seen is None or under is None or axis is None else \
                 self._world_direction(frame, hand_px, direction, under)
-            if w is not None:       # the aim along that direction only: across it the fine phase reads
-                target = (axis + (seen - under))[:2]
-                self.aim_mm = self._aim_of(_along_from(self._aimed(), target, w))
+            target = None if w is None else _along_from(self._aimed(), (axis + (seen - under))[:2], w)
+            # the aim along that direction only (across it the fine phase reads); where one end
+            # runs past the image's edge the middle lies at least that far, so the aim moves
+            # there only when that is farther than it aims now
+            if target is not None and beyond * float(np.dot(target - self._aimed(), w)) >= 0.0:
+                self.aim_mm = self._aim_of(target)
         env.roll_deg = (physics.achieved_pose().gripper_roll_deg - made) % 360.0
         image = env.read_as_the_episode(env._command_and_see())
         self.fine_steps += 1

@@ -68,13 +68,16 @@ def outline_centre(labels: np.ndarray, mask: np.ndarray, background: Background)
     return float(moments["m10"] / moments["m00"] - centre_x), float(moments["m01"] / moments["m00"] - centre_y)
 
 
-def middle_along(labels: np.ndarray, background: Background, direction, margin_px: int = 2) -> float | None:
-    """Where the object's middle lies along ``direction`` (unit, px right and down): halfway
-    between its two ends, px from the image centre, over the whole image (its corners too, past
-    the camera's disk); None when an end is not in view (the object's pixels within
-    ``margin_px`` of the image's edge there) or too few pixels are. The object is the connected
-    region of its pixels nearest the centre (a stray patch of a colour the empty cell does not
-    show is not it)."""
+def middle_along(labels: np.ndarray, background: Background, direction,
+                 margin_px: int = 2) -> tuple[float, int] | None:
+    """Where the object's middle lies along ``direction`` (unit, px right and down), over the
+    whole image (its corners too, past the camera's disk): (px from the image centre, beyond).
+    With both ends in view it is halfway between them (``beyond`` 0). Where the image's edge
+    cuts one end (the object's pixels within ``margin_px`` of the edge there), the object runs
+    on past the edge, so its middle lies at least halfway between the end in view and the edge:
+    that point, and ``beyond`` +1 or -1, the way the middle may lie farther. None when the edge
+    cuts both ends or too few pixels are. The object is the connected region of its pixels
+    nearest the centre (a stray patch of a colour the empty cell does not show is not it)."""
     found = ~background.labels[labels]
     n, regions, stats, _ = cv2.connectedComponentsWithStats(found.astype(np.uint8), connectivity=8)
     if n <= 1:
@@ -91,10 +94,10 @@ def middle_along(labels: np.ndarray, background: Background, direction, margin_p
     low, high = float(along.min()), float(along.max())
     # an end is in view where some of its outermost pixels lie off the image's edge; where the
     # edge cuts the object, all of them lie on it
-    for end in (along <= low + END_PX, along >= high - END_PX):
-        if not inside[end].any():
-            return None
-    return (low + high) / 2.0
+    low_seen, high_seen = (bool(inside[end].any()) for end in (along <= low + END_PX, along >= high - END_PX))
+    if not (low_seen or high_seen):
+        return None
+    return (low + high) / 2.0, int(low_seen) - int(high_seen)
 
 
 def seen_point(camera_frame, u: float, v: float, focal_px: float, distance_m: float) -> np.ndarray:
